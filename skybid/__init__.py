@@ -1,0 +1,1 @@
+"""skybid package."""
