@@ -1,0 +1,264 @@
+"""MAVLink 2 codec with no I/O: bytes in, messages out; messages in, bytes out.
+
+It wraps pymavlink's generated ``MAVLink`` class (the only pymavlink object skybid keeps), adding what a
+server facing arbitrary input needs: a framing layer that resynchronises after garbage, truncation and bad
+CRCs (the C library's behaviour, where pymavlink would drop a whole buffer or raise), per-cause counters, and
+MAVLink 2 signing that tells *unsigned* from *wrongly signed* frames.
+
+Adapters own the sockets; they feed ``receive_data`` and write what ``encode`` returns.
+"""
+
+from __future__ import annotations
+
+import enum
+from collections.abc import Callable
+from dataclasses import dataclass, field
+from typing import Any
+
+from pymavlink.dialects.v20 import common as mavlink
+
+MAVLinkMessage = mavlink.MAVLink_message
+MAVError = mavlink.MAVError
+
+_V2_MARKER = 0xFD
+_V1_MARKER = 0xFE
+_V2_HEADER_LEN = 10
+_V1_HEADER_LEN = 6
+_CRC_LEN = 2
+_SIGNATURE_LEN = 13
+_IFLAG_SIGNED = 0x01
+
+#: Seconds between the Unix epoch and the MAVLink signing epoch (2015-01-01).
+SIGNING_EPOCH_UNIX_S = 1420070400
+
+
+def signing_timestamp(unix_time_s: float) -> int:
+    """MAVLink signing timestamp (10 µs ticks since 2015-01-01) for a wall-clock time.
+
+    Signing timestamps guard against replay across runs, so they come from the wall clock (passed in by the
+    adapter), never from simulation time.
+    """
+    return max(0, int((unix_time_s - SIGNING_EPOCH_UNIX_S) * 100_000))
+
+
+class Drop(enum.Enum):
+    """Why received bytes were dropped."""
+
+    GARBAGE = "garbage"  # bytes outside any frame
+    BAD_CRC = "bad_crc"
+    BAD_HEADER = "bad_header"
+    UNSIGNED = "unsigned"  # unsigned frame while signing is required
+    BAD_SIGNATURE = "bad_signature"  # wrong key, or a replayed / stale timestamp
+    UNKNOWN_MESSAGE = "unknown_message"  # valid framing, message id not in the dialect
+    BAD_PAYLOAD = "bad_payload"
+
+
+@dataclass(slots=True)
+class CodecStats:
+    """Counters of a codec; frames by outcome, garbage in bytes."""
+
+    frames_ok: int = 0
+    frames_sent: int = 0
+    dropped: dict[Drop, int] = field(default_factory=lambda: dict.fromkeys(Drop, 0))
+
+    @property
+    def frames_dropped(self) -> int:
+        return sum(n for cause, n in self.dropped.items() if cause is not Drop.GARBAGE)
+
+    def as_dict(self) -> dict[str, int]:
+        return {"frames_ok": self.frames_ok, "frames_sent": self.frames_sent,
+                **{cause.value: n for cause, n in self.dropped.items()}}
+
+
+class _NullFile:
+    def write(self, _data: bytes) -> None:  # pymavlink's send() path is not used
+        pass
+
+
+@dataclass(frozen=True, slots=True)
+class SigningConfig:
+    """MAVLink 2 signing for one link.
+
+    Parameters
+    ----------
+    key:
+        32-byte secret key.
+    link_id:
+        Our link id in outgoing signatures.
+    initial_timestamp:
+        First outgoing timestamp (10 µs ticks since 2015), see `signing_timestamp`.
+    accept_unsigned:
+        Accept unsigned frames (still counted). Wrongly signed frames are always rejected.
+    sign_outgoing:
+        Sign what we send.
+    """
+
+    key: bytes
+    link_id: int = 0
+    initial_timestamp: int = 0
+    accept_unsigned: bool = False
+    sign_outgoing: bool = True
+
+    def __post_init__(self) -> None:
+        if len(self.key) != 32:
+            raise ValueError(f"a MAVLink signing key is 32 bytes, got {len(self.key)}")
+
+
+class MavCodec:
+    """One side of a MAVLink link: parses a byte stream and packs messages with our ids.
+
+    Parameters
+    ----------
+    sysid, compid:
+        Our system and component ids in outgoing frames.
+    signing:
+        Optional signing configuration.
+    accept_unsigned_ids:
+        Message ids accepted unsigned even when signing is required (e.g. RADIO_STATUS), as MAVLink allows.
+    """
+
+    def __init__(self, sysid: int, compid: int, signing: SigningConfig | None = None,
+                 accept_unsigned_ids: frozenset[int] = frozenset()) -> None:
+        self.mav = mavlink.MAVLink(_NullFile(), srcSystem=sysid, srcComponent=compid)
+        self.stats = CodecStats()
+        self._buf = bytearray()
+        self._frame_signed = False
+        self._accept_unsigned_ids = accept_unsigned_ids
+        self._accept_unsigned = False
+        if signing is not None:
+            self.setup_signing(signing)
+
+    # -- signing -------------------------------------------------------------------------------------
+    def setup_signing(self, cfg: SigningConfig) -> None:
+        s = self.mav.signing
+        s.secret_key = cfg.key
+        s.link_id = cfg.link_id
+        s.timestamp = max(s.timestamp, cfg.initial_timestamp)
+        s.sign_outgoing = cfg.sign_outgoing
+        self._accept_unsigned = cfg.accept_unsigned
+        s.allow_unsigned_callback = self._allow_unsigned
+
+    def _allow_unsigned(self, _mav: Any, msg_id: int) -> bool:
+        # pymavlink also asks this for wrongly signed frames; those are never let through.
+        if self._frame_signed:
+            return False
+        return self._accept_unsigned or msg_id in self._accept_unsigned_ids
+
+    @property
+    def signing_enabled(self) -> bool:
+        return self.mav.signing.secret_key is not None
+
+    # -- sending -------------------------------------------------------------------------------------
+    def encode(self, msg: MAVLinkMessage) -> bytes:
+        """Pack a message with our ids and the next sequence number (signed if configured)."""
+        buf: bytes = msg.pack(self.mav)
+        self.mav.seq = (self.mav.seq + 1) % 256
+        self.stats.frames_sent += 1
+        return buf
+
+    # -- receiving -----------------------------------------------------------------------------------
+    def receive_data(self, data: bytes) -> list[MAVLinkMessage]:
+        """Feed bytes from a stream; return every complete, valid message, in order."""
+        self._buf += data
+        return self._parse()
+
+    def receive_datagram(self, data: bytes) -> list[MAVLinkMessage]:
+        """Feed one UDP datagram: frames never span datagrams, so leftovers are dropped as truncated."""
+        self._buf += data
+        out = self._parse()
+        if self._buf:
+            self.stats.dropped[Drop.BAD_HEADER if self._buf[0] in (_V1_MARKER, _V2_MARKER)
+                               else Drop.GARBAGE] += 1
+            self._buf.clear()
+        return out
+
+    def _parse(self) -> list[MAVLinkMessage]:
+        out: list[MAVLinkMessage] = []
+        buf = self._buf
+        while buf:
+            start = _find_marker(buf)
+            if start < 0:
+                self.stats.dropped[Drop.GARBAGE] += len(buf)
+                buf.clear()
+                break
+            if start:
+                self.stats.dropped[Drop.GARBAGE] += start
+                del buf[:start]
+            frame_len = _frame_length(buf)
+            if frame_len is None:  # header incomplete
+                break
+            if frame_len < 0:  # impossible header: skip this marker byte and rescan
+                self.stats.dropped[Drop.BAD_HEADER] += 1
+                del buf[:1]
+                continue
+            if len(buf) < frame_len:
+                break
+            frame = bytearray(buf[:frame_len])
+            msg = self._decode(frame)
+            if msg is None and self._last_drop is Drop.BAD_CRC:
+                del buf[:1]  # maybe a false marker inside garbage: resynchronise on the next byte
+                continue
+            del buf[:frame_len]
+            if msg is not None:
+                out.append(msg)
+        return out
+
+    _last_drop: Drop | None = None
+
+    def _decode(self, frame: bytearray) -> MAVLinkMessage | None:
+        self._frame_signed = frame[0] == _V2_MARKER and bool(frame[2] & _IFLAG_SIGNED)
+        self._last_drop = None
+        try:
+            msg = self.mav.decode(frame)
+        except MAVError as err:
+            text = str(getattr(err, "message", err))
+            if "signature" in text:
+                cause = Drop.BAD_SIGNATURE if self._frame_signed else Drop.UNSIGNED
+            elif "CRC" in text:
+                cause = Drop.BAD_CRC
+            else:
+                cause = Drop.BAD_PAYLOAD
+            self._last_drop = cause
+            self.stats.dropped[cause] += 1
+            return None
+        except Exception:  # pymavlink raises assorted errors on hostile payloads
+            self._last_drop = Drop.BAD_PAYLOAD
+            self.stats.dropped[Drop.BAD_PAYLOAD] += 1
+            return None
+        if isinstance(msg, mavlink.MAVLink_unknown):
+            self.stats.dropped[Drop.UNKNOWN_MESSAGE] += 1
+            return None
+        self.stats.frames_ok += 1
+        return msg
+
+
+def _find_marker(buf: bytearray) -> int:
+    i2 = buf.find(_V2_MARKER)
+    i1 = buf.find(_V1_MARKER)
+    if i1 < 0:
+        return i2
+    if i2 < 0:
+        return i1
+    return min(i1, i2)
+
+
+def _frame_length(buf: bytearray) -> int | None:
+    """Length of the frame starting at buf[0], None if more header bytes are needed, -1 if impossible."""
+    if buf[0] == _V2_MARKER:
+        if len(buf) < 3:
+            return None
+        if buf[2] & ~_IFLAG_SIGNED:
+            return -1
+        n = _V2_HEADER_LEN + buf[1] + _CRC_LEN
+        return n + _SIGNATURE_LEN if buf[2] & _IFLAG_SIGNED else n
+    if len(buf) < 2:
+        return None
+    return _V1_HEADER_LEN + buf[1] + _CRC_LEN
+
+
+def raw_frame(msg: MAVLinkMessage) -> bytes:
+    """The exact bytes a received message arrived in (signature included)."""
+    return bytes(msg.get_msgbuf())
+
+
+OnMessage = Callable[[MAVLinkMessage], None]
