@@ -110,7 +110,7 @@ class GeoOrigin:
 
 # MAVLink integer scalings, named so that call sites read as units.
 def deg_to_e7(deg: float) -> int:
-    return int(round(deg * 1e7))
+    return round(deg * 1e7)
 
 
 def e7_to_deg(e7: int) -> float:
@@ -118,8 +118,8 @@ def e7_to_deg(e7: int) -> float:
 
 
 def m_to_mm(m: float) -> int:
-    return int(round(m * 1000.0))
+    return round(m * 1000.0)
 
 
 def m_s_to_cm_s(v: float) -> int:
-    return int(round(v * 100.0))
+    return round(v * 100.0)

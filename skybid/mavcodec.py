@@ -13,11 +13,12 @@ from __future__ import annotations
 import enum
 from collections.abc import Callable
 from dataclasses import dataclass, field
-from typing import Any
+from typing import Any, TypeAlias
 
 from pymavlink.dialects.v20 import common as mavlink
 
-MAVLinkMessage = mavlink.MAVLink_message
+#: A decoded pymavlink message (pymavlink ships no type information, so this is Any to mypy).
+MAVLinkMessage: TypeAlias = Any
 MAVError = mavlink.MAVError
 
 _V2_MARKER = 0xFD

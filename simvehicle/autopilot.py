@@ -1,0 +1,761 @@
+"""The autopilot inside each simulated vehicle, as a pure state machine (no I/O, no clock).
+
+Theory of operation
+-------------------
+The MAVLink server turns messages into calls on `Autopilot` (``arm``, ``takeoff``, ``set_mode``,
+``setpoint`` ...), each stamped with vehicle time ``now`` and answered with a `MavResult`. Every control tick
+(100 Hz) the world calls ``update(now, sensed)``, which runs failsafes and the current mode's guidance and
+returns an `InnerCommand` for the attitude loop in `physics`. What the autopilot has to say (STATUSTEXT,
+MISSION_ITEM_REACHED, mode changes) queues up in ``events``; the server drains it.
+
+Modes (common names, see `skybid.flavors`): HOLD/BRAKE hold a point; TAKEOFF climbs then holds (PX4); LAND
+descends and disarms on the ground; RTL climbs, returns, descends and lands; MISSION flies the uploaded items;
+OFFBOARD (PX4 OFFBOARD, ArduPilot GUIDED) follows external setpoints. Flavour differences live here, in
+small ``if self.flavor is ...`` branches, each one named after what the real autopilot does:
+
+* PX4: OFFBOARD needs a fresh setpoint stream (COM_OF_LOSS_T) to enter; losing it falls back per
+  COM_OBL_RC_ACT (Hold by default). Takeoff goes through AUTO.TAKEOFF to MIS_TAKEOFF_ALT (param7 is AMSL).
+  Auto-disarm COM_DISARM_PRFLT before takeoff, COM_DISARM_LAND after landing.
+* ArduPilot: setpoints act only in GUIDED and only after a takeoff; velocity/acceleration targets older
+  than GUID_TIMEOUT make it brake and hold. NAV_TAKEOFF needs GUIDED + armed, param7 is relative to home.
+  A pre-arm "EKF not ready" period after boot; auto-disarm after DISARM_DELAY on the ground.
+* Both: datalink loss (GCS heartbeats) per NAV_DLL_ACT / FS_GCS_ENABLE; battery low/critical per
+  COM_LOW_BAT_ACT / BATT_FS_*; a depleted battery stops the motors (the world enforces that physically).
+"""
+
+from __future__ import annotations
+
+import enum
+import math
+from collections import deque
+from dataclasses import dataclass
+
+from simvehicle.guidance import SpeedLimits, Target, horizontal_distance, track
+from simvehicle.mission import MissionItem
+from simvehicle.parameters import ParamTable
+from skybid.flavors import Flavor, FlightMode
+from skybid.frames import GeoOrigin
+
+Vec3 = tuple[float, float, float]
+G_M_S2 = 9.81
+
+
+class MavResult(enum.IntEnum):
+    """MAV_RESULT."""
+
+    ACCEPTED = 0
+    TEMPORARILY_REJECTED = 1
+    DENIED = 2
+    UNSUPPORTED = 3
+    FAILED = 4
+    IN_PROGRESS = 5
+
+
+class LandedState(enum.IntEnum):
+    """MAV_LANDED_STATE."""
+
+    UNDEFINED = 0
+    ON_GROUND = 1
+    IN_AIR = 2
+    TAKEOFF = 3
+    LANDING = 4
+
+
+class Severity(enum.IntEnum):
+    """MAV_SEVERITY."""
+
+    EMERGENCY = 0
+    ALERT = 1
+    CRITICAL = 2
+    ERROR = 3
+    WARNING = 4
+    NOTICE = 5
+    INFO = 6
+    DEBUG = 7
+
+
+@dataclass(frozen=True, slots=True)
+class StatusText:
+    severity: Severity
+    text: str
+
+
+@dataclass(frozen=True, slots=True)
+class ItemReached:
+    seq: int
+
+
+@dataclass(frozen=True, slots=True)
+class CurrentItemChanged:
+    seq: int
+
+
+Event = StatusText | ItemReached | CurrentItemChanged
+
+
+@dataclass(frozen=True, slots=True)
+class Setpoint:
+    """An external setpoint in ENU (converted at the MAVLink edge); None = ignored by the type mask."""
+
+    pos_enu_m: Vec3 | None = None
+    vel_enu_m_s: Vec3 | None = None
+    acc_enu_m_s2: Vec3 | None = None
+    yaw_rad: float | None = None
+    yaw_rate_rad_s: float | None = None
+    type_mask: int = 0
+    time_boot_ms: int = 0
+
+
+@dataclass(frozen=True, slots=True)
+class AttitudeTarget:
+    """SET_ATTITUDE_TARGET in ENU/FLU: ZYX Euler angles and thrust as a fraction of the maximum."""
+
+    roll_rad: float
+    pitch_rad: float
+    yaw_rad: float
+    thrust_frac: float
+    time_boot_ms: int = 0
+
+
+@dataclass(frozen=True, slots=True)
+class SensedState:
+    """What the autopilot's estimator knows (perfect state in the simulator)."""
+
+    pos_enu_m: Vec3
+    vel_enu_m_s: Vec3
+    roll_rad: float
+    pitch_rad: float
+    yaw_rad: float
+    on_ground: bool
+    charge_used_ah: float
+
+
+@dataclass(frozen=True, slots=True)
+class InnerCommand:
+    """For the attitude loop: desired acceleration (or explicit attitude + thrust) and yaw."""
+
+    acc_enu_m_s2: Vec3 = (0.0, 0.0, 0.0)
+    yaw_rad: float = 0.0
+    motors_on: bool = False
+    attitude: AttitudeTarget | None = None
+    idle: bool = False  # armed on the ground: spin at idle, do not lift off
+
+
+@dataclass(frozen=True, slots=True)
+class VehicleOptions:
+    """Behaviour switches of one simulated vehicle that are not autopilot parameters."""
+
+    prearm_delay_s: float = 2.0  # PX4: GPS lock; ArduPilot: the EKF-not-ready period
+    max_thrust_n: float = 27.2
+    mass_kg: float = 0.65
+
+
+class _RtlPhase(enum.Enum):
+    CLIMB = 1
+    RETURN = 2
+    DESCEND = 3
+    LAND = 4
+
+
+_DISARMED_MODES_PX4 = (FlightMode.HOLD, FlightMode.POSCTL, FlightMode.ALTCTL, FlightMode.STABILIZED,
+                       FlightMode.MANUAL, FlightMode.OFFBOARD, FlightMode.MISSION, FlightMode.READY)
+
+
+@dataclass(slots=True)
+class _Batt:
+    low_done: bool = False
+    crit_done: bool = False
+    emerg_done: bool = False
+
+
+@dataclass(slots=True)
+class _Mission:
+    current: int = 0
+    reached_at_s: float | None = None
+    takeoff_done: bool = False
+    landing: bool = False
+    finished: bool = False
+
+
+class Autopilot:
+    """One vehicle's flight modes, arming, failsafes and guidance."""
+
+    def __init__(self, flavor: Flavor, params: ParamTable, home_enu_m: Vec3, home_yaw_rad: float = 0.0,
+                 options: VehicleOptions = VehicleOptions(), origin: GeoOrigin = GeoOrigin()) -> None:
+        self.flavor = flavor
+        self.origin = origin
+        self.amsl_home_m = origin.alt_amsl_m + home_enu_m[2]
+        self.params = params
+        self.options = options
+        self.home_enu_m = home_enu_m
+        self.home_yaw_rad = home_yaw_rad
+        self.mode = FlightMode.HOLD if flavor is Flavor.PX4 else FlightMode.STABILIZED
+        self.armed = False
+        self.landed_state = LandedState.ON_GROUND
+        self.events: deque[Event] = deque()
+        self.mission_items: list[MissionItem] = []
+        self.battery_capacity_ah = self._param_capacity_ah()
+        self.latest_setpoint: Setpoint | None = None
+        self.latest_setpoint_s = -math.inf
+        self.latest_attitude: AttitudeTarget | None = None
+        self.last_gcs_heartbeat_s: float | None = None
+        self.target: Target = Target()
+        self.target_yaw_rad = home_yaw_rad
+        self._sensed: SensedState | None = None
+        self._hold_point: Vec3 = home_enu_m
+        self._armed_at_s = 0.0
+        self._landed_at_s: float | None = 0.0
+        self._has_flown = False
+        self._takeoff_alt_m = 0.0
+        self._guided_takeoff_done = False
+        self._rtl_phase = _RtlPhase.CLIMB
+        self._mission = _Mission()
+        self._batt = _Batt()
+        self._dll_done = False
+        self._prearm_reported = False
+        self._ap_brake_stopped = False
+
+    # -- status -------------------------------------------------------------------------------------
+    def prearm_ok(self, now: float) -> bool:
+        return now >= self.options.prearm_delay_s
+
+    def position_valid(self, now: float) -> bool:
+        """ArduPilot's EKF has no position (and sends no LOCAL_POSITION_NED) until the pre-arm period ends."""
+        return self.flavor is Flavor.PX4 or self.prearm_ok(now)
+
+    def soc_frac(self) -> float:
+        used = self._sensed.charge_used_ah if self._sensed else 0.0
+        cap = self._param_capacity_ah()
+        return max(0.0, 1.0 - used / cap) if cap > 0 else 0.0
+
+    def _param_capacity_ah(self) -> float:
+        key = "BAT1_CAPACITY" if self.flavor is Flavor.PX4 else "BATT_CAPACITY"
+        return self.params.get(key) / 1000.0
+
+    @property
+    def in_air(self) -> bool:
+        return self.landed_state not in (LandedState.ON_GROUND, LandedState.UNDEFINED)
+
+    def _say(self, severity: Severity, text: str) -> None:
+        self.events.append(StatusText(severity, text))
+
+    def _set_mode(self, mode: FlightMode, now: float) -> None:
+        if mode is self.mode:
+            return
+        s = self._sensed
+        here = s.pos_enu_m if s else self.home_enu_m
+        self.mode = mode
+        if mode in (FlightMode.HOLD, FlightMode.BRAKE, FlightMode.POSCTL, FlightMode.ALTCTL):
+            self._hold_point = self._braking_point(here, s.vel_enu_m_s if s else (0.0, 0.0, 0.0))
+        elif mode is FlightMode.RTL:
+            self._rtl_phase = _RtlPhase.CLIMB
+        elif mode is FlightMode.LAND:
+            self._hold_point = here
+        elif mode is FlightMode.OFFBOARD and self.flavor is Flavor.ARDUPILOT:
+            self._hold_point = here
+            self._ap_brake_stopped = False
+            if not self.in_air:
+                self._guided_takeoff_done = False
+        elif mode is FlightMode.MISSION:
+            self._mission.reached_at_s = None
+            self._mission.finished = False
+
+    @staticmethod
+    def _braking_point(p: Vec3, v: Vec3) -> Vec3:
+        # Stop with ~2 m/s² deceleration instead of snapping back to where the mode was entered.
+        return (p[0] + v[0] * abs(v[0]) / 4.0, p[1] + v[1] * abs(v[1]) / 4.0, p[2])
+
+    # -- commands -----------------------------------------------------------------------------------
+    def arm(self, now: float, force: bool = False) -> MavResult:
+        if self.armed:
+            return MavResult.ACCEPTED
+        if not force:
+            if not self.prearm_ok(now):
+                self._say(Severity.CRITICAL, "PreArm: Need Position Estimate" if self.flavor is Flavor.ARDUPILOT
+                          else "Arming denied: system not ready")
+                return MavResult.FAILED if self.flavor is Flavor.ARDUPILOT else MavResult.TEMPORARILY_REJECTED
+            if self.soc_frac() <= 0.0:
+                self._say(Severity.CRITICAL, "Arming denied: battery empty")
+                return MavResult.DENIED
+            if self.in_air:
+                return MavResult.DENIED
+            if self.mode in (FlightMode.LAND, FlightMode.RTL, FlightMode.TAKEOFF):
+                self._say(Severity.CRITICAL, f"Arming denied: not in {self.mode.name} mode")
+                return MavResult.DENIED
+            if self.flavor is Flavor.PX4 and self.mode is FlightMode.OFFBOARD and not self._setpoint_fresh(now):
+                return MavResult.DENIED
+        self.armed = True
+        self._armed_at_s = now
+        self._has_flown = False
+        self._guided_takeoff_done = False
+        self._say(Severity.INFO, "Armed by external command" if self.flavor is Flavor.PX4 else "Arming motors")
+        return MavResult.ACCEPTED
+
+    def disarm(self, now: float, force: bool = False) -> MavResult:
+        if not self.armed:
+            return MavResult.ACCEPTED
+        if self.in_air and not force:
+            self._say(Severity.CRITICAL, "Disarming denied: not landed")
+            return MavResult.DENIED
+        self._disarm("Disarmed by external command" if not force else "Disarmed by kill switch")
+        return MavResult.ACCEPTED
+
+    def _disarm(self, why: str) -> None:
+        self.armed = False
+        self._say(Severity.INFO, why)
+        if self.flavor is Flavor.PX4 and self.mode in (FlightMode.LAND, FlightMode.RTL, FlightMode.TAKEOFF):
+            self.mode = FlightMode.HOLD
+            self._hold_point = self._sensed.pos_enu_m if self._sensed else self.home_enu_m
+
+    def takeoff(self, now: float, alt_param_m: float) -> MavResult:
+        """NAV_TAKEOFF. param7 is AMSL on PX4 (NaN -> MIS_TAKEOFF_ALT) and relative to home on ArduPilot."""
+        if not self.armed:
+            self._say(Severity.CRITICAL, "Takeoff denied: disarmed")
+            return MavResult.FAILED if self.flavor is Flavor.ARDUPILOT else MavResult.DENIED
+        here = self._sensed.pos_enu_m if self._sensed else self.home_enu_m
+        if self.flavor is Flavor.PX4:
+            if math.isfinite(alt_param_m) and alt_param_m != 0.0:
+                alt_rel = alt_param_m - self.amsl_home_m
+            else:
+                alt_rel = self.params.get("MIS_TAKEOFF_ALT")
+            self._takeoff_alt_m = self.home_enu_m[2] + max(1.0, alt_rel)
+            self._hold_point = (here[0], here[1], self._takeoff_alt_m)
+            self._set_mode(FlightMode.TAKEOFF, now)
+            self.mode = FlightMode.TAKEOFF
+            return MavResult.ACCEPTED
+        if self.mode is not FlightMode.OFFBOARD:
+            self._say(Severity.CRITICAL, "Takeoff: mode must be GUIDED")
+            return MavResult.FAILED
+        if self.in_air:
+            return MavResult.FAILED
+        alt_rel = alt_param_m if math.isfinite(alt_param_m) and alt_param_m > 0 else max(
+            1.0, self.params.get("PILOT_TKOFF_ALT") / 100.0)
+        self._takeoff_alt_m = self.home_enu_m[2] + alt_rel
+        self._hold_point = (here[0], here[1], self._takeoff_alt_m)
+        self.latest_setpoint = None
+        self._guided_takeoff_done = True
+        return MavResult.ACCEPTED
+
+    def land(self, now: float) -> MavResult:
+        if not self.armed and not self.in_air:
+            self._set_mode(FlightMode.LAND, now)
+            return MavResult.ACCEPTED
+        self._set_mode(FlightMode.LAND, now)
+        return MavResult.ACCEPTED
+
+    def return_to_launch(self, now: float) -> MavResult:
+        self._set_mode(FlightMode.RTL, now)
+        return MavResult.ACCEPTED
+
+    def set_mode(self, now: float, mode: FlightMode) -> MavResult:
+        if mode is FlightMode.TAKEOFF:
+            return self.takeoff(now, math.nan) if self.armed else MavResult.DENIED
+        if mode is FlightMode.OFFBOARD and self.flavor is Flavor.PX4 and not self._setpoint_fresh(now):
+            self._say(Severity.CRITICAL, "Switching to Offboard is currently not available")
+            return MavResult.TEMPORARILY_REJECTED
+        if mode is FlightMode.MISSION and not self._flyable_items():
+            self._say(Severity.CRITICAL, "Mission rejected: no mission available")
+            return MavResult.DENIED if self.flavor is Flavor.PX4 else MavResult.FAILED
+        if mode is FlightMode.MISSION and self.mode is not FlightMode.MISSION:
+            self._mission = _Mission(current=self._mission.current if not self._mission.finished else 0)
+        self._set_mode(mode, now)
+        return MavResult.ACCEPTED
+
+    def reposition(self, now: float, pos_enu_m: Vec3) -> MavResult:
+        """DO_REPOSITION: PX4 flies there in Hold, ArduPilot in GUIDED."""
+        if not self.armed or not self.in_air:
+            return MavResult.DENIED
+        if self.flavor is Flavor.PX4:
+            self._set_mode(FlightMode.HOLD, now)
+        else:
+            self._set_mode(FlightMode.OFFBOARD, now)
+            self.latest_setpoint = None
+        self._hold_point = pos_enu_m
+        return MavResult.ACCEPTED
+
+    def mission_start(self, now: float, first: int = 0) -> MavResult:
+        if not self._flyable_items():
+            return MavResult.DENIED
+        self._mission = _Mission(current=max(first, self._first_flown_seq()))
+        self.events.append(CurrentItemChanged(self._mission.current))
+        self._set_mode(FlightMode.MISSION, now)
+        self.mode = FlightMode.MISSION
+        return MavResult.ACCEPTED
+
+    def set_current_item(self, seq: int) -> bool:
+        if not 0 <= seq < len(self.mission_items):
+            return False
+        self._mission = _Mission(current=seq)
+        self.events.append(CurrentItemChanged(seq))
+        return True
+
+    def replace_mission(self, items: list[MissionItem]) -> None:
+        self.mission_items = items
+        self._mission = _Mission(current=self._first_flown_seq())
+        if self.mode is FlightMode.MISSION:
+            self._set_mode(FlightMode.HOLD, 0.0)
+
+    def _first_flown_seq(self) -> int:
+        # ArduPilot keeps home in item 0 and starts AUTO at item 1.
+        return 1 if self.flavor is Flavor.ARDUPILOT and len(self.mission_items) > 1 else 0
+
+    def _flyable_items(self) -> bool:
+        return len(self.mission_items) > self._first_flown_seq()
+
+    def setpoint(self, now: float, sp: Setpoint) -> None:
+        """SET_POSITION_TARGET_*: stored in any mode (PX4 needs the stream before OFFBOARD)."""
+        self.latest_setpoint = sp
+        self.latest_setpoint_s = now
+        self.latest_attitude = None
+        self._ap_brake_stopped = False
+
+    def attitude_target(self, now: float, att: AttitudeTarget) -> None:
+        self.latest_attitude = att
+        self.latest_setpoint_s = now
+
+    def gcs_heartbeat(self, now: float) -> None:
+        self.last_gcs_heartbeat_s = now
+        self._dll_done = False
+
+    def _setpoint_fresh(self, now: float) -> bool:
+        return now - self.latest_setpoint_s <= self.params.get("COM_OF_LOSS_T")
+
+    # -- the control tick ---------------------------------------------------------------------------
+    def update(self, now: float, s: SensedState) -> InnerCommand:
+        self._sensed = s
+        self._update_landed(now, s)
+        self._failsafes(now, s)
+        if not self.armed:
+            return InnerCommand(motors_on=False, yaw_rad=s.yaw_rad)
+        if self.landed_state is LandedState.ON_GROUND and not self._wants_climb(now, s):
+            return InnerCommand(motors_on=True, idle=True, yaw_rad=s.yaw_rad)
+        return self._guide(now, s)
+
+    def _update_landed(self, now: float, s: SensedState) -> None:
+        if s.on_ground:
+            if self.landed_state is not LandedState.ON_GROUND:
+                if self._landed_at_s is None:
+                    self._landed_at_s = now
+                self.landed_state = LandedState.ON_GROUND
+                if self._has_flown:
+                    self._say(Severity.INFO, "Landing detected")
+            if self._landed_at_s is None:
+                self._landed_at_s = now
+            if self.armed:
+                delay = self._disarm_delay_s()
+                since = now - (self._landed_at_s if self._has_flown else max(self._armed_at_s, self._landed_at_s))
+                if delay > 0 and since >= delay:
+                    self._disarm("Disarmed by landing" if self._has_flown else "Disarmed by auto preflight disarming")
+                    self._has_flown = False
+        else:
+            self._landed_at_s = None
+            self._has_flown = True
+            if self.mode is FlightMode.LAND or (self.mode is FlightMode.RTL and self._rtl_phase is _RtlPhase.LAND):
+                self.landed_state = LandedState.LANDING
+            elif self.mode is FlightMode.TAKEOFF or (s.pos_enu_m[2] - self.home_enu_m[2] < 0.5 and s.vel_enu_m_s[2] > 0.2):
+                self.landed_state = LandedState.TAKEOFF
+            else:
+                self.landed_state = LandedState.IN_AIR
+
+    def _disarm_delay_s(self) -> float:
+        if self.flavor is Flavor.PX4:
+            return self.params.get("COM_DISARM_LAND" if self._has_flown else "COM_DISARM_PRFLT")
+        return self.params.get("DISARM_DELAY")
+
+    def _wants_climb(self, now: float, s: SensedState) -> bool:
+        """Does the current mode ask an armed vehicle on the ground to lift off?"""
+        if self.mode is FlightMode.TAKEOFF:
+            return True
+        if self.mode is FlightMode.MISSION:
+            return True
+        if self.mode is FlightMode.OFFBOARD:
+            if self.flavor is Flavor.ARDUPILOT:
+                return self._guided_takeoff_done
+            return self._offboard_target(now, s) is not None and self._offboard_climbs(s)
+        if self.mode in (FlightMode.HOLD, FlightMode.POSCTL) and self.flavor is Flavor.PX4:
+            return self._hold_point[2] > s.pos_enu_m[2] + 0.3
+        return False
+
+    def _offboard_climbs(self, s: SensedState) -> bool:
+        t = self.target
+        if t.acc_enu_m_s2 is not None and t.pos_enu_m is None and t.vel_enu_m_s is None:
+            return t.acc_enu_m_s2[2] > 0.05
+        if t.vel_enu_m_s is not None and t.vel_enu_m_s[2] > 0.05:
+            return True
+        return t.pos_enu_m is not None and t.pos_enu_m[2] > s.pos_enu_m[2] + 0.1
+
+    def _limits(self) -> SpeedLimits:
+        p = self.params
+        if self.flavor is Flavor.PX4:
+            return SpeedLimits(p.get("MPC_XY_CRUISE"), p.get("MPC_Z_VEL_MAX_UP"), p.get("MPC_Z_VEL_MAX_DN"))
+        return SpeedLimits(p.get("WPNAV_SPEED") / 100, p.get("WPNAV_SPEED_UP") / 100, p.get("WPNAV_SPEED_DN") / 100)
+
+    def _offboard_limits(self) -> SpeedLimits:
+        if self.flavor is Flavor.PX4:
+            p = self.params
+            return SpeedLimits(p.get("MPC_XY_VEL_MAX"), p.get("MPC_Z_VEL_MAX_UP"), p.get("MPC_Z_VEL_MAX_DN"))
+        return self._limits()
+
+    def _land_speed(self) -> float:
+        return (self.params.get("MPC_LAND_SPEED") if self.flavor is Flavor.PX4
+                else self.params.get("LAND_SPEED") / 100.0)
+
+    def _guide(self, now: float, s: SensedState) -> InnerCommand:
+        limits = self._limits()
+        yaw = self.target_yaw_rad
+        mode = self.mode
+        target: Target
+        if mode is FlightMode.OFFBOARD:
+            if self.latest_attitude is not None and self._attitude_fresh(now):
+                att = self.latest_attitude
+                return InnerCommand(motors_on=True, attitude=att, yaw_rad=att.yaw_rad)
+            off = self._offboard_target(now, s)
+            if off is None:
+                target = Target(pos_enu_m=self._hold_point)
+            else:
+                target = off
+                limits = self._offboard_limits()
+            yaw = self.target_yaw_rad
+        elif mode is FlightMode.TAKEOFF:
+            up = self.params.get("MPC_TKO_SPEED")
+            limits = SpeedLimits(limits.xy_m_s, up, limits.down_m_s)
+            target = Target(pos_enu_m=self._hold_point)
+            if s.pos_enu_m[2] >= self._takeoff_alt_m - 0.2:
+                self._say(Severity.INFO, "Takeoff detected")
+                self._set_mode(FlightMode.HOLD, now)
+                self._hold_point = (s.pos_enu_m[0], s.pos_enu_m[1], self._takeoff_alt_m)
+        elif mode is FlightMode.LAND:
+            target = self._land_target(s)
+        elif mode is FlightMode.RTL:
+            target = self._rtl_target(now, s)
+        elif mode is FlightMode.MISSION:
+            target = self._mission_target(now, s)
+        else:  # HOLD, BRAKE, POSCTL, ALTCTL, STABILIZED, MANUAL: hold a point (no RC in the simulator)
+            if mode in (FlightMode.ALTCTL, FlightMode.STABILIZED, FlightMode.MANUAL) and self.flavor is Flavor.ARDUPILOT:
+                # ArduPilot ALT_HOLD/LOITER without RC: throttle at zero -> the vehicle descends.
+                target = Target(vel_enu_m_s=(0.0, 0.0, -2.5))
+            else:
+                target = Target(pos_enu_m=self._hold_point)
+        self.target = target
+        acc = track(s.pos_enu_m, s.vel_enu_m_s, target, limits)
+        return InnerCommand(acc_enu_m_s2=acc, yaw_rad=yaw, motors_on=True)
+
+    def _attitude_fresh(self, now: float) -> bool:
+        return now - self.latest_setpoint_s <= self._offboard_timeout_s()
+
+    def _offboard_timeout_s(self) -> float:
+        return self.params.get("COM_OF_LOSS_T" if self.flavor is Flavor.PX4 else "GUID_TIMEOUT")
+
+    def _offboard_target(self, now: float, s: SensedState) -> Target | None:
+        """The target a fresh external setpoint asks for, or None."""
+        sp = self.latest_setpoint
+        if sp is None:
+            return None
+        if self.flavor is Flavor.ARDUPILOT:
+            if not self._guided_takeoff_done and not self.in_air:
+                return None
+            # Position targets persist; velocity/acceleration targets expire after GUID_TIMEOUT (brake).
+            if sp.pos_enu_m is None and now - self.latest_setpoint_s > self.params.get("GUID_TIMEOUT"):
+                if not self._ap_brake_stopped:
+                    self._ap_brake_stopped = True
+                    self._hold_point = self._braking_point(s.pos_enu_m, s.vel_enu_m_s)
+                return None
+        elif now - self.latest_setpoint_s > self.params.get("COM_OF_LOSS_T"):
+            return None
+        if sp.yaw_rad is not None:
+            self.target_yaw_rad = sp.yaw_rad
+        elif sp.yaw_rate_rad_s is not None:
+            self.target_yaw_rad = s.yaw_rad + sp.yaw_rate_rad_s * 0.1
+        return Target(sp.pos_enu_m, sp.vel_enu_m_s, sp.acc_enu_m_s2)
+
+    def _land_target(self, s: SensedState) -> Target:
+        p = self._hold_point
+        return Target(pos_enu_m=(p[0], p[1], s.pos_enu_m[2]), vel_enu_m_s=(0.0, 0.0, -self._land_speed()))
+
+    def _rtl_alt_m(self) -> float:
+        if self.flavor is Flavor.PX4:
+            return self.home_enu_m[2] + self.params.get("RTL_RETURN_ALT")
+        return self.home_enu_m[2] + self.params.get("RTL_ALT") / 100.0
+
+    def _rtl_target(self, now: float, s: SensedState) -> Target:
+        home = self.home_enu_m
+        cruise_alt = max(self._rtl_alt_m(), s.pos_enu_m[2]) if self._rtl_phase is _RtlPhase.CLIMB else self._hold_point[2]
+        if self._rtl_phase is _RtlPhase.CLIMB:
+            self._hold_point = (s.pos_enu_m[0], s.pos_enu_m[1], cruise_alt)
+            if horizontal_distance(s.pos_enu_m, home) < 1.0 and not self.in_air:
+                self._rtl_phase = _RtlPhase.LAND
+            elif s.pos_enu_m[2] >= cruise_alt - 0.5:
+                self._rtl_phase = _RtlPhase.RETURN
+                self._hold_point = (home[0], home[1], cruise_alt)
+            else:
+                return Target(pos_enu_m=self._hold_point)
+        if self._rtl_phase is _RtlPhase.RETURN:
+            target = (home[0], home[1], self._hold_point[2])
+            if horizontal_distance(s.pos_enu_m, home) < 0.5 and math.hypot(s.vel_enu_m_s[0], s.vel_enu_m_s[1]) < 0.5:
+                self._rtl_phase = _RtlPhase.DESCEND
+            return Target(pos_enu_m=target)
+        if self._rtl_phase is _RtlPhase.DESCEND:
+            final = home[2] + (self.params.get("RTL_DESCEND_ALT") if self.flavor is Flavor.PX4 else 2.0)
+            if s.pos_enu_m[2] <= final + 0.3:
+                self._rtl_phase = _RtlPhase.LAND
+            return Target(pos_enu_m=(home[0], home[1], min(final, s.pos_enu_m[2])))
+        self._hold_point = (home[0], home[1], s.pos_enu_m[2])
+        return self._land_target(s)
+
+    # -- missions -----------------------------------------------------------------------------------
+    def _item_position(self, item: MissionItem, s: SensedState) -> Vec3:
+        """Mission item position in ENU; a zero lat/lon means 'here'."""
+        if item.frame == 1:  # MAV_FRAME_LOCAL_NED: x north, y east in metres
+            return (float(item.y), float(item.x), -item.z)
+        if item.x == 0 and item.y == 0:
+            xy = (s.pos_enu_m[0], s.pos_enu_m[1])
+        else:
+            e, n, _ = self.origin.to_enu(item.x * 1e-7, item.y * 1e-7, 0.0)
+            xy = (e, n)
+        if item.frame in (0, 5):  # global, AMSL
+            z = item.z - self.origin.alt_amsl_m
+        else:  # relative to home (3, 6) and anything else
+            z = self.home_enu_m[2] + item.z
+        return (xy[0], xy[1], z)
+
+    def _mission_target(self, now: float, s: SensedState) -> Target:
+        m = self._mission
+        items = self.mission_items
+        while m.current < len(items) and items[m.current].command not in (16, 20, 21, 22):
+            self._reach(m.current, now)  # DO_* and unsupported items: done at once
+        if m.current >= len(items):
+            if not m.finished:
+                m.finished = True
+                self._say(Severity.INFO, "Mission finished, loitering" if self.flavor is Flavor.PX4 else "Mission complete")
+                self._hold_point = s.pos_enu_m
+            return Target(pos_enu_m=self._hold_point)
+        item = items[m.current]
+        if item.command == 20:  # NAV_RETURN_TO_LAUNCH
+            self._reach(m.current, now)
+            self._set_mode(FlightMode.RTL, now)
+            return Target(pos_enu_m=s.pos_enu_m)
+        if item.command == 22:  # NAV_TAKEOFF
+            alt = self._item_position(item, s)[2]
+            if not m.takeoff_done:
+                self._takeoff_alt_m = alt
+                self._hold_point = (s.pos_enu_m[0], s.pos_enu_m[1], alt)
+                m.takeoff_done = True
+            if s.pos_enu_m[2] >= alt - 0.3:
+                self._reach(m.current, now)
+            return Target(pos_enu_m=self._hold_point)
+        if item.command == 21:  # NAV_LAND
+            if not m.landing:
+                dest = self._item_position(item, s)
+                self._hold_point = (dest[0], dest[1], s.pos_enu_m[2])
+                m.landing = True
+            if horizontal_distance(s.pos_enu_m, self._hold_point) > 0.5 and self.in_air:
+                return Target(pos_enu_m=self._hold_point)
+            if not self.in_air:
+                self._reach(m.current, now)
+                return Target(vel_enu_m_s=(0.0, 0.0, -self._land_speed()))
+            return self._land_target(s)
+        # NAV_WAYPOINT: fly to it, wait param1 seconds inside the acceptance radius.
+        dest = self._item_position(item, s)
+        radius = item.param2 if item.param2 > 0 else (
+            self.params.get("NAV_ACC_RAD") if self.flavor is Flavor.PX4 else self.params.get("WPNAV_RADIUS") / 100)
+        if math.dist(s.pos_enu_m, dest) <= radius:
+            if m.reached_at_s is None:
+                m.reached_at_s = now
+            if now - m.reached_at_s >= max(0.0, item.param1):
+                self._reach(m.current, now)
+        return Target(pos_enu_m=dest)
+
+    def _reach(self, seq: int, now: float) -> None:
+        m = self._mission
+        self.events.append(ItemReached(seq))
+        m.current = seq + 1
+        m.reached_at_s = None
+        m.takeoff_done = False
+        m.landing = False
+        if m.current < len(self.mission_items):
+            self.events.append(CurrentItemChanged(m.current))
+
+    @property
+    def mission_current(self) -> int:
+        return self._mission.current
+
+    # -- failsafes ----------------------------------------------------------------------------------
+    def _failsafes(self, now: float, s: SensedState) -> None:
+        self._offboard_loss(now)
+        self._datalink_loss(now)
+        self._battery(now)
+
+    def _offboard_loss(self, now: float) -> None:
+        if self.flavor is not Flavor.PX4 or self.mode is not FlightMode.OFFBOARD:
+            return
+        if now - self.latest_setpoint_s <= self.params.get("COM_OF_LOSS_T"):
+            return
+        self._say(Severity.WARNING, "Failsafe: offboard control lost")
+        action = int(self.params.get("COM_OBL_RC_ACT"))
+        if not self.armed or not self.in_air:
+            self._set_mode(FlightMode.HOLD, now)
+        elif action == 3:
+            self._set_mode(FlightMode.RTL, now)
+        elif action == 4:
+            self._set_mode(FlightMode.LAND, now)
+        else:
+            self._set_mode(FlightMode.HOLD, now)
+
+    def _datalink_loss(self, now: float) -> None:
+        if self.last_gcs_heartbeat_s is None or self._dll_done or not self.armed or not self.in_air:
+            return
+        if self.flavor is Flavor.PX4:
+            action, timeout = int(self.params.get("NAV_DLL_ACT")), self.params.get("COM_DL_LOSS_T")
+            mode = {1: FlightMode.HOLD, 2: FlightMode.RTL, 3: FlightMode.LAND}.get(action)
+        else:
+            action, timeout = int(self.params.get("FS_GCS_ENABLE")), self.params.get("FS_GCS_TIMEOUT")
+            mode = {1: FlightMode.RTL, 2: FlightMode.RTL, 3: FlightMode.RTL, 5: FlightMode.LAND}.get(action)
+            if action == 2 and self.mode is FlightMode.MISSION:
+                mode = None
+        if now - self.last_gcs_heartbeat_s < timeout:
+            return
+        self._dll_done = True
+        if mode is None:
+            return
+        self._say(Severity.CRITICAL, "Failsafe: GCS connection lost" if self.flavor is Flavor.PX4
+                  else "GCS Failsafe")
+        self._set_mode(mode, now)
+
+    def _battery(self, now: float) -> None:
+        soc = self.soc_frac()
+        b = self._batt
+        p = self.params
+        if self.flavor is Flavor.PX4:
+            low, crit, emerg = p.get("BAT_LOW_THR"), p.get("BAT_CRIT_THR"), p.get("BAT_EMERGEN_THR")
+            action = int(p.get("COM_LOW_BAT_ACT"))
+            if soc <= low and not b.low_done:
+                b.low_done = True
+                self._say(Severity.WARNING, f"Low battery level! ({soc * 100:.0f}% remaining)")
+            if soc <= crit and not b.crit_done:
+                b.crit_done = True
+                self._say(Severity.CRITICAL, "Critical battery level!")
+                if self.in_air and action == 2:
+                    self._set_mode(FlightMode.LAND, now)
+                elif self.in_air and action == 3:
+                    self._set_mode(FlightMode.RTL, now)
+            if soc <= emerg and not b.emerg_done:
+                b.emerg_done = True
+                self._say(Severity.EMERGENCY, "Emergency battery level! Landing")
+                if self.in_air and action >= 2:
+                    self._set_mode(FlightMode.LAND, now)
+            return
+        remaining_mah = soc * p.get("BATT_CAPACITY")
+        for threshold, act_name, attr in (("BATT_LOW_MAH", "BATT_FS_LOW_ACT", "low_done"),
+                                          ("BATT_CRT_MAH", "BATT_FS_CRT_ACT", "crit_done")):
+            if remaining_mah <= p.get(threshold) and not getattr(b, attr):
+                setattr(b, attr, True)
+                self._say(Severity.CRITICAL, f"Battery 1 is {'low' if attr == 'low_done' else 'critical'} "
+                          f"{remaining_mah:.0f}mAh")
+                act = int(p.get(act_name))
+                if self.in_air and act in (1, 2, 3):
+                    self._set_mode(FlightMode.LAND if act == 1 else FlightMode.RTL, now)
+
+    def reset_battery(self) -> None:
+        """After a recharge or battery swap: the failsafe levels re-arm."""
+        self._batt = _Batt()
+

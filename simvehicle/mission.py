@@ -1,0 +1,186 @@
+"""Mission storage and the server side of the MAVLink mission protocol, with no I/O.
+
+Theory of operation
+-------------------
+Upload: a client sends MISSION_COUNT; we request items one by one (MISSION_REQUEST_INT, or the legacy
+MISSION_REQUEST when the client spoke legacy MISSION_ITEM), re-requesting after ``RETRY_S`` and giving up
+after ``ABORT_S`` ("Operation timeout"); the last item is acknowledged and the new mission replaces the old.
+Out-of-order items are ignored and the wanted one re-requested. Download: MISSION_REQUEST_LIST -> COUNT,
+then each requested item. CLEAR_ALL empties the store. Missions of type 1 (fence) and 2 (rally) are stored
+separately; only type 0 is flown.
+
+All times are vehicle (simulation) seconds, passed in.
+"""
+
+from __future__ import annotations
+
+import enum
+from dataclasses import dataclass, field
+
+RETRY_S = 0.25
+ABORT_S = 5.0
+
+
+class MissionResult(enum.IntEnum):
+    """MAV_MISSION_RESULT."""
+
+    ACCEPTED = 0
+    ERROR = 1
+    UNSUPPORTED_FRAME = 2
+    UNSUPPORTED = 3
+    NO_SPACE = 4
+    INVALID = 5
+    INVALID_SEQUENCE = 13
+    DENIED = 14
+    OPERATION_CANCELLED = 15
+
+
+MAX_ITEMS = 1000
+
+
+@dataclass(frozen=True, slots=True)
+class MissionItem:
+    """One MISSION_ITEM_INT, as received (x, y are 1e7 degrees in global frames)."""
+
+    seq: int
+    frame: int
+    command: int
+    current: int
+    autocontinue: int
+    param1: float
+    param2: float
+    param3: float
+    param4: float
+    x: int
+    y: int
+    z: float
+    mission_type: int = 0
+
+
+@dataclass(frozen=True, slots=True)
+class RequestItem:
+    seq: int
+    mission_type: int
+    legacy: bool
+    target: tuple[int, int]
+
+
+@dataclass(frozen=True, slots=True)
+class Ack:
+    result: MissionResult
+    mission_type: int
+    target: tuple[int, int]
+
+
+@dataclass(frozen=True, slots=True)
+class Count:
+    count: int
+    mission_type: int
+    target: tuple[int, int]
+
+
+@dataclass(frozen=True, slots=True)
+class SendItem:
+    item: MissionItem
+    legacy: bool
+    target: tuple[int, int]
+
+
+@dataclass(frozen=True, slots=True)
+class Replaced:
+    """The flown mission (type 0) changed."""
+
+    mission_type: int
+
+
+Output = RequestItem | Ack | Count | SendItem | Replaced
+
+
+@dataclass(slots=True)
+class _Upload:
+    partner: tuple[int, int]
+    mission_type: int
+    count: int
+    legacy: bool
+    items: list[MissionItem] = field(default_factory=list)
+    started_s: float = 0.0
+    last_request_s: float = 0.0
+
+
+class MissionServer:
+    """Mission store of one vehicle plus the transfer state machine."""
+
+    def __init__(self) -> None:
+        self.missions: dict[int, list[MissionItem]] = {0: [], 1: [], 2: []}
+        self._upload: _Upload | None = None
+
+    @property
+    def items(self) -> list[MissionItem]:
+        return self.missions[0]
+
+    def on_count(self, partner: tuple[int, int], count: int, mission_type: int, now: float,
+                 legacy: bool = False) -> list[Output]:
+        if mission_type not in self.missions:
+            return [Ack(MissionResult.UNSUPPORTED, mission_type, partner)]
+        if count > MAX_ITEMS:
+            return [Ack(MissionResult.NO_SPACE, mission_type, partner)]
+        if count == 0:
+            self._upload = None
+            self.missions[mission_type] = []
+            return [Ack(MissionResult.ACCEPTED, mission_type, partner), Replaced(mission_type)]
+        self._upload = _Upload(partner, mission_type, count, legacy, started_s=now, last_request_s=now)
+        return [RequestItem(0, mission_type, legacy, partner)]
+
+    def on_item(self, partner: tuple[int, int], item: MissionItem, now: float, legacy: bool) -> list[Output]:
+        up = self._upload
+        if up is None or partner != up.partner or item.mission_type != up.mission_type:
+            # An item nobody asked for: an upload we gave up on, or a stray retry.
+            return [Ack(MissionResult.OPERATION_CANCELLED if up is None else MissionResult.DENIED,
+                        item.mission_type, partner)]
+        up.legacy = up.legacy or legacy
+        wanted = len(up.items)
+        if item.seq != wanted:
+            up.last_request_s = now
+            return [RequestItem(wanted, up.mission_type, up.legacy, partner)]
+        up.items.append(item)
+        up.last_request_s = now
+        if len(up.items) < up.count:
+            return [RequestItem(len(up.items), up.mission_type, up.legacy, partner)]
+        self.missions[up.mission_type] = up.items
+        self._upload = None
+        return [Ack(MissionResult.ACCEPTED, up.mission_type, partner), Replaced(up.mission_type)]
+
+    def on_request_list(self, partner: tuple[int, int], mission_type: int) -> list[Output]:
+        if mission_type not in self.missions:
+            return [Ack(MissionResult.UNSUPPORTED, mission_type, partner)]
+        return [Count(len(self.missions[mission_type]), mission_type, partner)]
+
+    def on_request(self, partner: tuple[int, int], seq: int, mission_type: int, legacy: bool) -> list[Output]:
+        items = self.missions.get(mission_type)
+        if items is None:
+            return [Ack(MissionResult.UNSUPPORTED, mission_type, partner)]
+        if not 0 <= seq < len(items):
+            return [Ack(MissionResult.INVALID_SEQUENCE, mission_type, partner)]
+        return [SendItem(items[seq], legacy, partner)]
+
+    def on_clear(self, partner: tuple[int, int], mission_type: int) -> list[Output]:
+        types = list(self.missions) if mission_type == 255 else [mission_type]
+        if any(t not in self.missions for t in types):
+            return [Ack(MissionResult.UNSUPPORTED, mission_type, partner)]
+        for t in types:
+            self.missions[t] = []
+        self._upload = None
+        return [Ack(MissionResult.ACCEPTED, mission_type, partner), *(Replaced(t) for t in types)]
+
+    def tick(self, now: float) -> list[Output]:
+        """Retry or abort a stalled upload."""
+        up = self._upload
+        if up is None:
+            return []
+        if now - up.started_s > ABORT_S and now - up.last_request_s > ABORT_S / 2:
+            self._upload = None
+            return [Ack(MissionResult.OPERATION_CANCELLED, up.mission_type, up.partner)]
+        if now - up.last_request_s >= RETRY_S:
+            up.last_request_s = now
+            return [RequestItem(len(up.items), up.mission_type, up.legacy, up.partner)]
+        return []

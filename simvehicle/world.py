@@ -1,0 +1,307 @@
+"""One world, many vehicles, one clock: physics, autopilots, batteries and collisions, with no I/O.
+
+Theory of operation
+-------------------
+The world advances in control ticks of ``tick_s`` (10 ms). At tick k (time t_k) every vehicle's autopilot
+reads the state at t_k and the setpoints received so far and returns an inner-loop command; the physics
+kernel then integrates all vehicles together to t_{k+1} (five 2 ms RK4 steps with the attitude loop at every
+step). After the step the world checks batteries (a depleted battery stops the motors), charging pads,
+ground contact and collisions (vehicle–obstacle, vehicle–vehicle, hard ground impact), which are recorded as
+edge-triggered `Collision` events. Nothing here knows about MAVLink or sockets; the simulation time is
+``t_s`` and nothing else.
+"""
+
+from __future__ import annotations
+
+import enum
+import math
+from dataclasses import dataclass, field
+
+import numpy as np
+
+from simvehicle import physics
+from simvehicle.autopilot import Autopilot, InnerCommand, SensedState, Severity, StatusText, VehicleOptions
+from simvehicle.parameters import ParamTable
+from simvehicle.params import QuadParams, pack_params
+from skybid.flavors import Flavor
+from skybid.frames import GeoOrigin
+
+Vec3 = tuple[float, float, float]
+G_M_S2 = 9.81
+
+
+@dataclass(frozen=True, slots=True)
+class Obstacle:
+    """A static sphere."""
+
+    center_enu_m: Vec3
+    radius_m: float
+
+    def __post_init__(self) -> None:
+        if not self.radius_m > 0:
+            raise ValueError(f"obstacle radius must be positive, got {self.radius_m}")
+
+
+@dataclass(frozen=True, slots=True)
+class VehicleSpec:
+    """One simulated vehicle.
+
+    ``collision_radius_m`` is the radius used for collision detection (None: the airframe's physical radius;
+    0: a point mass, as the paper's figures assume). ``charge_time_s`` > 0 makes the home pad a charger that
+    refills an empty battery in that time while the vehicle is disarmed on it.
+    """
+
+    sysid: int
+    flavor: Flavor = Flavor.PX4
+    home_enu_m: Vec3 = (0.0, 0.0, 0.0)
+    yaw_rad: float = 0.0
+    quad: QuadParams = field(default_factory=QuadParams.paper)
+    battery_capacity_ah: float = 2.0
+    initial_soc_frac: float = 1.0
+    prearm_delay_s: float | None = None
+    collision_radius_m: float | None = None
+    charge_time_s: float = 0.0
+    param_overrides: tuple[tuple[str, float], ...] = ()
+
+    def __post_init__(self) -> None:
+        if not 1 <= self.sysid <= 250:
+            raise ValueError(f"sysid must be in 1..250, got {self.sysid}")
+        if not self.battery_capacity_ah > 0:
+            raise ValueError(f"vehicle {self.sysid}: battery capacity must be positive")
+        if not 0.0 <= self.initial_soc_frac <= 1.0:
+            raise ValueError(f"vehicle {self.sysid}: initial state of charge must be in [0, 1]")
+
+    @property
+    def radius_m(self) -> float:
+        return self.quad.radius_m if self.collision_radius_m is None else self.collision_radius_m
+
+
+@dataclass(frozen=True, slots=True)
+class WorldConfig:
+    vehicles: tuple[VehicleSpec, ...]
+    obstacles: tuple[Obstacle, ...] = ()
+    origin: GeoOrigin = GeoOrigin()
+    dt_s: float = physics.DEFAULT_DT_S
+    steps_per_tick: int = 5
+    ground_impact_m_s: float = 2.0  # a touchdown faster than this counts as a crash
+
+    def __post_init__(self) -> None:
+        ids = [v.sysid for v in self.vehicles]
+        if len(set(ids)) != len(ids):
+            raise ValueError(f"duplicate vehicle ids in {ids}")
+        if not self.vehicles:
+            raise ValueError("a world needs at least one vehicle")
+
+    @property
+    def tick_s(self) -> float:
+        return self.dt_s * self.steps_per_tick
+
+
+class CollisionKind(enum.Enum):
+    OBSTACLE = "obstacle"
+    VEHICLE = "vehicle"
+    GROUND = "ground"
+
+
+@dataclass(frozen=True, slots=True)
+class Collision:
+    t_s: float
+    kind: CollisionKind
+    sysid: int
+    other: int  # obstacle index, other sysid, or -1 for the ground
+    value: float  # penetration depth [m] or impact speed [m/s]
+
+
+@dataclass(frozen=True, slots=True)
+class Telemetry:
+    """Ground truth of one vehicle after a tick (ENU/FLU, SI units)."""
+
+    t_s: float
+    pos_enu_m: Vec3
+    vel_enu_m_s: Vec3
+    acc_enu_m_s2: Vec3
+    roll_rad: float
+    pitch_rad: float
+    yaw_rad: float
+    rates_flu_rad_s: Vec3
+    on_ground: bool
+    current_a: float
+    charge_used_ah: float
+    capacity_ah: float
+    depleted: bool
+    thrust_n: float
+
+    @property
+    def soc_frac(self) -> float:
+        return max(0.0, 1.0 - self.charge_used_ah / self.capacity_ah)
+
+
+class SimVehicle:
+    """A vehicle of the world: its spec, autopilot and latest ground truth."""
+
+    def __init__(self, index: int, spec: VehicleSpec, origin: GeoOrigin) -> None:
+        self.index = index
+        self.spec = spec
+        self.params = ParamTable(spec.flavor, spec.sysid, dict(spec.param_overrides))
+        prearm = spec.prearm_delay_s
+        if prearm is None:
+            prearm = 2.0 if spec.flavor is Flavor.PX4 else 8.0
+        self.autopilot = Autopilot(spec.flavor, self.params, spec.home_enu_m, spec.yaw_rad,
+                                   VehicleOptions(prearm, spec.quad.max_thrust_n, spec.quad.mass_kg), origin)
+        self.charge_used_ah = (1.0 - spec.initial_soc_frac) * spec.battery_capacity_ah
+        self.depleted = False
+        self.telemetry: Telemetry | None = None
+        self.motors_killed = False  # a scripted failure: motors off for good
+
+    @property
+    def sysid(self) -> int:
+        return self.spec.sysid
+
+
+class World:
+    """All vehicles and obstacles on one simulation clock."""
+
+    def __init__(self, config: WorldConfig) -> None:
+        self.config = config
+        self.vehicles = [SimVehicle(i, spec, config.origin) for i, spec in enumerate(config.vehicles)]
+        self.by_sysid = {v.sysid: v for v in self.vehicles}
+        n = len(self.vehicles)
+        self._quads = [v.spec.quad for v in self.vehicles]
+        self._params = pack_params(self._quads)
+        self._state = np.zeros((n, physics.STATE_SIZE))
+        self._filt = np.zeros((n, physics.FILTER_SIZE))
+        self._cmd = np.zeros((n, physics.CMD_SIZE))
+        self._out = np.zeros((n, physics.OUT_SIZE))
+        self._ground = np.array([v.spec.home_enu_m[2] for v in self.vehicles], dtype=np.float64)
+        for i, v in enumerate(self.vehicles):
+            self._state[i] = physics.make_state(v.spec.home_enu_m, q_wxyz=physics.quat_from_euler(0, 0, v.spec.yaw_rad))
+            self._filt[i] = physics.level_filter(v.spec.yaw_rad)
+        self._prev_vel = self._state[:, physics.VEL].copy()
+        self.tick_count = 0
+        self.collisions: list[Collision] = []
+        self._in_contact: set[tuple[CollisionKind, int, int]] = set()
+        self._on_ground = np.ones(n, dtype=bool)
+        for v in self.vehicles:
+            v.telemetry = self._telemetry(v.index, (0.0, 0.0, 0.0), 0.0)
+
+    @property
+    def t_s(self) -> float:
+        return self.tick_count * self.config.tick_s
+
+    @property
+    def time_boot_ms(self) -> int:
+        return int(round(self.t_s * 1000.0))
+
+    def step(self) -> list[Collision]:
+        """Advance one control tick; return the collisions that began during it."""
+        now = self.t_s
+        for v in self.vehicles:
+            assert v.telemetry is not None
+            tel = v.telemetry
+            sensed = SensedState(tel.pos_enu_m, tel.vel_enu_m_s, tel.roll_rad, tel.pitch_rad, tel.yaw_rad,
+                                 tel.on_ground, v.charge_used_ah)
+            cmd = v.autopilot.update(now, sensed)
+            self._cmd[v.index] = self._command_row(v, cmd)
+        physics.advance(self._state, self._filt, self._cmd, self._params, self._ground,
+                        self.config.dt_s, self.config.steps_per_tick, self._out)
+        self.tick_count += 1
+        tick = self.config.tick_s
+        vel = self._state[:, physics.VEL]
+        acc = (vel - self._prev_vel) / tick
+        self._prev_vel = vel.copy()
+        for v in self.vehicles:
+            i = v.index
+            v.charge_used_ah += float(self._out[i, physics.OUT_CHARGE_AH])
+            self._battery(v, tick)
+            self._on_ground[i] = bool(self._out[i, physics.OUT_ON_GROUND] > 0.5)
+            v.telemetry = self._telemetry(i, (float(acc[i, 0]), float(acc[i, 1]), float(acc[i, 2])),
+                                          float(self._out[i, physics.OUT_CURRENT_A]))
+        return self._collisions()
+
+    def _command_row(self, v: SimVehicle, cmd: InnerCommand) -> np.ndarray:
+        quad = v.spec.quad
+        on = cmd.motors_on and not v.depleted and not v.motors_killed
+        if cmd.attitude is not None:
+            att = cmd.attitude
+            thrust = max(0.0, min(1.0, att.thrust_frac)) * quad.max_thrust_n
+            r = physics.rotation_matrix_from_euler(att.roll_rad, att.pitch_rad, att.yaw_rad)
+            f = r[:, 2] * (thrust / quad.mass_kg)
+            return physics.make_command(att.roll_rad, att.pitch_rad, att.yaw_rad, f, on)
+        if cmd.idle:
+            # Armed on the ground: rotors at idle, well below hover thrust.
+            return physics.make_command(0.0, 0.0, cmd.yaw_rad, (0.0, 0.0, 0.15 * G_M_S2), on)
+        return physics.command_from_acceleration(cmd.acc_enu_m_s2, cmd.yaw_rad, quad, on)
+
+    def _battery(self, v: SimVehicle, tick_s: float) -> None:
+        cap = v.spec.battery_capacity_ah
+        if not v.depleted and v.charge_used_ah >= cap:
+            v.depleted = True
+            v.charge_used_ah = cap
+            v.autopilot.events.append(StatusText(Severity.EMERGENCY, "Battery depleted: motors stopped"))
+        tel = v.telemetry
+        if (v.spec.charge_time_s > 0 and not v.autopilot.armed and tel is not None and tel.on_ground
+                and math.hypot(tel.pos_enu_m[0] - v.spec.home_enu_m[0], tel.pos_enu_m[1] - v.spec.home_enu_m[1]) < 1.5
+                and v.charge_used_ah > 0):
+            v.charge_used_ah = max(0.0, v.charge_used_ah - cap * tick_s / v.spec.charge_time_s)
+            if v.charge_used_ah == 0.0:
+                v.depleted = False
+                v.autopilot.reset_battery()
+                v.autopilot.events.append(StatusText(Severity.INFO, "Battery charged"))
+
+    def _telemetry(self, i: int, acc: Vec3, current_a: float) -> Telemetry:
+        s = self._state[i]
+        v = self.vehicles[i]
+        roll, pitch, yaw = physics.euler_from_quat(s[physics.QUAT])
+        return Telemetry(
+            t_s=self.t_s,
+            pos_enu_m=(float(s[0]), float(s[1]), float(s[2])),
+            vel_enu_m_s=(float(s[3]), float(s[4]), float(s[5])),
+            acc_enu_m_s2=acc,
+            roll_rad=roll, pitch_rad=pitch, yaw_rad=yaw,
+            rates_flu_rad_s=(float(s[10]), float(s[11]), float(s[12])),
+            on_ground=bool(self._out[i, physics.OUT_ON_GROUND] > 0.5) if self.tick_count else True,
+            current_a=current_a,
+            charge_used_ah=v.charge_used_ah,
+            capacity_ah=v.spec.battery_capacity_ah,
+            depleted=v.depleted,
+            thrust_n=float(self._out[i, physics.OUT_THRUST_N]),
+        )
+
+    def _collisions(self) -> list[Collision]:
+        now = self.t_s
+        new: list[Collision] = []
+        contact: set[tuple[CollisionKind, int, int]] = set()
+        pos = self._state[:, physics.POS]
+
+        def hit(kind: CollisionKind, sysid: int, other: int, value: float) -> None:
+            key = (kind, sysid, other)
+            contact.add(key)
+            if key not in self._in_contact:
+                new.append(Collision(now, kind, sysid, other, value))
+
+        for v in self.vehicles:
+            i = v.index
+            r = v.spec.radius_m
+            for j, ob in enumerate(self.config.obstacles):
+                depth = r + ob.radius_m - math.dist(pos[i], ob.center_enu_m)
+                if depth > 0:
+                    hit(CollisionKind.OBSTACLE, v.sysid, j, depth)
+            impact = float(self._out[i, physics.OUT_IMPACT_SPEED_M_S])
+            if impact > self.config.ground_impact_m_s:
+                hit(CollisionKind.GROUND, v.sysid, -1, impact)
+            for w in self.vehicles[i + 1:]:
+                depth = r + w.spec.radius_m - math.dist(pos[i], pos[w.index])
+                if depth > 0:
+                    hit(CollisionKind.VEHICLE, v.sysid, w.sysid, depth)
+        # A ground impact is an instant, not a contact; keep only lasting contacts for edge detection.
+        self._in_contact = {k for k in contact if k[0] is not CollisionKind.GROUND}
+        for c in new:
+            where = {CollisionKind.OBSTACLE: f"obstacle {c.other}", CollisionKind.VEHICLE: f"vehicle {c.other}",
+                     CollisionKind.GROUND: "the ground"}[c.kind]
+            self.by_sysid[c.sysid].autopilot.events.append(StatusText(Severity.CRITICAL, f"Collision with {where}"))
+        self.collisions.extend(new)
+        return new
+
+    def kill_motors(self, sysid: int) -> None:
+        """Scripted failure: this vehicle's motors stop and stay stopped."""
+        self.by_sysid[sysid].motors_killed = True
