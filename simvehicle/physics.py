@@ -1,0 +1,955 @@
+"""Pure physics core of the simulated X quadrotor: plant, inner attitude loop, mixer, battery, ground.
+
+No I/O, no clock, no asyncio. The hot path is one numba kernel, `advance`, that steps N vehicles in place:
+
+* plant (control.md §1.1): p, v, unit quaternion (scalar first, body FLU -> world ENU), body rates and
+  first-order rotor speeds; full rigid body ``J w' = tau - w x J w``; optional quadratic drag;
+* integrator (§1.4): classic RK4 at ``dt_s`` with the rotor-speed command held over each step, quaternion
+  renormalised after each step;
+* inner loop (§4), evaluated once per step: exact critically damped command filter, backstepping with exact
+  ZYX Euler kinematics, thrust ``U1 = m f . (R e3)`` (§2.3) clipped to ``[0, T_max]``, corrected X mixer
+  (§1.2) keeping ``Omega^2`` in ``[0, Omega_max^2]`` by prioritised desaturation (thrust, then roll/pitch,
+  then yaw; identical to the plain inverse while nothing saturates); ``motors_on == 0`` commands
+  ``Omega = 0``;
+* battery (§1.5): ``I = sum_i c (b Omega_i^2)^e + I_avionics``, integrated with the trapezoidal rule;
+* ground: the plane ``z = ground_z_m[i]``; see `advance`.
+
+Array layouts (float64 rows, one per vehicle) are fixed by the index constants below. The Python helpers
+(`attitude_from_specific_force`, `saturate_acceleration`, Euler/quaternion conversions, mixer matrices) are
+plain Python/numpy and never trigger a compilation; only `advance`, `rhs` and `rk4_step` run jitted code.
+
+Importing this module compiles nothing: numba compiles `advance` lazily on its first call and caches the
+machine code on disk (``cache=True``), so later processes only load it. With ``NUMBA_DISABLE_JIT=1`` the same
+kernel runs as plain Python (slowly), which is what the benchmark compares against.
+"""
+
+from __future__ import annotations
+
+import math
+from collections.abc import Callable, Sequence
+from typing import Any, TypeVar, cast
+
+import numba
+import numpy as np
+import numpy.typing as npt
+from numba.extending import register_jitable
+
+from simvehicle.params import (
+    GRAVITY_M_S2,
+    P_ARM,
+    P_ATT_K1,
+    P_ATT_K2,
+    P_ATT_OMEGA_F,
+    P_AVIONICS_A,
+    P_CURRENT_COEFF,
+    P_CURRENT_EXP,
+    P_DRAG_COEFF,
+    P_IX,
+    P_IY,
+    P_IZ,
+    P_LINEAR_DRAG,
+    P_MASS,
+    P_MOTOR_TAU,
+    P_ROTOR_MAX,
+    P_THRUST_COEFF,
+    P_TILT_MAX,
+    PARAMS_SIZE,
+    QuadParams,
+)
+
+__all__ = [
+    "CMD_FORCE",
+    "CMD_FX",
+    "CMD_FY",
+    "CMD_FZ",
+    "CMD_MOTORS_ON",
+    "CMD_PITCH",
+    "CMD_ROLL",
+    "CMD_SIZE",
+    "CMD_YAW",
+    "DEFAULT_DT_S",
+    "FILTER_SIZE",
+    "FILT_ETA",
+    "FILT_ETA_DOT",
+    "OUT_CHARGE_AH",
+    "OUT_CURRENT_A",
+    "OUT_IMPACT_SPEED_M_S",
+    "OUT_ON_GROUND",
+    "OUT_SIZE",
+    "OUT_THRUST_N",
+    "POS",
+    "QUAT",
+    "RATE",
+    "ROTOR",
+    "STATE_SIZE",
+    "S_POS",
+    "S_QUAT",
+    "S_RATE",
+    "S_ROTOR",
+    "S_VEL",
+    "VEL",
+    "Vec3",
+    "advance",
+    "attitude_from_specific_force",
+    "battery_current_a",
+    "command_from_acceleration",
+    "euler_from_quat",
+    "hover_command",
+    "hover_state",
+    "level_filter",
+    "make_command",
+    "make_state",
+    "mix",
+    "mixer_inverse",
+    "mixer_matrix",
+    "quat_from_euler",
+    "rhs",
+    "rk4_step",
+    "rotation_matrix_from_euler",
+    "rotation_matrix_from_quat",
+    "saturate_acceleration",
+]
+
+FloatArray = npt.NDArray[np.float64]
+#: A 3-vector, shape (3,), float64.
+Vec3 = npt.NDArray[np.float64]
+
+DEFAULT_DT_S = 0.002  # 500 Hz plant and inner loop (control.md §1.4)
+
+# ---------------------------------------------------------------- state row (STATE_SIZE = 17)
+S_POS = 0  # p_enu [m], 3 entries
+S_VEL = 3  # v_enu [m/s], 3 entries
+S_QUAT = 6  # q = (w, x, y, z), body FLU -> world ENU, 4 entries
+S_RATE = 10  # w_body FLU [rad/s], 3 entries
+S_ROTOR = 13  # Omega_1..4 [rad/s] (1 FL CCW, 2 FR CW, 3 RL CW, 4 RR CCW), 4 entries
+STATE_SIZE = 17
+POS = slice(S_POS, S_POS + 3)
+VEL = slice(S_VEL, S_VEL + 3)
+QUAT = slice(S_QUAT, S_QUAT + 4)
+RATE = slice(S_RATE, S_RATE + 3)
+ROTOR = slice(S_ROTOR, S_ROTOR + 4)
+
+# ---------------------------------------------------------------- filter row (FILTER_SIZE = 6)
+# eta_d = (phi_d, theta_d, psi_d) [rad] and eta_d_dot [rad/s] of the command filter (control.md §4.1).
+FILTER_SIZE = 6
+FILT_ETA = slice(0, 3)
+FILT_ETA_DOT = slice(3, 6)
+
+# ---------------------------------------------------------------- command row (CMD_SIZE = 7)
+CMD_ROLL = 0  # phi_c [rad], ZYX Euler, ENU/FLU
+CMD_PITCH = 1  # theta_c [rad]
+CMD_YAW = 2  # psi_c [rad]
+CMD_FX = 3  # desired specific force f = a + g e3, world ENU [m/s^2]
+CMD_FY = 4
+CMD_FZ = 5
+CMD_MOTORS_ON = 6  # 1.0 motors armed / 0.0 motors stopped
+CMD_SIZE = 7
+CMD_FORCE = slice(CMD_FX, CMD_FZ + 1)
+
+# ---------------------------------------------------------------- output row (OUT_SIZE = 5)
+OUT_CHARGE_AH = 0  # charge drawn during the call [Ah]
+OUT_CURRENT_A = 1  # battery current at the end of the last step [A]
+OUT_ON_GROUND = 2  # 1.0 if resting on the ground after the last step, else 0.0
+OUT_IMPACT_SPEED_M_S = 3  # max downward speed at ground contact during the call [m/s], 0 if none
+OUT_THRUST_N = 4  # rotor thrust b * sum(Omega_i^2) at the end of the call [N]
+OUT_SIZE = 5
+
+_G = GRAVITY_M_S2
+_TWO_PI = 2.0 * math.pi
+_COS_THETA_MIN = 1e-6  # guards the Euler-rate map T(eta) at the (never reached) pitch singularity
+
+_F = TypeVar("_F", bound=Callable[..., Any])
+
+
+def _jit(fn: _F) -> _F:
+    """numba.njit(cache=True) that keeps the function's type for mypy.
+
+    ``error_model="numpy"`` drops Python's ZeroDivisionError checks (faster; divisions are guarded anyway).
+    No fastmath: results must stay IEEE-exact and deterministic.
+    """
+    return cast(_F, numba.njit(cache=True, error_model="numpy")(fn))
+
+
+def _jitable(fn: _F) -> _F:
+    """numba's register_jitable, typed: plain Python when called from Python, compiled inline into a jitted
+    caller. Lets the public helpers share the kernel's scalar code without compiling anything."""
+    jitable: _F = register_jitable(fn)
+    return jitable
+
+
+# =====================================================================================================
+# Scalar helpers, shared by the kernel (compiled inline) and the plain-Python public helpers.
+# =====================================================================================================
+
+
+@_jitable
+def _wrap_pi(angle_rad: float) -> float:
+    """Wrap an angle to [-pi, pi)."""
+    return angle_rad - _TWO_PI * math.floor((angle_rad + math.pi) / _TWO_PI)
+
+
+@_jitable
+def _euler_from_quat_s(w: float, x: float, y: float, z: float) -> tuple[float, float, float]:
+    """ZYX Euler angles (phi, theta, psi) of a unit quaternion: phi = atan2(R32, R33), theta = -asin(R31),
+    psi = atan2(R21, R11) (control.md §1.1)."""
+    r31 = 2.0 * (x * z - w * y)
+    r32 = 2.0 * (y * z + w * x)
+    r33 = 1.0 - 2.0 * (x * x + y * y)
+    r21 = 2.0 * (x * y + w * z)
+    r11 = 1.0 - 2.0 * (y * y + z * z)
+    r31 = min(1.0, max(-1.0, r31))
+    return math.atan2(r32, r33), -math.asin(r31), math.atan2(r21, r11)
+
+
+@_jitable
+def _quat_from_euler_s(roll: float, pitch: float, yaw: float) -> tuple[float, float, float, float]:
+    """Quaternion (w, x, y, z) of R = Rz(yaw) Ry(pitch) Rx(roll)."""
+    cr = math.cos(0.5 * roll)
+    sr = math.sin(0.5 * roll)
+    cp = math.cos(0.5 * pitch)
+    sp = math.sin(0.5 * pitch)
+    cy = math.cos(0.5 * yaw)
+    sy = math.sin(0.5 * yaw)
+    return (
+        cy * cp * cr + sy * sp * sr,
+        cy * cp * sr - sy * sp * cr,
+        cy * sp * cr + sy * cp * sr,
+        sy * cp * cr - cy * sp * sr,
+    )
+
+
+@_jitable
+def _fit_scale(base: float, delta: float, upper: float, scale: float) -> float:
+    """Largest k in [0, scale] with base + k delta in [0, upper], for 0 <= base <= upper."""
+    if delta > 0.0:
+        room = upper - base
+        if room < scale * delta:
+            scale = max(0.0, room / delta)
+    elif delta < 0.0 and base < -scale * delta:
+        scale = max(0.0, -base / delta)
+    return scale
+
+
+@_jitable
+def _mix_saturated(
+    thrust_n: float, tau_x: float, tau_y: float, tau_z: float, b: float, ab: float, d: float, o2_max: float
+) -> tuple[float, float, float, float]:
+    """Inverse X mixer (§1.2, S S^T = 4 I) with prioritised desaturation; returns Omega_1..4^2.
+
+    Implements §1.2's "desaturate yaw first": thrust (expected in [0, T_max]) has priority, then the roll/pitch
+    torque is scaled down until every Omega^2 fits [0, o2_max], then as much of the yaw torque as still fits
+    is added. Yaw authority is tiny (d/b = 0.024 m), so plain clipping of a saturated yaw command would add
+    large unwanted thrust and roll/pitch torque. Without saturation this is exactly M^-1.
+    """
+    base = min(o2_max, max(0.0, 0.25 * thrust_n / b))
+    x_ab = 0.25 * tau_x / ab
+    y_ab = 0.25 * tau_y / ab
+    z_d = 0.25 * tau_z / d
+    rp1 = x_ab - y_ab
+    rp2 = -x_ab - y_ab
+    rp3 = x_ab + y_ab
+    rp4 = -x_ab + y_ab
+    k = _fit_scale(base, rp1, o2_max, 1.0)
+    k = _fit_scale(base, rp2, o2_max, k)
+    k = _fit_scale(base, rp3, o2_max, k)
+    k = _fit_scale(base, rp4, o2_max, k)
+    sq1 = base + k * rp1
+    sq2 = base + k * rp2
+    sq3 = base + k * rp3
+    sq4 = base + k * rp4
+    k = _fit_scale(sq1, -z_d, o2_max, 1.0)
+    k = _fit_scale(sq2, z_d, o2_max, k)
+    k = _fit_scale(sq3, z_d, o2_max, k)
+    k = _fit_scale(sq4, -z_d, o2_max, k)
+    # The final clip only absorbs rounding.
+    return (
+        min(o2_max, max(0.0, sq1 - k * z_d)),
+        min(o2_max, max(0.0, sq2 + k * z_d)),
+        min(o2_max, max(0.0, sq3 + k * z_d)),
+        min(o2_max, max(0.0, sq4 - k * z_d)),
+    )
+
+
+# =====================================================================================================
+# Kernel pieces (jitted; also plain Python under NUMBA_DISABLE_JIT=1)
+# =====================================================================================================
+
+
+@_jit
+def _rhs_into(s: FloatArray, omega_cmd: FloatArray, p: FloatArray, ds: FloatArray) -> None:
+    """Continuous dynamics ds = f(s, Omega_cmd) (control.md §1.1), written into `ds`.
+
+    s (17,), omega_cmd (4,) [rad/s], p (PARAMS_SIZE,), ds (17,).
+    """
+    m = p[P_MASS]
+    b = p[P_THRUST_COEFF]
+    d = p[P_DRAG_COEFF]
+    ab = p[P_ARM] / math.sqrt(2.0) * b
+    ix = p[P_IX]
+    iy = p[P_IY]
+    iz = p[P_IZ]
+    inv_tau = 1.0 / p[P_MOTOR_TAU]
+    cd = p[P_LINEAR_DRAG]
+
+    vx = s[3]
+    vy = s[4]
+    vz = s[5]
+    qw = s[6]
+    qx = s[7]
+    qy = s[8]
+    qz = s[9]
+    wx = s[10]
+    wy = s[11]
+    wz = s[12]
+    o1 = s[13] * s[13]
+    o2 = s[14] * s[14]
+    o3 = s[15] * s[15]
+    o4 = s[16] * s[16]
+
+    # Corrected X mixer (§1.2): rotors 1 FL, 2 FR, 3 RL, 4 RR; 1 and 4 CCW.
+    thrust = b * (o1 + o2 + o3 + o4)
+    tau_x = ab * (o1 - o2 + o3 - o4)
+    tau_y = ab * (-o1 - o2 + o3 + o4)
+    tau_z = d * (-o1 + o2 + o3 - o4)
+
+    # Body z axis in the world frame: third column of R(q).
+    r13 = 2.0 * (qx * qz + qw * qy)
+    r23 = 2.0 * (qy * qz - qw * qx)
+    r33 = 1.0 - 2.0 * (qx * qx + qy * qy)
+
+    ds[0] = vx
+    ds[1] = vy
+    ds[2] = vz
+    a_t = thrust / m
+    if cd > 0.0:
+        k = -cd / m * math.sqrt(vx * vx + vy * vy + vz * vz)
+        ds[3] = a_t * r13 + k * vx
+        ds[4] = a_t * r23 + k * vy
+        ds[5] = a_t * r33 - _G + k * vz
+    else:
+        ds[3] = a_t * r13
+        ds[4] = a_t * r23
+        ds[5] = a_t * r33 - _G
+    # q' = 1/2 q (x) (0, w)
+    ds[6] = 0.5 * (-qx * wx - qy * wy - qz * wz)
+    ds[7] = 0.5 * (qw * wx + qy * wz - qz * wy)
+    ds[8] = 0.5 * (qw * wy + qz * wx - qx * wz)
+    ds[9] = 0.5 * (qw * wz + qx * wy - qy * wx)
+    # J w' = tau - w x J w
+    ds[10] = (tau_x - (iz - iy) * wy * wz) / ix
+    ds[11] = (tau_y - (ix - iz) * wz * wx) / iy
+    ds[12] = (tau_z - (iy - ix) * wx * wy) / iz
+    for j in range(4):
+        ds[13 + j] = (omega_cmd[j] - s[13 + j]) * inv_tau
+
+
+@_jit
+def _rk4_step_into(s: FloatArray, omega_cmd: FloatArray, p: FloatArray, dt_s: float, scratch: FloatArray) -> None:
+    """One RK4 step of `_rhs_into` in place on `s`, Omega_cmd held; then renormalise q.
+
+    scratch (5, STATE_SIZE) holds k1..k4 and the stage state.
+    """
+    k1 = scratch[0]
+    k2 = scratch[1]
+    k3 = scratch[2]
+    k4 = scratch[3]
+    y = scratch[4]
+    h2 = 0.5 * dt_s
+    _rhs_into(s, omega_cmd, p, k1)
+    for j in range(STATE_SIZE):
+        y[j] = s[j] + h2 * k1[j]
+    _rhs_into(y, omega_cmd, p, k2)
+    for j in range(STATE_SIZE):
+        y[j] = s[j] + h2 * k2[j]
+    _rhs_into(y, omega_cmd, p, k3)
+    for j in range(STATE_SIZE):
+        y[j] = s[j] + dt_s * k3[j]
+    _rhs_into(y, omega_cmd, p, k4)
+    h6 = dt_s / 6.0
+    for j in range(STATE_SIZE):
+        s[j] = s[j] + h6 * (k1[j] + 2.0 * (k2[j] + k3[j]) + k4[j])
+    n = math.sqrt(s[6] * s[6] + s[7] * s[7] + s[8] * s[8] + s[9] * s[9])
+    for j in range(6, 10):
+        s[j] = s[j] / n
+
+
+@_jit
+def _battery_current(s: FloatArray, p: FloatArray) -> float:
+    """Battery current I = sum_i c (b Omega_i^2)^e + I_avionics [A] (control.md §1.5)."""
+    b = p[P_THRUST_COEFF]
+    c = p[P_CURRENT_COEFF]
+    e = p[P_CURRENT_EXP]
+    total: float = p[P_AVIONICS_A]
+    for j in range(4):
+        t = b * s[13 + j] * s[13 + j]
+        if t > 0.0:
+            total += c * math.pow(t, e)
+    return total
+
+
+@_jit
+def _inner_loop(s: FloatArray, f: FloatArray, c: FloatArray, p: FloatArray, dt_s: float, omega_cmd: FloatArray) -> None:
+    """Attitude backstepping (control.md §4) and thrust (§2.3) for one step; writes Omega_cmd.
+
+    Uses the filter state at the start of the step for the control law, then advances the filter over
+    dt_s with its exact zero-order-hold solution (critically damped, so stable for any dt). With the motors
+    off, Omega_cmd = 0 and the filter is set to the current attitude at rest.
+    """
+    if c[CMD_MOTORS_ON] < 0.5:
+        # Motors stopped: no command, and the filter follows the attitude so that re-arming in the air
+        # starts from where the vehicle is rather than from a stale target.
+        for j in range(4):
+            omega_cmd[j] = 0.0
+        roll, pitch, yaw = _euler_from_quat_s(s[6], s[7], s[8], s[9])
+        f[0] = roll
+        f[1] = pitch
+        f[2] = yaw
+        f[3] = 0.0
+        f[4] = 0.0
+        f[5] = 0.0
+        return
+
+    m = p[P_MASS]
+    b = p[P_THRUST_COEFF]
+    d = p[P_DRAG_COEFF]
+    ab = p[P_ARM] / math.sqrt(2.0) * b
+    ix = p[P_IX]
+    iy = p[P_IY]
+    iz = p[P_IZ]
+    k1 = p[P_ATT_K1]
+    k2 = p[P_ATT_K2]
+    wf = p[P_ATT_OMEGA_F]
+    tilt = p[P_TILT_MAX]
+    omega_max = p[P_ROTOR_MAX]
+
+    qw = s[6]
+    qx = s[7]
+    qy = s[8]
+    qz = s[9]
+    wx = s[10]
+    wy = s[11]
+    wz = s[12]
+
+    # Attitude, and Euler rates eta' = T(eta) w (§4.2).
+    # sin/cos of phi and theta straight from R (R31 = -s th, R32 = c th s phi, R33 = c th c phi): same values
+    # as sin(atan2(...)) etc. without four trig calls.
+    phi, theta, psi = _euler_from_quat_s(qw, qx, qy, qz)
+    r32 = 2.0 * (qy * qz + qw * qx)
+    r33 = 1.0 - 2.0 * (qx * qx + qy * qy)
+    cth = math.sqrt(r32 * r32 + r33 * r33)
+    if cth < _COS_THETA_MIN:
+        cth = _COS_THETA_MIN
+        sphi = math.sin(phi)
+        cphi = math.cos(phi)
+    else:
+        sphi = r32 / cth
+        cphi = r33 / cth
+    sth = -min(1.0, max(-1.0, 2.0 * (qx * qz - qw * qy)))
+    tth = sth / cth
+    phi_dot = wx + sphi * tth * wy + cphi * tth * wz
+    theta_dot = cphi * wy - sphi * wz
+    psi_dot = (sphi * wy + cphi * wz) / cth
+
+    # Command, roll/pitch limited to the tilt bound (keeps eta far from the Euler singularity).
+    phi_c = min(tilt, max(-tilt, c[CMD_ROLL]))
+    theta_c = min(tilt, max(-tilt, c[CMD_PITCH]))
+    psi_c = c[CMD_YAW]
+
+    # Command filter (§4.1): eta_d'' = wf^2 (eta_c - eta_d) - 2 wf eta_d'. Errors e0 = eta_d - eta_c; the
+    # yaw error is wrapped so the filter turns the short way round.
+    e0_phi = f[0] - phi_c
+    e0_th = f[1] - theta_c
+    e0_psi = _wrap_pi(f[2] - psi_c)
+    phi_d = f[0]
+    th_d = f[1]
+    psi_d = f[2]
+    phi_d_dot = f[3]
+    th_d_dot = f[4]
+    psi_d_dot = f[5]
+    wf2 = wf * wf
+    phi_d_dd = -wf2 * e0_phi - 2.0 * wf * phi_d_dot
+    th_d_dd = -wf2 * e0_th - 2.0 * wf * th_d_dot
+    psi_d_dd = -wf2 * e0_psi - 2.0 * wf * psi_d_dot
+    # Exact ZOH step: e(t) = (e0 + (v0 + wf e0) t) exp(-wf t), v(t) = (v0 - wf (v0 + wf e0) t) exp(-wf t).
+    decay = math.exp(-wf * dt_s)
+    bb = phi_d_dot + wf * e0_phi
+    f[0] = phi_c + (e0_phi + bb * dt_s) * decay
+    f[3] = (phi_d_dot - wf * bb * dt_s) * decay
+    bb = th_d_dot + wf * e0_th
+    f[1] = theta_c + (e0_th + bb * dt_s) * decay
+    f[4] = (th_d_dot - wf * bb * dt_s) * decay
+    bb = psi_d_dot + wf * e0_psi
+    f[2] = _wrap_pi(psi_c + (e0_psi + bb * dt_s) * decay)
+    f[5] = (psi_d_dot - wf * bb * dt_s) * decay
+
+    # Backstepping (§4.3): nu = eta_d'' - (K1 + K2)(eta' - eta_d') - (1 + K1 K2) e1.
+    e1_phi = phi - phi_d
+    e1_th = theta - th_d
+    e1_psi = _wrap_pi(psi - psi_d)
+    kd = k1 + k2
+    kp = 1.0 + k1 * k2
+    nu_phi = phi_d_dd - kd * (phi_dot - phi_d_dot) - kp * e1_phi
+    nu_th = th_d_dd - kd * (theta_dot - th_d_dot) - kp * e1_th
+    nu_psi = psi_d_dd - kd * (psi_dot - psi_d_dot) - kp * e1_psi
+
+    # T'(eta) w = dT/dphi w phi' + dT/dtheta w theta'.
+    c2 = cth * cth
+    sq_cr = sphi * wy + cphi * wz
+    cq_sr = cphi * wy - sphi * wz
+    td0 = phi_dot * tth * cq_sr + theta_dot * sq_cr / c2
+    td1 = -phi_dot * sq_cr
+    td2 = phi_dot * cq_sr / cth + theta_dot * sq_cr * sth / c2
+    u0 = nu_phi - td0
+    u1 = nu_th - td1
+    u2 = nu_psi - td2
+    # w'_des = T^-1 u with T^-1 = [[1, 0, -s th], [0, c phi, s phi c th], [0, -s phi, c phi c th]].
+    wdx = u0 - sth * u2
+    wdy = cphi * u1 + sphi * cth * u2
+    wdz = -sphi * u1 + cphi * cth * u2
+    # tau = J w'_des + w x J w
+    tau_x = ix * wdx + (iz - iy) * wy * wz
+    tau_y = iy * wdy + (ix - iz) * wz * wx
+    tau_z = iz * wdz + (iy - ix) * wx * wy
+
+    # Thrust U1 = m f . (R e3) with the current attitude (§2.3), clipped to [0, T_max].
+    r13 = 2.0 * (qx * qz + qw * qy)
+    r23 = 2.0 * (qy * qz - qw * qx)
+    u_thrust = m * (c[CMD_FX] * r13 + c[CMD_FY] * r23 + c[CMD_FZ] * r33)
+    t_max = 4.0 * b * omega_max * omega_max
+    u_thrust = min(t_max, max(0.0, u_thrust))
+
+    # Mixer with prioritised desaturation (thrust, then roll/pitch, then yaw).
+    sq1, sq2, sq3, sq4 = _mix_saturated(u_thrust, tau_x, tau_y, tau_z, b, ab, d, omega_max * omega_max)
+    omega_cmd[0] = math.sqrt(sq1)
+    omega_cmd[1] = math.sqrt(sq2)
+    omega_cmd[2] = math.sqrt(sq3)
+    omega_cmd[3] = math.sqrt(sq4)
+
+
+@_jit
+def advance(
+    state: FloatArray,
+    filt: FloatArray,
+    cmd: FloatArray,
+    params: FloatArray,
+    ground_z_m: FloatArray,
+    dt_s: float,
+    n_steps: int,
+    out: FloatArray,
+) -> None:
+    """Advance N vehicles by ``n_steps`` RK4 steps of ``dt_s`` with the inner loop at every step, in place.
+
+    Parameters
+    ----------
+    state : ndarray, shape (N, STATE_SIZE), float64
+        p_enu [m] (0:3), v_enu [m/s] (3:6), q_wxyz body FLU -> world ENU (6:10), w_body FLU [rad/s] (10:13),
+        rotor speeds [rad/s] (13:17). Updated in place.
+    filt : ndarray, shape (N, FILTER_SIZE), float64
+        Command-filter state eta_d [rad] (0:3), eta_d_dot [rad/s] (3:6). Updated in place.
+    cmd : ndarray, shape (N, CMD_SIZE), float64
+        [roll_c, pitch_c, yaw_c] [rad] (ZYX, ENU/FLU), desired specific force f = a + g e3 [m/s^2] (world
+        ENU), motors_on (1.0/0.0). Held for the whole call. Roll and pitch are clipped to +-tilt_max.
+    params : ndarray, shape (N, PARAMS_SIZE), float64
+        Rows from `QuadParams.to_array`.
+    ground_z_m : ndarray, shape (N,), float64
+        Height of each vehicle's ground plane [m], world ENU.
+    dt_s : float
+        Step [s] (control.md §1.4: 0.002).
+    n_steps : int
+        Number of steps (5 for one 100 Hz outer-loop period).
+    out : ndarray, shape (N, OUT_SIZE), float64
+        Overwritten: charge drawn during the call [Ah], current at the end [A], on_ground (1/0), max
+        downward speed at ground contact during the call [m/s] (0 if none), rotor thrust at the end [N].
+
+    Notes
+    -----
+    Ground: after each step, if z <= ground the vehicle is in contact. Its downward speed at the moment of
+    contact (from the constant-acceleration interpolation within the step) is recorded when it arrives from
+    above. If the net vertical force b sum(Omega^2) R33 / m - g does not lift it, it rests: z clamped,
+    v = 0, w = 0, attitude levelled to its yaw, filter reset to level. Otherwise only z is clamped and the
+    downward velocity removed, so it can take off on the next step.
+
+    Raises
+    ------
+    ValueError
+        If an array has the wrong shape.
+    """
+    n = state.shape[0]
+    if state.shape[1] != STATE_SIZE:
+        raise ValueError("advance: state must have shape (N, STATE_SIZE)")
+    if filt.shape[0] != n or filt.shape[1] != FILTER_SIZE:
+        raise ValueError("advance: filt must have shape (N, FILTER_SIZE)")
+    if cmd.shape[0] != n or cmd.shape[1] != CMD_SIZE:
+        raise ValueError("advance: cmd must have shape (N, CMD_SIZE)")
+    if params.shape[0] != n or params.shape[1] != PARAMS_SIZE:
+        raise ValueError("advance: params must have shape (N, PARAMS_SIZE)")
+    if ground_z_m.shape[0] != n:
+        raise ValueError("advance: ground_z_m must have shape (N,)")
+    if out.shape[0] != n or out.shape[1] != OUT_SIZE:
+        raise ValueError("advance: out must have shape (N, OUT_SIZE)")
+
+    scratch = np.empty((5, STATE_SIZE))
+    omega_cmd = np.empty(4)
+    to_ah = dt_s / 3600.0
+    for i in range(n):
+        s = state[i]
+        f = filt[i]
+        c = cmd[i]
+        p = params[i]
+        zg = ground_z_m[i]
+        m = p[P_MASS]
+        b = p[P_THRUST_COEFF]
+        current = _battery_current(s, p)
+        charge = 0.0
+        impact = 0.0
+        on_ground = 1.0 if s[2] <= zg else 0.0
+        for _ in range(n_steps):
+            z_prev = s[2]
+            vz_prev = s[5]
+            _inner_loop(s, f, c, p, dt_s, omega_cmd)
+            _rk4_step_into(s, omega_cmd, p, dt_s, scratch)
+            on_ground = 0.0
+            if s[2] <= zg:
+                vz = s[5]
+                if z_prev > zg:
+                    # Arrived from above during this step: speed at z = zg under the step's mean
+                    # acceleration, bounded by the speeds at both ends of the step.
+                    acc = (vz - vz_prev) / dt_s
+                    v2 = vz_prev * vz_prev + 2.0 * acc * (zg - z_prev)
+                    speed = math.sqrt(v2) if v2 > 0.0 else 0.0
+                    speed = min(speed, max(abs(vz_prev), abs(vz)))
+                    if vz < 0.0 and speed > impact:
+                        impact = speed
+                elif vz_prev < 0.0 and -vz_prev > impact:
+                    impact = -vz_prev
+                s[2] = zg
+                if vz < 0.0:
+                    s[5] = 0.0
+                o_sum = 0.0
+                for j in range(4):
+                    o_sum += s[13 + j] * s[13 + j]
+                r33 = 1.0 - 2.0 * (s[7] * s[7] + s[8] * s[8])
+                if b * o_sum * r33 / m - _G <= 0.0:
+                    # Rests on its legs.
+                    on_ground = 1.0
+                    _, _, yaw = _euler_from_quat_s(s[6], s[7], s[8], s[9])
+                    qw, qx, qy, qz = _quat_from_euler_s(0.0, 0.0, yaw)
+                    s[6] = qw
+                    s[7] = qx
+                    s[8] = qy
+                    s[9] = qz
+                    for j in range(3, 6):
+                        s[j] = 0.0
+                    for j in range(10, 13):
+                        s[j] = 0.0
+                    f[0] = 0.0
+                    f[1] = 0.0
+                    f[2] = yaw
+                    f[3] = 0.0
+                    f[4] = 0.0
+                    f[5] = 0.0
+            current_next = _battery_current(s, p)
+            charge += 0.5 * (current + current_next) * to_ah
+            current = current_next
+        o_sum = 0.0
+        for j in range(4):
+            o_sum += s[13 + j] * s[13 + j]
+        out[i, OUT_CHARGE_AH] = charge
+        out[i, OUT_CURRENT_A] = current
+        out[i, OUT_ON_GROUND] = on_ground
+        out[i, OUT_IMPACT_SPEED_M_S] = impact
+        out[i, OUT_THRUST_N] = b * o_sum
+
+
+# =====================================================================================================
+# Python-side entry points to the kernel pieces (for tests and tools)
+# =====================================================================================================
+
+
+def _params_row(params: QuadParams | FloatArray) -> FloatArray:
+    if isinstance(params, QuadParams):
+        return params.to_array()
+    row = np.ascontiguousarray(params, dtype=np.float64)
+    if row.shape != (PARAMS_SIZE,):
+        raise ValueError(f"params row must have shape ({PARAMS_SIZE},), got {row.shape}")
+    return row
+
+
+def rhs(
+    t_s: float,
+    state: npt.ArrayLike,
+    rotor_speed_cmd_rad_s: npt.ArrayLike,
+    params: QuadParams | FloatArray,
+) -> FloatArray:
+    """Continuous plant dynamics s' = f(s, Omega_cmd) (control.md §1.1), python-control shape.
+
+    Parameters
+    ----------
+    t_s : float
+        Time [s]; unused (time-invariant), kept for `scipy.integrate.solve_ivp`.
+    state : array_like, shape (STATE_SIZE,)
+        State row as in `advance`.
+    rotor_speed_cmd_rad_s : array_like, shape (4,)
+        Rotor speed command [rad/s].
+    params : QuadParams or ndarray, shape (PARAMS_SIZE,)
+        Vehicle parameters.
+
+    Returns
+    -------
+    ndarray, shape (STATE_SIZE,)
+        Time derivative of the state.
+    """
+    s = np.ascontiguousarray(state, dtype=np.float64)
+    w = np.ascontiguousarray(rotor_speed_cmd_rad_s, dtype=np.float64)
+    ds = np.empty(STATE_SIZE, dtype=np.float64)
+    _rhs_into(s, w, _params_row(params), ds)
+    return ds
+
+
+def rk4_step(
+    state: npt.ArrayLike,
+    rotor_speed_cmd_rad_s: npt.ArrayLike,
+    params: QuadParams | FloatArray,
+    dt_s: float = DEFAULT_DT_S,
+) -> FloatArray:
+    """One RK4 step of `rhs` with the rotor command held, quaternion renormalised: the integrator of
+    `advance`. Returns a new state row, shape (STATE_SIZE,)."""
+    s = np.array(state, dtype=np.float64)
+    w = np.ascontiguousarray(rotor_speed_cmd_rad_s, dtype=np.float64)
+    scratch = np.empty((5, STATE_SIZE), dtype=np.float64)
+    _rk4_step_into(s, w, _params_row(params), float(dt_s), scratch)
+    return s
+
+
+# =====================================================================================================
+# Plain-Python helpers (no compilation)
+# =====================================================================================================
+
+
+def euler_from_quat(q_wxyz: npt.ArrayLike) -> tuple[float, float, float]:
+    """ZYX Euler angles (roll, pitch, yaw) [rad] of a unit quaternion (w, x, y, z), body FLU -> world ENU."""
+    w, x, y, z = (float(v) for v in np.asarray(q_wxyz, dtype=np.float64).reshape(4))
+    return _euler_from_quat_s(w, x, y, z)
+
+
+def quat_from_euler(roll_rad: float, pitch_rad: float, yaw_rad: float) -> FloatArray:
+    """Unit quaternion (w, x, y, z) of R = Rz(yaw) Ry(pitch) Rx(roll), shape (4,)."""
+    return np.array(_quat_from_euler_s(roll_rad, pitch_rad, yaw_rad), dtype=np.float64)
+
+
+def rotation_matrix_from_quat(q_wxyz: npt.ArrayLike) -> FloatArray:
+    """Rotation matrix R (body FLU -> world ENU), shape (3, 3), of a quaternion (w, x, y, z)."""
+    w, x, y, z = (float(v) for v in np.asarray(q_wxyz, dtype=np.float64).reshape(4))
+    return np.array(
+        [
+            [1.0 - 2.0 * (y * y + z * z), 2.0 * (x * y - w * z), 2.0 * (x * z + w * y)],
+            [2.0 * (x * y + w * z), 1.0 - 2.0 * (x * x + z * z), 2.0 * (y * z - w * x)],
+            [2.0 * (x * z - w * y), 2.0 * (y * z + w * x), 1.0 - 2.0 * (x * x + y * y)],
+        ],
+        dtype=np.float64,
+    )
+
+
+def rotation_matrix_from_euler(roll_rad: float, pitch_rad: float, yaw_rad: float) -> FloatArray:
+    """R = Rz(yaw) Ry(pitch) Rx(roll), shape (3, 3)."""
+    cr, sr = math.cos(roll_rad), math.sin(roll_rad)
+    cp, sp = math.cos(pitch_rad), math.sin(pitch_rad)
+    cy, sy = math.cos(yaw_rad), math.sin(yaw_rad)
+    return np.array(
+        [
+            [cy * cp, cy * sp * sr - sy * cr, cy * sp * cr + sy * sr],
+            [sy * cp, sy * sp * sr + cy * cr, sy * sp * cr - cy * sr],
+            [-sp, cp * sr, cp * cr],
+        ],
+        dtype=np.float64,
+    )
+
+
+def attitude_from_specific_force(
+    f_enu: npt.ArrayLike, yaw_rad: float, tilt_max_rad: float = math.radians(35.0)
+) -> tuple[float, float]:
+    """Roll and pitch that align the body z axis with a desired specific force (control.md §2.3).
+
+    phi_d = asin((f_x s psi - f_y c psi)/|f|), theta_d = atan2(f_x c psi + f_y s psi, f_z), so that
+    R(phi_d, theta_d, psi) e3 is parallel to f. If f tilts more than `tilt_max_rad` from e3 (or points
+    down), its horizontal part is rotated back to the tilt limit, keeping |f| and the horizontal direction.
+
+    Parameters
+    ----------
+    f_enu : array_like, shape (3,)
+        Desired specific force f = a + g e3, world ENU [m/s^2].
+    yaw_rad : float
+        Desired yaw psi_d [rad], ENU (0 = facing east, counter-clockwise positive).
+    tilt_max_rad : float
+        Tilt limit [rad], in (0, pi/2).
+
+    Returns
+    -------
+    (roll_rad, pitch_rad) : tuple of float
+        ZYX Euler roll and pitch [rad]. (0, 0) when |f| is (numerically) zero.
+    """
+    fx, fy, fz = (float(v) for v in np.asarray(f_enu, dtype=np.float64).reshape(3))
+    norm = math.sqrt(fx * fx + fy * fy + fz * fz)
+    if norm < 1e-9:
+        return 0.0, 0.0
+    horiz = math.hypot(fx, fy)
+    if math.atan2(horiz, fz) > tilt_max_rad:
+        if horiz < 1e-12:  # straight down: no horizontal direction to keep
+            fx, fy, fz = 0.0, 0.0, norm
+        else:
+            scale = norm * math.sin(tilt_max_rad) / horiz
+            fx, fy, fz = fx * scale, fy * scale, norm * math.cos(tilt_max_rad)
+    cy, sy = math.cos(yaw_rad), math.sin(yaw_rad)
+    roll = math.asin(min(1.0, max(-1.0, (fx * sy - fy * cy) / norm)))
+    pitch = math.atan2(fx * cy + fy * sy, fz)
+    return roll, pitch
+
+
+def saturate_acceleration(a_enu: npt.ArrayLike, params: QuadParams) -> FloatArray:
+    """Tilt and vertical saturation of a desired acceleration (control.md §2.4).
+
+    First a_z is clipped to [-0.7 g, 0.85 (T_max/m) cos(theta_max) - g], then the horizontal part is scaled
+    down (direction kept) so that |a_xy| <= (g + a_z) tan(theta_max).
+
+    Parameters
+    ----------
+    a_enu : array_like, shape (3,)
+        Desired acceleration, world ENU [m/s^2].
+    params : QuadParams
+        Vehicle (mass, T_max, tilt_max_rad).
+
+    Returns
+    -------
+    ndarray, shape (3,)
+        Saturated acceleration [m/s^2].
+    """
+    a = np.array(a_enu, dtype=np.float64).reshape(3)
+    az = min(params.max_accel_up_m_s2, max(-params.max_accel_down_m_s2, float(a[2])))
+    a[2] = az
+    limit = (_G + az) * math.tan(params.tilt_max_rad)
+    horiz = math.hypot(float(a[0]), float(a[1]))
+    if horiz > limit:
+        a[0:2] *= limit / horiz
+    return a
+
+
+def command_from_acceleration(
+    a_enu: npt.ArrayLike, yaw_rad: float, params: QuadParams, motors_on: bool = True
+) -> FloatArray:
+    """Command row for `advance` from a desired acceleration: saturate (§2.4), f = a + g e3, invert (§2.3)."""
+    a = saturate_acceleration(a_enu, params)
+    f = a + np.array([0.0, 0.0, _G])
+    roll, pitch = attitude_from_specific_force(f, yaw_rad, params.tilt_max_rad)
+    return make_command(roll, pitch, yaw_rad, f, motors_on)
+
+
+def mixer_matrix(params: QuadParams) -> FloatArray:
+    """M with [T, tau_x, tau_y, tau_z] = M [Omega_1^2 .. Omega_4^2] (control.md §1.2), shape (4, 4)."""
+    b = params.thrust_coeff_n_s2
+    ab = params.arm_xy_m * b
+    d = params.drag_coeff_nm_s2
+    sign = np.array([[1.0, 1.0, 1.0, 1.0], [1.0, -1.0, 1.0, -1.0], [-1.0, -1.0, 1.0, 1.0], [-1.0, 1.0, 1.0, -1.0]])
+    matrix: FloatArray = np.diag([b, ab, ab, d]) @ sign
+    return matrix
+
+
+def mixer_inverse(params: QuadParams) -> FloatArray:
+    """Closed-form M^-1 = 1/4 S^T diag(1/b, 1/(ab), 1/(ab), 1/d) (S S^T = 4 I), shape (4, 4)."""
+    b = params.thrust_coeff_n_s2
+    ab = params.arm_xy_m * b
+    d = params.drag_coeff_nm_s2
+    sign = np.array([[1.0, 1.0, 1.0, 1.0], [1.0, -1.0, 1.0, -1.0], [-1.0, -1.0, 1.0, 1.0], [-1.0, 1.0, 1.0, -1.0]])
+    inverse: FloatArray = 0.25 * sign.T @ np.diag([1.0 / b, 1.0 / ab, 1.0 / ab, 1.0 / d])
+    return inverse
+
+
+def mix(thrust_n: float, torque_body_nm: npt.ArrayLike, params: QuadParams, saturate: bool = False) -> FloatArray:
+    """Squared rotor speeds Omega_i^2 [rad^2/s^2], shape (4,), for a thrust [N] and FLU body torque [N m].
+
+    ``saturate=False``: the exact inverse M^-1 (may be negative or above Omega_max^2). ``saturate=True``: what
+    the kernel commands: thrust clipped to [0, T_max], then prioritised desaturation (roll/pitch, then yaw).
+    """
+    tau = np.asarray(torque_body_nm, dtype=np.float64).reshape(3)
+    if saturate:
+        thrust = min(params.max_thrust_n, max(0.0, float(thrust_n)))
+        ab = params.arm_xy_m * params.thrust_coeff_n_s2
+        sq = _mix_saturated(
+            thrust,
+            float(tau[0]),
+            float(tau[1]),
+            float(tau[2]),
+            params.thrust_coeff_n_s2,
+            ab,
+            params.drag_coeff_nm_s2,
+            params.rotor_speed_max_rad_s**2,
+        )
+        return np.array(sq, dtype=np.float64)
+    exact: FloatArray = mixer_inverse(params) @ np.array([thrust_n, tau[0], tau[1], tau[2]], dtype=np.float64)
+    return exact
+
+
+def battery_current_a(rotor_speed_rad_s: npt.ArrayLike, params: QuadParams) -> float:
+    """Battery current I = sum_i c (b Omega_i^2)^e + I_avionics [A] (control.md §1.5)."""
+    omega = np.asarray(rotor_speed_rad_s, dtype=np.float64).reshape(4)
+    total = params.avionics_current_a
+    for w in omega:
+        total += params.motor_current_a(params.thrust_coeff_n_s2 * float(w) ** 2)
+    return total
+
+
+def make_state(
+    pos_enu_m: Sequence[float] | FloatArray = (0.0, 0.0, 0.0),
+    vel_enu_m_s: Sequence[float] | FloatArray = (0.0, 0.0, 0.0),
+    q_wxyz: Sequence[float] | FloatArray = (1.0, 0.0, 0.0, 0.0),
+    rate_body_rad_s: Sequence[float] | FloatArray = (0.0, 0.0, 0.0),
+    rotor_speed_rad_s: Sequence[float] | FloatArray = (0.0, 0.0, 0.0, 0.0),
+) -> FloatArray:
+    """Build one state row, shape (STATE_SIZE,); the quaternion is normalised."""
+    s = np.empty(STATE_SIZE, dtype=np.float64)
+    s[POS] = pos_enu_m
+    s[VEL] = vel_enu_m_s
+    q = np.asarray(q_wxyz, dtype=np.float64)
+    s[QUAT] = q / np.linalg.norm(q)
+    s[RATE] = rate_body_rad_s
+    s[ROTOR] = rotor_speed_rad_s
+    return s
+
+
+def hover_state(
+    params: QuadParams, pos_enu_m: Sequence[float] | FloatArray = (0.0, 0.0, 0.0), yaw_rad: float = 0.0
+) -> FloatArray:
+    """State row of a level vehicle at rest with all rotors at Omega_h = sqrt(m g / 4 b)."""
+    return make_state(
+        pos_enu_m=pos_enu_m,
+        q_wxyz=quat_from_euler(0.0, 0.0, yaw_rad),
+        rotor_speed_rad_s=[params.hover_rotor_speed_rad_s] * 4,
+    )
+
+
+def level_filter(yaw_rad: float = 0.0) -> FloatArray:
+    """Command-filter row at rest at level attitude with the given yaw, shape (FILTER_SIZE,)."""
+    f = np.zeros(FILTER_SIZE, dtype=np.float64)
+    f[2] = yaw_rad
+    return f
+
+
+def make_command(
+    roll_rad: float,
+    pitch_rad: float,
+    yaw_rad: float,
+    f_enu_m_s2: Sequence[float] | FloatArray,
+    motors_on: bool = True,
+) -> FloatArray:
+    """Command row, shape (CMD_SIZE,): attitude [rad], specific force f = a + g e3 [m/s^2] ENU, motors."""
+    c = np.empty(CMD_SIZE, dtype=np.float64)
+    c[CMD_ROLL] = roll_rad
+    c[CMD_PITCH] = pitch_rad
+    c[CMD_YAW] = yaw_rad
+    c[CMD_FORCE] = f_enu_m_s2
+    c[CMD_MOTORS_ON] = 1.0 if motors_on else 0.0
+    return c
+
+
+def hover_command(yaw_rad: float = 0.0) -> FloatArray:
+    """Command row for hover: level, f = g e3, motors on."""
+    return make_command(0.0, 0.0, yaw_rad, (0.0, 0.0, _G), True)
