@@ -452,7 +452,8 @@ class Autopilot:
             self._has_flown = True
             if self.mode is FlightMode.LAND or (self.mode is FlightMode.RTL and self._rtl_phase is _RtlPhase.LAND):
                 self.landed_state = LandedState.LANDING
-            elif self.mode is FlightMode.TAKEOFF or (s.pos_enu_m[2] - self.home_enu_m[2] < 0.5 and s.vel_enu_m_s[2] > 0.2):
+            elif self.mode is FlightMode.TAKEOFF or (
+                    s.pos_enu_m[2] - self.home_enu_m[2] < 0.5 and s.vel_enu_m_s[2] > 0.2):
                 self.landed_state = LandedState.TAKEOFF
             else:
                 self.landed_state = LandedState.IN_AIR
@@ -531,7 +532,8 @@ class Autopilot:
         elif mode is FlightMode.MISSION:
             target = self._mission_target(now, s)
         else:  # HOLD, BRAKE, POSCTL, ALTCTL, STABILIZED, MANUAL: hold a point (no RC in the simulator)
-            if mode in (FlightMode.ALTCTL, FlightMode.STABILIZED, FlightMode.MANUAL) and self.flavor is Flavor.ARDUPILOT:
+            manual = mode in (FlightMode.ALTCTL, FlightMode.STABILIZED, FlightMode.MANUAL)
+            if manual and self.flavor is Flavor.ARDUPILOT:
                 # ArduPilot ALT_HOLD/LOITER without RC: throttle at zero -> the vehicle descends.
                 target = Target(vel_enu_m_s=(0.0, 0.0, -2.5))
             else:
@@ -579,7 +581,10 @@ class Autopilot:
 
     def _rtl_target(self, now: float, s: SensedState) -> Target:
         home = self.home_enu_m
-        cruise_alt = max(self._rtl_alt_m(), s.pos_enu_m[2]) if self._rtl_phase is _RtlPhase.CLIMB else self._hold_point[2]
+        if self._rtl_phase is _RtlPhase.CLIMB:
+            cruise_alt = max(self._rtl_alt_m(), s.pos_enu_m[2])
+        else:
+            cruise_alt = self._hold_point[2]
         if self._rtl_phase is _RtlPhase.CLIMB:
             self._hold_point = (s.pos_enu_m[0], s.pos_enu_m[1], cruise_alt)
             if horizontal_distance(s.pos_enu_m, home) < 1.0 and not self.in_air:
@@ -626,7 +631,8 @@ class Autopilot:
         if m.current >= len(items):
             if not m.finished:
                 m.finished = True
-                self._say(Severity.INFO, "Mission finished, loitering" if self.flavor is Flavor.PX4 else "Mission complete")
+                done = "Mission finished, loitering" if self.flavor is Flavor.PX4 else "Mission complete"
+                self._say(Severity.INFO, done)
                 self._hold_point = s.pos_enu_m
             return Target(pos_enu_m=self._hold_point)
         item = items[m.current]

@@ -249,6 +249,12 @@ def _mix_saturated(
     rp2 = -x_ab - y_ab
     rp3 = x_ab + y_ab
     rp4 = -x_ab + y_ab
+    e1 = base + rp1 - z_d
+    e2 = base + rp2 + z_d
+    e3 = base + rp3 + z_d
+    e4 = base + rp4 - z_d
+    if (0.0 <= e1 <= o2_max and 0.0 <= e2 <= o2_max and 0.0 <= e3 <= o2_max and 0.0 <= e4 <= o2_max):
+        return (e1, e2, e3, e4)  # feasible: exactly M^-1 (yaw may be what keeps a rotor above zero)
     k = _fit_scale(base, rp1, o2_max, 1.0)
     k = _fit_scale(base, rp2, o2_max, k)
     k = _fit_scale(base, rp3, o2_max, k)

@@ -80,7 +80,7 @@ class VehicleSpec:
 class WorldConfig:
     vehicles: tuple[VehicleSpec, ...]
     obstacles: tuple[Obstacle, ...] = ()
-    origin: GeoOrigin = GeoOrigin()
+    origin: GeoOrigin = field(default_factory=GeoOrigin)
     dt_s: float = physics.DEFAULT_DT_S
     steps_per_tick: int = 5
     ground_impact_m_s: float = 2.0  # a touchdown faster than this counts as a crash

@@ -15,7 +15,8 @@ from collections.abc import Callable
 from dataclasses import dataclass, field
 from typing import Any, TypeAlias
 
-from pymavlink.dialects.v20 import common as mavlink
+# ArduPilot's dialect is a superset of common.xml; it adds what the ArduPilot flavour speaks (EKF_STATUS_REPORT).
+from pymavlink.dialects.v20 import ardupilotmega as mavlink
 
 #: A decoded pymavlink message (pymavlink ships no type information, so this is Any to mypy).
 MAVLinkMessage: TypeAlias = Any

@@ -1,0 +1,7 @@
+"""``python -m simvehicle`` = ``skybid sim``."""
+
+import sys
+
+from simvehicle.cli import main
+
+sys.exit(main())

@@ -1,0 +1,196 @@
+"""``skybid sim``: run a world of simulated MAVLink 2 quadrotors on loopback."""
+
+from __future__ import annotations
+
+import argparse
+import asyncio
+import contextlib
+import logging
+import math
+import signal
+import sys
+import time
+from pathlib import Path
+
+from simvehicle.config import ConfigError, load_world
+from simvehicle.mavserver import VehicleServer
+from simvehicle.params import QuadParams
+from simvehicle.run import SimRunner
+from simvehicle.world import VehicleSpec, World, WorldConfig
+from skybid.flavors import Flavor
+from skybid.frames import GeoOrigin
+from skybid.mavcodec import SigningConfig, signing_timestamp
+from skybid.signing import SigningKeyError, load_key
+
+log = logging.getLogger("skybid.sim")
+
+
+def _speed(text: str) -> float | None:
+    if text == "max":
+        return None
+    try:
+        value = float(text)
+    except ValueError:
+        raise argparse.ArgumentTypeError(f"expected a number or 'max', got {text!r}") from None
+    if not value > 0 or not math.isfinite(value):
+        raise argparse.ArgumentTypeError(f"speed must be positive, got {text!r}")
+    return value
+
+
+def _flavors(text: str) -> list[Flavor]:
+    try:
+        return [Flavor(part.strip()) for part in text.split(",")]
+    except ValueError:
+        raise argparse.ArgumentTypeError(f"flavours are px4 or ardupilot (comma-separated per vehicle), got {text!r}"
+                                         ) from None
+
+
+def _origin(text: str) -> GeoOrigin:
+    try:
+        lat, lon, alt = (float(x) for x in text.split(","))
+    except ValueError:
+        raise argparse.ArgumentTypeError(f"expected LAT,LON,ALT_AMSL, got {text!r}") from None
+    if not (-90 <= lat <= 90 and -180 <= lon <= 180):
+        raise argparse.ArgumentTypeError(f"latitude/longitude out of range in {text!r}")
+    return GeoOrigin(lat, lon, alt)
+
+
+def _param(text: str) -> tuple[str, float]:
+    name, sep, value = text.partition("=")
+    try:
+        if not sep or not name:
+            raise ValueError
+        return name.strip().upper(), float(value)
+    except ValueError:
+        raise argparse.ArgumentTypeError(f"expected NAME=VALUE, got {text!r}") from None
+
+
+def _port(text: str) -> int:
+    try:
+        value = int(text)
+    except ValueError:
+        raise argparse.ArgumentTypeError(f"expected a port number, got {text!r}") from None
+    if not 0 <= value <= 65535:
+        raise argparse.ArgumentTypeError(f"port out of range: {value}")
+    return value
+
+
+def add_arguments(p: argparse.ArgumentParser) -> None:
+    src = p.add_mutually_exclusive_group()
+    src.add_argument("--vehicles", type=int, default=None, metavar="N", help="number of vehicles (default 1)")
+    src.add_argument("--scenario", type=Path, metavar="FILE", help="scenario TOML: its [world] and [[drones]]")
+    p.add_argument("--flavor", type=_flavors, default=[Flavor.PX4], metavar="px4|ardupilot[,...]",
+                   help="autopilot flavour, one for all or one per vehicle (default px4)")
+    p.add_argument("--speed", type=_speed, default=1.0, metavar="K|max",
+                   help="K x real time, or 'max' for lockstep with the setpoint streams (default 1)")
+    p.add_argument("--port", type=_port, default=14540, metavar="BASE",
+                   help="UDP port of vehicle 1; vehicle i uses BASE+i-1; 0 picks free ports (default 14540)")
+    p.add_argument("--tcp", action="store_true", help="also serve TCP on 5760+10(i-1), as ArduPilot SITL does")
+    p.add_argument("--tcp-port", type=_port, default=5760, metavar="BASE", help="TCP base port (0: free ports)")
+    p.add_argument("--host", default="127.0.0.1", help="address to bind (default 127.0.0.1)")
+    p.add_argument("--ports-file", type=Path, metavar="FILE", help="write each vehicle's endpoints as JSON")
+    p.add_argument("--duration", type=float, default=None, metavar="S", help="stop after S seconds of sim time")
+    p.add_argument("--origin", type=_origin, default=None, metavar="LAT,LON,ALT", help="geodetic origin")
+    p.add_argument("--spacing", type=float, default=3.0, metavar="M", help="vehicle spacing along x (default 3 m)")
+    p.add_argument("--param", type=_param, action="append", default=[], metavar="NAME=VALUE",
+                   help="set an autopilot parameter on every vehicle (repeatable)")
+    p.add_argument("--battery-ah", type=float, default=2.0, metavar="AH", help="battery capacity (default 2.0)")
+    p.add_argument("--prearm-delay", type=float, default=None, metavar="S",
+                   help="seconds after boot before the vehicle is armable (default: px4 2, ardupilot 8)")
+    p.add_argument("--signing-key", type=Path, action="append", default=[], metavar="[SYSID=]FILE",
+                   help="MAVLink 2 signing key file (for all vehicles, or SYSID=FILE per vehicle)")
+    p.add_argument("--require-signing", action="store_true",
+                   help="drop (and count) unsigned and wrongly signed frames")
+    p.add_argument("--grace", type=float, default=0.5, metavar="S",
+                   help="lockstep: wall seconds to wait for a setpoint answer (default 0.5)")
+    p.add_argument("--log-level", default="INFO", choices=["DEBUG", "INFO", "WARNING", "ERROR"])
+
+
+def build_world(args: argparse.Namespace) -> WorldConfig:
+    if args.scenario is not None:
+        return load_world(args.scenario)
+    n = args.vehicles if args.vehicles is not None else 1
+    if not 1 <= n <= 250:
+        raise ConfigError(f"--vehicles must be 1..250, got {n}")
+    flavors = args.flavor
+    if len(flavors) not in (1, n):
+        raise ConfigError(f"--flavor lists {len(flavors)} flavours for {n} vehicles")
+    if not args.battery_ah > 0:
+        raise ConfigError(f"--battery-ah must be positive, got {args.battery_ah}")
+    specs = tuple(
+        VehicleSpec(sysid=i + 1, flavor=flavors[i if len(flavors) > 1 else 0],
+                    home_enu_m=(args.spacing * i, 0.0, 0.0), quad=QuadParams.paper(),
+                    battery_capacity_ah=args.battery_ah, prearm_delay_s=args.prearm_delay,
+                    param_overrides=tuple(args.param))
+        for i in range(n))
+    return WorldConfig(specs, origin=args.origin or GeoOrigin())
+
+
+def _signing(args: argparse.Namespace, sysids: list[int]) -> dict[int, SigningConfig]:
+    keys: dict[int, bytes] = {}
+    for item in args.signing_key:
+        text = str(item)
+        head, sep, tail = text.partition("=")
+        if sep and head.isdigit():
+            keys[int(head)] = load_key(Path(tail))
+        else:
+            key = load_key(item)
+            for s in sysids:
+                keys.setdefault(s, key)
+    if args.require_signing and set(keys) != set(sysids):
+        raise ConfigError("--require-signing needs a --signing-key for every vehicle")
+    ts = signing_timestamp(time.time())
+    return {s: SigningConfig(k, initial_timestamp=ts, accept_unsigned=not args.require_signing)
+            for s, k in keys.items()}
+
+
+async def _run(args: argparse.Namespace, config: WorldConfig, signing: dict[int, SigningConfig]) -> int:
+    world = World(config)
+    servers = [VehicleServer(v, config.origin, signing.get(v.sysid), epoch_unix_s=time.time())
+               for v in world.vehicles]
+    tcp = args.tcp_port if args.tcp else None
+    runner = SimRunner(world, servers, args.speed, host=args.host, udp_base_port=args.port, tcp_base_port=tcp,
+                       grace_s=args.grace)
+    try:
+        await runner.open()
+    except OSError as err:
+        log.error("cannot open endpoints: %s", err)
+        return 1
+    loop = asyncio.get_running_loop()
+    for sig in (signal.SIGINT, signal.SIGTERM):
+        with contextlib.suppress(NotImplementedError):
+            loop.add_signal_handler(sig, runner.stop)
+    if args.ports_file is not None:
+        runner.write_ports_file(args.ports_file)
+    for ep in runner.endpoints:
+        log.info("vehicle %s (%s): udp %s%s", ep["sysid"], ep["flavor"], ep["udp"],
+                 f", tcp {ep['tcp']}" if "tcp" in ep else "")
+    mode = "lockstep" if args.speed is None else f"{args.speed:g}x real time"
+    log.info("world running, %d vehicle(s), %s", len(servers), mode)
+    try:
+        stats = await runner.run(args.duration)
+    finally:
+        await runner.close()
+    dropped = sum(ch.codec.stats.frames_dropped for s in servers for ch in s.channels.values())
+    log.info("stopped at t=%.2f s after %.2f s wall (%.1fx real time), %d collision(s), %d bad frame(s) dropped",
+             stats.sim_s, stats.wall_s, stats.real_time_factor, len(stats.collisions), dropped)
+    return 0
+
+
+def main(argv: list[str] | None = None) -> int:
+    parser = argparse.ArgumentParser(prog="skybid sim", description=__doc__)
+    add_arguments(parser)
+    args = parser.parse_args(argv)
+    return run_from_args(args)
+
+
+def run_from_args(args: argparse.Namespace) -> int:
+    logging.basicConfig(level=args.log_level, format="%(asctime)s %(levelname)s %(name)s: %(message)s",
+                        stream=sys.stderr)
+    try:
+        config = build_world(args)
+        signing = _signing(args, [v.sysid for v in config.vehicles])
+    except (ConfigError, SigningKeyError, ValueError) as err:
+        print(f"skybid sim: error: {err}", file=sys.stderr)
+        return 2
+    return asyncio.run(_run(args, config, signing))

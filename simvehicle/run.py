@@ -1,0 +1,253 @@
+"""The world's asyncio adapter: UDP and TCP MAVLink endpoints per vehicle, and the clock.
+
+Theory of operation
+-------------------
+Each vehicle gets a UDP endpoint (one MAVLink channel; every peer that has sent to it receives its output)
+and optionally a TCP server (one channel per connection). Received bytes are fed to the vehicle's
+`VehicleServer` at once, stamped with the current simulation time, and its replies are sent straight back.
+
+The clock runs in one of two ways:
+
+* **real time** ``speed=K``: tick k is due at wall time start + k·tick/K; the loop sleeps until then.
+* **lockstep** ``speed=None``: after the servers publish a tick's telemetry, the world waits until every
+  vehicle whose client is streaming setpoints has answered that tick (a setpoint whose ``time_boot_ms`` is at
+  least the time of the last position telemetry it was sent), or until ``grace_s`` of wall time passes; a
+  vehicle whose client misses the grace stops blocking until it answers again. Vehicles without a setpoint
+  stream never block. With the same inputs the trajectories are bit-identical.
+"""
+
+from __future__ import annotations
+
+import asyncio
+import contextlib
+import functools
+import json
+import logging
+import time
+from dataclasses import dataclass, field
+from pathlib import Path
+from typing import cast
+
+from simvehicle.mavserver import VehicleServer
+from simvehicle.world import Collision, World
+
+log = logging.getLogger(__name__)
+
+MAX_UDP_PEERS = 16
+
+
+@dataclass(slots=True)
+class RunStats:
+    ticks: int = 0
+    wall_s: float = 0.0
+    sim_s: float = 0.0
+    lockstep_waits: int = 0
+    lockstep_timeouts: int = 0
+    collisions: list[Collision] = field(default_factory=list)
+
+    @property
+    def real_time_factor(self) -> float:
+        return self.sim_s / self.wall_s if self.wall_s > 0 else 0.0
+
+
+class _UdpEndpoint(asyncio.DatagramProtocol):
+    def __init__(self, runner: SimRunner, server: VehicleServer) -> None:
+        self.runner = runner
+        self.server = server
+        self.channel = server.open_channel(link_id=0)
+        self.transport: asyncio.DatagramTransport | None = None
+        self.peers: dict[tuple[str, int], None] = {}
+
+    def connection_made(self, transport: asyncio.BaseTransport) -> None:
+        self.transport = cast(asyncio.DatagramTransport, transport)
+
+    def datagram_received(self, data: bytes, addr: tuple[str, int]) -> None:
+        if addr not in self.peers:
+            if len(self.peers) >= MAX_UDP_PEERS:
+                self.peers.pop(next(iter(self.peers)))
+            self.peers[addr] = None
+            greeting = self.server.greeting(self.runner.world.t_s)
+            if greeting and self.transport is not None:
+                self.transport.sendto(greeting, addr)
+        before = self.server.answered_ms
+        self.server.receive(self.channel, data, self.runner.world.t_s, datagram=True)
+        self.flush()
+        if self.server.answered_ms != before:
+            self.runner.on_answer(self.server)
+
+    def error_received(self, exc: Exception) -> None:  # ICMP port unreachable from a vanished client
+        log.debug("udp error on vehicle %d: %s", self.server.sysid, exc)
+
+    def flush(self) -> None:
+        out = self.server.take_output(self.channel)
+        if out and self.transport is not None:
+            for peer in self.peers:
+                self.transport.sendto(out, peer)
+
+
+class _TcpLink:
+    def __init__(self, runner: SimRunner, server: VehicleServer, writer: asyncio.StreamWriter, link_id: int) -> None:
+        self.runner = runner
+        self.server = server
+        self.writer = writer
+        self.channel = server.open_channel(link_id=link_id)
+
+    def flush(self) -> None:
+        out = self.server.take_output(self.channel)
+        if out and not self.writer.is_closing():
+            self.writer.write(out)
+
+
+class SimRunner:
+    """Runs a `World` with one `VehicleServer` per vehicle on loopback sockets."""
+
+    def __init__(self, world: World, servers: list[VehicleServer], speed: float | None, *,
+                 host: str = "127.0.0.1", udp_base_port: int = 14540, tcp_base_port: int | None = None,
+                 grace_s: float = 0.5) -> None:
+        if speed is not None and not speed > 0:
+            raise ValueError(f"speed must be positive or None (lockstep), got {speed}")
+        self.world = world
+        self.servers = servers
+        self.speed = speed
+        self.host = host
+        self.udp_base_port = udp_base_port
+        self.tcp_base_port = tcp_base_port
+        self.grace_s = grace_s
+        self.stats = RunStats()
+        self.udp: list[_UdpEndpoint] = []
+        self.tcp_links: list[_TcpLink] = []
+        self.tcp_servers: list[asyncio.Server] = []
+        self.endpoints: list[dict[str, object]] = []
+        self._answer = asyncio.Event()
+        self._partner: dict[int, bool] = {s.sysid: False for s in servers}
+        self._stop = asyncio.Event()
+
+    # -- sockets -------------------------------------------------------------------------------------
+    async def open(self) -> None:
+        loop = asyncio.get_running_loop()
+        for i, server in enumerate(self.servers):
+            port = self.udp_base_port + i if self.udp_base_port else 0
+            transport, proto = await loop.create_datagram_endpoint(
+                lambda s=server: _UdpEndpoint(self, s), local_addr=(self.host, port))  # type: ignore[misc]
+            udp_port = transport.get_extra_info("sockname")[1]
+            assert isinstance(proto, _UdpEndpoint)
+            self.udp.append(proto)
+            entry: dict[str, object] = {
+                "sysid": server.sysid, "flavor": server.flavor.value, "udp": f"{self.host}:{udp_port}",
+                "mavsdk_url": f"udpout://{self.host}:{udp_port}", "pymavlink_url": f"udpout:{self.host}:{udp_port}",
+            }
+            if self.tcp_base_port is not None:
+                tcp_port = self.tcp_base_port + 10 * i if self.tcp_base_port else 0
+                srv = await asyncio.start_server(functools.partial(self._serve_tcp, server), self.host, tcp_port)
+                self.tcp_servers.append(srv)
+                entry["tcp"] = f"{self.host}:{srv.sockets[0].getsockname()[1]}"
+            self.endpoints.append(entry)
+
+    async def _serve_tcp(self, server: VehicleServer, reader: asyncio.StreamReader,
+                         writer: asyncio.StreamWriter) -> None:
+        link = _TcpLink(self, server, writer, link_id=1 + len(self.tcp_links) % 254)
+        self.tcp_links.append(link)
+        greeting = server.greeting(self.world.t_s)
+        if greeting:
+            writer.write(greeting)
+        try:
+            while data := await reader.read(65536):
+                before = server.answered_ms
+                server.receive(link.channel, data, self.world.t_s, datagram=False)
+                link.flush()
+                if server.answered_ms != before:
+                    self.on_answer(server)
+        except (ConnectionError, OSError):
+            pass
+        finally:
+            self.tcp_links.remove(link)
+            server.close_channel(link.channel)
+            writer.close()
+            with contextlib.suppress(ConnectionError, OSError):
+                await writer.wait_closed()
+
+    def write_ports_file(self, path: Path) -> None:
+        tmp = path.with_suffix(path.suffix + ".tmp")
+        tmp.write_text(json.dumps({"vehicles": self.endpoints}, indent=2))
+        tmp.replace(path)  # atomic: a reader never sees half a file
+
+    async def close(self) -> None:
+        for ep in self.udp:
+            if ep.transport is not None:
+                ep.transport.close()
+        for srv in self.tcp_servers:
+            srv.close()
+        for link in list(self.tcp_links):
+            link.writer.close()
+
+    # -- clock ---------------------------------------------------------------------------------------
+    def on_answer(self, server: VehicleServer) -> None:
+        self._partner[server.sysid] = True
+        self._answer.set()
+
+    def stop(self) -> None:
+        self._stop.set()
+
+    def _flush_all(self) -> None:
+        for ep in self.udp:
+            ep.flush()
+        for link in self.tcp_links:
+            link.flush()
+
+    def _waiting_on(self) -> list[VehicleServer]:
+        return [s for s in self.servers
+                if self._partner[s.sysid] and s.answered_ms < s.position_published_ms]
+
+    async def _await_answers(self) -> None:
+        pending = self._waiting_on()
+        if not pending:
+            return
+        self.stats.lockstep_waits += 1
+        deadline = time.monotonic() + self.grace_s
+        while pending:
+            self._answer.clear()
+            remaining = deadline - time.monotonic()
+            if remaining <= 0:
+                for s in pending:
+                    self._partner[s.sysid] = False
+                    log.info("vehicle %d: no setpoint answer within %.2f s; not waiting for it until it answers",
+                             s.sysid, self.grace_s)
+                self.stats.lockstep_timeouts += 1
+                return
+            with contextlib.suppress(TimeoutError):
+                async with asyncio.timeout(remaining):
+                    await self._answer.wait()
+            pending = self._waiting_on()
+
+    async def run(self, duration_s: float | None = None) -> RunStats:
+        """Run until ``duration_s`` of simulation time has passed, or `stop` is called."""
+        world = self.world
+        wall0 = time.monotonic()
+        sim0 = world.t_s
+        for s in self.servers:
+            s.tick(world.t_s)
+        self._flush_all()
+        while not self._stop.is_set():
+            if duration_s is not None and world.t_s - sim0 >= duration_s - 1e-9:
+                break
+            new = world.step()
+            for c in new:
+                log.warning("collision at t=%.2f s: vehicle %d with %s %d (%.3f)", c.t_s, c.sysid, c.kind.value,
+                            c.other, c.value)
+            self.stats.collisions.extend(new)
+            self.stats.ticks += 1
+            now = world.t_s
+            for s in self.servers:
+                s.tick(now)
+            self._flush_all()
+            if self.speed is None:
+                await self._await_answers()
+                if self.stats.ticks % 20 == 0:
+                    await asyncio.sleep(0)  # let sockets and other tasks in even when nothing blocks
+            else:
+                due = wall0 + (now - sim0) / self.speed
+                delay = due - time.monotonic()
+                await asyncio.sleep(max(0.0, delay))
+        self.stats.wall_s = time.monotonic() - wall0
+        self.stats.sim_s = world.t_s - sim0
+        return self.stats
