@@ -472,13 +472,14 @@ class Autopilot:
         if self.mode is FlightMode.OFFBOARD:
             if self.flavor is Flavor.ARDUPILOT:
                 return self._guided_takeoff_done
-            return self._offboard_target(now, s) is not None and self._offboard_climbs(s)
+            target = self._offboard_target(now, s)
+            return target is not None and self._offboard_climbs(target, s)
         if self.mode in (FlightMode.HOLD, FlightMode.POSCTL) and self.flavor is Flavor.PX4:
             return self._hold_point[2] > s.pos_enu_m[2] + 0.3
         return False
 
-    def _offboard_climbs(self, s: SensedState) -> bool:
-        t = self.target
+    @staticmethod
+    def _offboard_climbs(t: Target, s: SensedState) -> bool:
         if t.acc_enu_m_s2 is not None and t.pos_enu_m is None and t.vel_enu_m_s is None:
             return t.acc_enu_m_s2[2] > 0.05
         if t.vel_enu_m_s is not None and t.vel_enu_m_s[2] > 0.05:

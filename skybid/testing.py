@@ -46,8 +46,11 @@ class WorldHandle:
     process: asyncio.subprocess.Process
     vehicles: list[VehicleEndpoint]
     log_path: Path
+    final_log: str | None = None  # kept when the process has stopped and its folder is gone
 
     def log(self) -> str:
+        if self.final_log is not None:
+            return self.final_log
         return self.log_path.read_text(errors="replace")
 
 
@@ -79,13 +82,17 @@ async def launch_world(vehicles: int = 1, flavor: str = "px4", speed: str = "1",
         with open(log_path, "wb") as log:
             proc = await asyncio.create_subprocess_exec(*args, stdout=log, stderr=log, stdin=asyncio.subprocess.DEVNULL,
                                                         env={**os.environ, "PYTHONUNBUFFERED": "1"})
+        handle: WorldHandle | None = None
         try:
             await _wait_for_file(ports, proc, log_path, STARTUP_TIMEOUT_S)
             doc = json.loads(ports.read_text())
             eps = [VehicleEndpoint(v["sysid"], v["flavor"], v["udp"], v.get("tcp")) for v in doc["vehicles"]]
-            yield WorldHandle(proc, eps, log_path)
+            handle = WorldHandle(proc, eps, log_path)
+            yield handle
         finally:
             await stop_process(proc)
+            if handle is not None:
+                handle.final_log = log_path.read_text(errors="replace")
 
 
 async def stop_process(proc: asyncio.subprocess.Process, timeout_s: float = 10.0) -> int:
