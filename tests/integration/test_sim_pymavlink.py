@@ -5,6 +5,7 @@ streams-on-request, lockstep pacing and determinism, and command-line errors."""
 from __future__ import annotations
 
 import asyncio
+import itertools
 import subprocess
 import sys
 from pathlib import Path
@@ -164,7 +165,7 @@ async def test_lockstep_is_paced_by_setpoints_and_deterministic() -> None:
     run2 = await _lockstep_flight(800)
     # Every 10 ms tick was answered: samples are consecutive ticks, none skipped.
     times = [s[0] for s in run1]
-    assert all(b - a == 10 for a, b in zip(times, times[1:], strict=False)), "lockstep skipped ticks"
+    assert all(b - a == 10 for a, b in itertools.pairwise(times)), "lockstep skipped ticks"
     assert run1 == run2, "same inputs in lockstep must give bit-identical trajectories"
     final = run1[-1]
     assert abs(final[1] - 4.0) < 0.5 and abs(final[2] - 3.0) < 0.5 and abs(final[3] + 6.0) < 0.5
