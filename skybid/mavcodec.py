@@ -168,10 +168,12 @@ class MavCodec:
         """Feed one UDP datagram: frames never span datagrams, so leftovers are dropped as truncated."""
         self._buf += data
         out = self._parse()
-        if self._buf:
-            self.stats.dropped[Drop.BAD_HEADER if self._buf[0] in (_V1_MARKER, _V2_MARKER)
-                               else Drop.GARBAGE] += 1
-            self._buf.clear()
+        while self._buf:
+            # What is left starts with a marker whose frame would run past the datagram's end: a truncated
+            # frame, or a false marker in front of real frames. Drop the marker byte and rescan the rest.
+            self.stats.dropped[Drop.BAD_HEADER] += 1
+            del self._buf[:1]
+            out += self._parse()
         return out
 
     def _parse(self) -> list[MAVLinkMessage]:
@@ -200,6 +202,13 @@ class MavCodec:
             if msg is None and self._last_drop is Drop.BAD_CRC:
                 del buf[:1]  # maybe a false marker inside garbage: resynchronise on the next byte
                 continue
+            if msg is None and self._last_drop is Drop.UNKNOWN_MESSAGE and _has_marker(buf, 1, frame_len):
+                # The CRC of an unknown id cannot be checked, so this may be a false marker whose "frame"
+                # swallows real ones: count its first byte as garbage and rescan.
+                self.stats.dropped[Drop.UNKNOWN_MESSAGE] -= 1
+                self.stats.dropped[Drop.GARBAGE] += 1
+                del buf[:1]
+                continue
             del buf[:frame_len]
             if msg is not None:
                 out.append(msg)
@@ -210,12 +219,22 @@ class MavCodec:
     def _decode(self, frame: bytearray) -> MAVLinkMessage | None:
         self._frame_signed = frame[0] == _V2_MARKER and bool(frame[2] & _IFLAG_SIGNED)
         self._last_drop = None
+        # pymavlink records a stream's timestamp before it compares the signature, so one forged frame with a
+        # future timestamp would make every genuine frame of that stream "old": remember and restore it.
+        timestamps = self.mav.signing.stream_timestamps
+        stream = (frame[-_SIGNATURE_LEN], frame[5], frame[6]) if self._frame_signed else None
+        before = timestamps.get(stream) if stream is not None else None
         try:
             msg = self.mav.decode(frame)
         except MAVError as err:
             text = str(getattr(err, "message", err))
             if "signature" in text:
                 cause = Drop.BAD_SIGNATURE if self._frame_signed else Drop.UNSIGNED
+                if stream is not None:
+                    if before is None:
+                        timestamps.pop(stream, None)
+                    else:
+                        timestamps[stream] = before
             elif "CRC" in text:
                 cause = Drop.BAD_CRC
             else:
@@ -228,6 +247,7 @@ class MavCodec:
             self.stats.dropped[Drop.BAD_PAYLOAD] += 1
             return None
         if isinstance(msg, mavlink.MAVLink_unknown):
+            self._last_drop = Drop.UNKNOWN_MESSAGE
             self.stats.dropped[Drop.UNKNOWN_MESSAGE] += 1
             return None
         self.stats.frames_ok += 1
@@ -242,6 +262,10 @@ def _find_marker(buf: bytearray) -> int:
     if i2 < 0:
         return i1
     return min(i1, i2)
+
+
+def _has_marker(buf: bytearray, start: int, end: int) -> bool:
+    return buf.find(_V2_MARKER, start, end) >= 0 or buf.find(_V1_MARKER, start, end) >= 0
 
 
 def _frame_length(buf: bytearray) -> int | None:
