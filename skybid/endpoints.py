@@ -57,10 +57,10 @@ def parse_endpoint(url: str) -> Endpoint:
     if ":" not in rest:
         raise EndpointError(f"bad endpoint {url!r}: missing ':port' (or ':baud' for serial)")
     head, tail = rest.rsplit(":", 1)
-    try:
-        number = int(tail)
-    except ValueError:
-        raise EndpointError(f"bad endpoint {url!r}: {tail!r} is not a number") from None
+    # Plain ASCII digits only: int() would also take " 14550", "+14550", "14_550" and non-ASCII digits.
+    if not (tail.isascii() and tail.isdigit()):
+        raise EndpointError(f"bad endpoint {url!r}: {tail!r} is not a number")
+    number = int(tail)
     if scheme is Scheme.SERIAL:
         if not head.startswith("/") or number <= 0:
             raise EndpointError(f"bad endpoint {url!r}: expected serial:///dev/ttyX:baud")
