@@ -105,6 +105,7 @@ class _Upload:
     items: list[MissionItem] = field(default_factory=list)
     started_s: float = 0.0
     last_request_s: float = 0.0
+    last_heard_s: float = 0.0  # last message of the upload from the client
 
 
 class MissionServer:
@@ -128,7 +129,8 @@ class MissionServer:
             self._upload = None
             self.missions[mission_type] = []
             return [Ack(MissionResult.ACCEPTED, mission_type, partner), Replaced(mission_type)]
-        self._upload = _Upload(partner, mission_type, count, legacy, started_s=now, last_request_s=now)
+        self._upload = _Upload(partner, mission_type, count, legacy, started_s=now, last_request_s=now,
+                               last_heard_s=now)
         return [RequestItem(0, mission_type, legacy, partner)]
 
     def on_item(self, partner: tuple[int, int], item: MissionItem, now: float, legacy: bool) -> list[Output]:
@@ -138,6 +140,7 @@ class MissionServer:
             return [Ack(MissionResult.OPERATION_CANCELLED if up is None else MissionResult.DENIED,
                         item.mission_type, partner)]
         up.legacy = up.legacy or legacy
+        up.last_heard_s = now
         wanted = len(up.items)
         if item.seq != wanted:
             up.last_request_s = now
@@ -177,7 +180,9 @@ class MissionServer:
         up = self._upload
         if up is None:
             return []
-        if now - up.started_s > ABORT_S and now - up.last_request_s > ABORT_S / 2:
+        # Our own re-requests do not count as progress: abort once the client has been silent for ABORT_S
+        # (PX4's "Operation timeout").
+        if now - up.last_heard_s >= ABORT_S:
             self._upload = None
             return [Ack(MissionResult.OPERATION_CANCELLED, up.mission_type, up.partner)]
         if now - up.last_request_s >= RETRY_S:
