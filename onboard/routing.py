@@ -149,9 +149,13 @@ def _detour_lengths(pa: FloatArray, pb: FloatArray, center: Point3, radius_m: fl
     alpha_b = np.arccos(np.clip(ratio_b, -1.0, 1.0))
     tangent_a = np.sqrt(np.maximum(du_b**2 - safe_r**2, 0.0))
     tangent_b = np.sqrt(np.maximum(dv_b**2 - safe_r**2, 0.0))
-    arc = safe_r * np.maximum(theta - alpha_a - alpha_b, 0.0)
+    wrap = theta - alpha_a - alpha_b
+    arc = safe_r * np.maximum(wrap, 0.0)
     around = tangent_a + tangent_b + arc
-    out: FloatArray = np.where(crosses, np.maximum(around, straight), straight)
+    # The tangent construction needs the arc angle to be positive; when it is not, the segment only grazes the
+    # sphere (e.g. an endpoint exactly on the surface, where `miss < r` can hold by rounding) and is the path.
+    detour = crosses & (wrap > 0.0)
+    out: FloatArray = np.where(detour, np.maximum(around, straight), straight)
     return out
 
 

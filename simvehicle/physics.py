@@ -219,6 +219,41 @@ def _quat_from_euler_s(roll: float, pitch: float, yaw: float) -> tuple[float, fl
 
 
 @_jitable
+def _saturate_acc_s(
+    ax: float, ay: float, az: float, up: float, down: float, tilt_max: float
+) -> tuple[float, float, float]:
+    """control.md §2.4: a_z in [-down, up], then |a_xy| <= (g + a_z) tan(theta_max), direction kept."""
+    az = min(up, max(-down, az))
+    limit = (_G + az) * math.tan(tilt_max)
+    horiz = math.sqrt(ax * ax + ay * ay)
+    if horiz > limit:
+        k = limit / horiz
+        ax *= k
+        ay *= k
+    return ax, ay, az
+
+
+@_jitable
+def _attitude_from_force_s(fx: float, fy: float, fz: float, yaw: float, tilt_max: float) -> tuple[float, float]:
+    """control.md §2.3 inversion f -> (phi_d, theta_d), with f tilted back to the tilt limit if needed."""
+    norm = math.sqrt(fx * fx + fy * fy + fz * fz)
+    if norm < 1e-9:
+        return 0.0, 0.0
+    horiz = math.sqrt(fx * fx + fy * fy)
+    if math.atan2(horiz, fz) > tilt_max:
+        if horiz < 1e-12:  # straight down: no horizontal direction to keep
+            fx, fy, fz = 0.0, 0.0, norm
+        else:
+            scale = norm * math.sin(tilt_max) / horiz
+            fx, fy, fz = fx * scale, fy * scale, norm * math.cos(tilt_max)
+    cy = math.cos(yaw)
+    sy = math.sin(yaw)
+    roll = math.asin(min(1.0, max(-1.0, (fx * sy - fy * cy) / norm)))
+    pitch = math.atan2(fx * cy + fy * sy, fz)
+    return roll, pitch
+
+
+@_jitable
 def _fit_scale(base: float, delta: float, upper: float, scale: float) -> float:
     """Largest k in [0, scale] with base + k delta in [0, upper], for 0 <= base <= upper."""
     if delta > 0.0:
@@ -795,20 +830,7 @@ def attitude_from_specific_force(
         ZYX Euler roll and pitch [rad]. (0, 0) when |f| is (numerically) zero.
     """
     fx, fy, fz = (float(v) for v in np.asarray(f_enu, dtype=np.float64).reshape(3))
-    norm = math.sqrt(fx * fx + fy * fy + fz * fz)
-    if norm < 1e-9:
-        return 0.0, 0.0
-    horiz = math.hypot(fx, fy)
-    if math.atan2(horiz, fz) > tilt_max_rad:
-        if horiz < 1e-12:  # straight down: no horizontal direction to keep
-            fx, fy, fz = 0.0, 0.0, norm
-        else:
-            scale = norm * math.sin(tilt_max_rad) / horiz
-            fx, fy, fz = fx * scale, fy * scale, norm * math.cos(tilt_max_rad)
-    cy, sy = math.cos(yaw_rad), math.sin(yaw_rad)
-    roll = math.asin(min(1.0, max(-1.0, (fx * sy - fy * cy) / norm)))
-    pitch = math.atan2(fx * cy + fy * sy, fz)
-    return roll, pitch
+    return _attitude_from_force_s(fx, fy, fz, yaw_rad, tilt_max_rad)
 
 
 def saturate_acceleration(a_enu: npt.ArrayLike, params: QuadParams) -> FloatArray:
@@ -829,14 +851,9 @@ def saturate_acceleration(a_enu: npt.ArrayLike, params: QuadParams) -> FloatArra
     ndarray, shape (3,)
         Saturated acceleration [m/s^2].
     """
-    a = np.array(a_enu, dtype=np.float64).reshape(3)
-    az = min(params.max_accel_up_m_s2, max(-params.max_accel_down_m_s2, float(a[2])))
-    a[2] = az
-    limit = (_G + az) * math.tan(params.tilt_max_rad)
-    horiz = math.hypot(float(a[0]), float(a[1]))
-    if horiz > limit:
-        a[0:2] *= limit / horiz
-    return a
+    ax, ay, az = (float(v) for v in np.asarray(a_enu, dtype=np.float64).reshape(3))
+    sat = _saturate_acc_s(ax, ay, az, params.max_accel_up_m_s2, params.max_accel_down_m_s2, params.tilt_max_rad)
+    return np.array(sat, dtype=np.float64)
 
 
 def command_from_acceleration(
@@ -959,3 +976,74 @@ def make_command(
 def hover_command(yaw_rad: float = 0.0) -> FloatArray:
     """Command row for hover: level, f = g e3, motors on."""
     return make_command(0.0, 0.0, yaw_rad, (0.0, 0.0, _G), True)
+
+
+# =====================================================================================================
+# Per-tick batch helpers for the world: one compiled call for all vehicles instead of numpy per vehicle.
+# =====================================================================================================
+
+# Demand per vehicle, float64 row of DEMAND_SIZE: what the autopilot asks of the attitude loop this tick.
+D_MODE = 0  # DEMAND_ACCEL, DEMAND_ATTITUDE or DEMAND_IDLE
+D_X = 1  # acceleration a_x [m/s^2] ENU, or roll [rad]
+D_Y = 2  # acceleration a_y, or pitch [rad]
+D_Z = 3  # acceleration a_z, or collective thrust [N]
+D_YAW = 4  # yaw [rad]
+D_MOTORS_ON = 5  # 1.0 / 0.0
+DEMAND_SIZE = 6
+DEMAND_ACCEL = 0.0  # saturate (§2.4), f = a + g e3, invert (§2.3)
+DEMAND_ATTITUDE = 1.0  # explicit attitude and thrust (SET_ATTITUDE_TARGET)
+DEMAND_IDLE = 2.0  # armed on the ground: level, rotors at idle well below hover thrust
+IDLE_SPECIFIC_FORCE_M_S2 = 0.15 * GRAVITY_M_S2
+
+# Attitude readout per vehicle: roll, pitch, yaw [rad] (ZYX, FLU in ENU).
+ATT_SIZE = 3
+
+
+@_jit
+def commands_from_demands(demand: FloatArray, params: FloatArray, cmd: FloatArray) -> None:
+    """Fill the command rows of `advance` from the autopilots' demands, all vehicles in one call."""
+    n = demand.shape[0]
+    for i in range(n):
+        p = params[i]
+        mode = demand[i, D_MODE]
+        yaw = demand[i, D_YAW]
+        if mode == DEMAND_ATTITUDE:
+            roll = demand[i, D_X]
+            pitch = demand[i, D_Y]
+            thrust = demand[i, D_Z]
+            # f = (T/m) R(roll, pitch, yaw) e3
+            cr, sr = math.cos(roll), math.sin(roll)
+            cp, sp = math.cos(pitch), math.sin(pitch)
+            cy, sy = math.cos(yaw), math.sin(yaw)
+            k = thrust / p[P_MASS]
+            fx = k * (cy * sp * cr + sy * sr)
+            fy = k * (sy * sp * cr - cy * sr)
+            fz = k * cp * cr
+        elif mode == DEMAND_IDLE:
+            roll, pitch = 0.0, 0.0
+            fx, fy, fz = 0.0, 0.0, IDLE_SPECIFIC_FORCE_M_S2
+        else:
+            t_max = 4.0 * p[P_THRUST_COEFF] * p[P_ROTOR_MAX] * p[P_ROTOR_MAX]
+            up = 0.85 * t_max / p[P_MASS] * math.cos(p[P_TILT_MAX]) - _G
+            ax, ay, az = _saturate_acc_s(demand[i, D_X], demand[i, D_Y], demand[i, D_Z], up, 0.7 * _G,
+                                         p[P_TILT_MAX])
+            fx, fy, fz = ax, ay, az + _G
+            roll, pitch = _attitude_from_force_s(fx, fy, fz, yaw, p[P_TILT_MAX])
+        cmd[i, CMD_ROLL] = roll
+        cmd[i, CMD_PITCH] = pitch
+        cmd[i, CMD_YAW] = yaw
+        cmd[i, CMD_FX] = fx
+        cmd[i, CMD_FY] = fy
+        cmd[i, CMD_FZ] = fz
+        cmd[i, CMD_MOTORS_ON] = demand[i, D_MOTORS_ON]
+
+
+@_jit
+def read_attitudes(state: FloatArray, att: FloatArray) -> None:
+    """ZYX Euler angles of every vehicle's quaternion into `att` (N, ATT_SIZE)."""
+    for i in range(state.shape[0]):
+        r, p, y = _euler_from_quat_s(state[i, S_QUAT], state[i, S_QUAT + 1], state[i, S_QUAT + 2],
+                                     state[i, S_QUAT + 3])
+        att[i, 0] = r
+        att[i, 1] = p
+        att[i, 2] = y

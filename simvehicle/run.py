@@ -23,6 +23,8 @@ import contextlib
 import functools
 import json
 import logging
+import selectors
+import socket
 import time
 from dataclasses import dataclass, field
 from pathlib import Path
@@ -34,6 +36,7 @@ from simvehicle.world import Collision, World
 log = logging.getLogger(__name__)
 
 MAX_UDP_PEERS = 16
+FAST_POLL_S = 0.05  # lockstep: wall time to poll UDP answers directly before yielding to the event loop
 
 
 @dataclass(slots=True)
@@ -56,6 +59,7 @@ class _UdpEndpoint(asyncio.DatagramProtocol):
         self.server = server
         self.channel = server.open_channel(link_id=0)
         self.transport: asyncio.DatagramTransport | None = None
+        self.sock: socket.socket | None = None  # the raw socket, for the lockstep fast path
         self.peers: dict[tuple[str, int], None] = {}
 
     def connection_made(self, transport: asyncio.BaseTransport) -> None:
@@ -80,9 +84,26 @@ class _UdpEndpoint(asyncio.DatagramProtocol):
 
     def flush(self) -> None:
         out = self.server.take_output(self.channel)
-        if out and self.transport is not None:
+        if out and self.sock is not None:
             for peer in self.peers:
-                self.transport.sendto(out, peer)
+                try:
+                    self.sock.sendto(out, peer)
+                except (BlockingIOError, ConnectionRefusedError):
+                    pass  # a full buffer or a vanished client: telemetry is best effort, as on a radio
+                except OSError as err:
+                    log.debug("udp send to %s failed: %s", peer, err)
+
+    def read_pending(self) -> None:
+        """Read every datagram waiting on the socket (lockstep fast path, outside the event loop)."""
+        assert self.sock is not None
+        while True:
+            try:
+                data, addr = self.sock.recvfrom(65536)
+            except (BlockingIOError, InterruptedError):
+                return
+            except OSError:  # ICMP errors surface here on Linux
+                continue
+            self.datagram_received(data, addr)
 
 
 class _TcpLink:
@@ -121,16 +142,26 @@ class SimRunner:
         self._answer = asyncio.Event()
         self._partner: dict[int, bool] = {s.sysid: False for s in servers}
         self._stop = asyncio.Event()
+        self._selector = selectors.DefaultSelector()
 
     # -- sockets -------------------------------------------------------------------------------------
     async def open(self) -> None:
         loop = asyncio.get_running_loop()
         for i, server in enumerate(self.servers):
             port = self.udp_base_port + i if self.udp_base_port else 0
+            sock = socket.socket(socket.AF_INET, socket.SOCK_DGRAM)
+            try:
+                sock.bind((self.host, port))
+            except OSError:
+                sock.close()
+                raise
+            sock.setblocking(False)
             transport, proto = await loop.create_datagram_endpoint(
-                lambda s=server: _UdpEndpoint(self, s), local_addr=(self.host, port))  # type: ignore[misc]
-            udp_port = transport.get_extra_info("sockname")[1]
+                lambda s=server: _UdpEndpoint(self, s), sock=sock)  # type: ignore[misc]
+            udp_port = sock.getsockname()[1]
             assert isinstance(proto, _UdpEndpoint)
+            proto.sock = sock
+            self._selector.register(sock, selectors.EVENT_READ, proto)
             self.udp.append(proto)
             entry: dict[str, object] = {
                 "sysid": server.sysid, "flavor": server.flavor.value, "udp": f"{self.host}:{udp_port}",
@@ -172,6 +203,7 @@ class SimRunner:
         tmp.replace(path)  # atomic: a reader never sees half a file
 
     async def close(self) -> None:
+        self._selector.close()
         for ep in self.udp:
             if ep.transport is not None:
                 ep.transport.close()
@@ -198,12 +230,28 @@ class SimRunner:
         return [s for s in self.servers
                 if self._partner[s.sysid] and s.answered_ms < s.position_published_ms]
 
+    def _poll_udp(self, deadline: float) -> list[VehicleServer]:
+        """Lockstep fast path: read the UDP sockets directly until every partner answered or a short slice
+        passes. One event-loop round trip per tick costs more than the whole physics step, so answers over
+        UDP are taken here; anything else (TCP partners) falls back to the event loop."""
+        pending = self._waiting_on()
+        slice_end = min(deadline, time.monotonic() + FAST_POLL_S)
+        while pending:
+            remaining = slice_end - time.monotonic()
+            if remaining <= 0:
+                break
+            for key, _ in self._selector.select(remaining):
+                cast(_UdpEndpoint, key.data).read_pending()
+            pending = self._waiting_on()
+        return pending
+
     async def _await_answers(self) -> None:
         pending = self._waiting_on()
         if not pending:
             return
         self.stats.lockstep_waits += 1
         deadline = time.monotonic() + self.grace_s
+        pending = self._poll_udp(deadline)
         while pending:
             self._answer.clear()
             remaining = deadline - time.monotonic()

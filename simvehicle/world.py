@@ -27,7 +27,6 @@ from skybid.flavors import Flavor
 from skybid.frames import GeoOrigin
 
 Vec3 = tuple[float, float, float]
-G_M_S2 = 9.81
 
 
 @dataclass(frozen=True, slots=True)
@@ -176,13 +175,18 @@ class World:
         for i, v in enumerate(self.vehicles):
             self._state[i] = physics.make_state(v.spec.home_enu_m, q_wxyz=physics.quat_from_euler(0, 0, v.spec.yaw_rad))
             self._filt[i] = physics.level_filter(v.spec.yaw_rad)
-        self._prev_vel = self._state[:, physics.VEL].copy()
+        self._demand = np.zeros((n, physics.DEMAND_SIZE))
+        self._att = np.zeros((n, physics.ATT_SIZE))
+        self._out[:, physics.OUT_ON_GROUND] = 1.0  # everyone starts resting on the ground
+        self._prev_vel: list[Vec3] = [(0.0, 0.0, 0.0)] * n
         self.tick_count = 0
         self.collisions: list[Collision] = []
         self._in_contact: set[tuple[CollisionKind, int, int]] = set()
-        self._on_ground = np.ones(n, dtype=bool)
-        for v in self.vehicles:
-            v.telemetry = self._telemetry(v.index, (0.0, 0.0, 0.0), 0.0)
+        self._radii = np.array([v.spec.radius_m for v in self.vehicles])
+        self._obstacle_centers = np.array([ob.center_enu_m for ob in config.obstacles]).reshape(-1, 3)
+        self._obstacle_radii = np.array([ob.radius_m for ob in config.obstacles])
+        physics.read_attitudes(self._state, self._att)
+        self._publish_telemetry()
 
     @property
     def t_s(self) -> float:
@@ -195,42 +199,63 @@ class World:
     def step(self) -> list[Collision]:
         """Advance one control tick; return the collisions that began during it."""
         now = self.t_s
+        demand = self._demand
         for v in self.vehicles:
-            assert v.telemetry is not None
             tel = v.telemetry
+            assert tel is not None
             sensed = SensedState(tel.pos_enu_m, tel.vel_enu_m_s, tel.roll_rad, tel.pitch_rad, tel.yaw_rad,
                                  tel.on_ground, v.charge_used_ah)
-            cmd = v.autopilot.update(now, sensed)
-            self._cmd[v.index] = self._command_row(v, cmd)
+            demand[v.index] = self._demand_row(v, v.autopilot.update(now, sensed))
+        physics.commands_from_demands(demand, self._params, self._cmd)
         physics.advance(self._state, self._filt, self._cmd, self._params, self._ground,
                         self.config.dt_s, self.config.steps_per_tick, self._out)
+        physics.read_attitudes(self._state, self._att)
         self.tick_count += 1
-        tick = self.config.tick_s
-        vel = self._state[:, physics.VEL]
-        acc = (vel - self._prev_vel) / tick
-        self._prev_vel = vel.copy()
-        for v in self.vehicles:
-            i = v.index
-            v.charge_used_ah += float(self._out[i, physics.OUT_CHARGE_AH])
-            self._battery(v, tick)
-            self._on_ground[i] = bool(self._out[i, physics.OUT_ON_GROUND] > 0.5)
-            v.telemetry = self._telemetry(i, (float(acc[i, 0]), float(acc[i, 1]), float(acc[i, 2])),
-                                          float(self._out[i, physics.OUT_CURRENT_A]))
+        self._publish_telemetry()
         return self._collisions()
 
-    def _command_row(self, v: SimVehicle, cmd: InnerCommand) -> np.ndarray:
-        quad = v.spec.quad
-        on = cmd.motors_on and not v.depleted and not v.motors_killed
-        if cmd.attitude is not None:
-            att = cmd.attitude
-            thrust = max(0.0, min(1.0, att.thrust_frac)) * quad.max_thrust_n
-            r = physics.rotation_matrix_from_euler(att.roll_rad, att.pitch_rad, att.yaw_rad)
-            f = r[:, 2] * (thrust / quad.mass_kg)
-            return physics.make_command(att.roll_rad, att.pitch_rad, att.yaw_rad, f, on)
+    def _demand_row(self, v: SimVehicle, cmd: InnerCommand) -> tuple[float, float, float, float, float, float]:
+        on = 1.0 if cmd.motors_on and not v.depleted and not v.motors_killed else 0.0
+        att = cmd.attitude
+        if att is not None:
+            thrust = max(0.0, min(1.0, att.thrust_frac)) * v.spec.quad.max_thrust_n
+            return (physics.DEMAND_ATTITUDE, att.roll_rad, att.pitch_rad, thrust, att.yaw_rad, on)
         if cmd.idle:
-            # Armed on the ground: rotors at idle, well below hover thrust.
-            return physics.make_command(0.0, 0.0, cmd.yaw_rad, (0.0, 0.0, 0.15 * G_M_S2), on)
-        return physics.command_from_acceleration(cmd.acc_enu_m_s2, cmd.yaw_rad, quad, on)
+            return (physics.DEMAND_IDLE, 0.0, 0.0, 0.0, cmd.yaw_rad, on)
+        a = cmd.acc_enu_m_s2
+        return (physics.DEMAND_ACCEL, a[0], a[1], a[2], cmd.yaw_rad, on)
+
+    def _publish_telemetry(self) -> None:
+        # One conversion of each array to Python floats per tick (tolist is C speed), then plain tuples.
+        tick = self.config.tick_s
+        states = self._state.tolist()
+        atts = self._att.tolist()
+        outs = self._out.tolist()
+        prev = self._prev_vel
+        t_s = self.t_s
+        for v in self.vehicles:
+            i = v.index
+            s, out = states[i], outs[i]
+            v.charge_used_ah += out[physics.OUT_CHARGE_AH]
+            self._battery(v, tick)
+            pv = prev[i]
+            vel = (s[3], s[4], s[5])
+            roll, pitch, yaw = atts[i]
+            v.telemetry = Telemetry(
+                t_s=t_s,
+                pos_enu_m=(s[0], s[1], s[2]),
+                vel_enu_m_s=vel,
+                acc_enu_m_s2=((vel[0] - pv[0]) / tick, (vel[1] - pv[1]) / tick, (vel[2] - pv[2]) / tick),
+                roll_rad=roll, pitch_rad=pitch, yaw_rad=yaw,
+                rates_flu_rad_s=(s[10], s[11], s[12]),
+                on_ground=out[physics.OUT_ON_GROUND] > 0.5,
+                current_a=out[physics.OUT_CURRENT_A],
+                charge_used_ah=v.charge_used_ah,
+                capacity_ah=v.spec.battery_capacity_ah,
+                depleted=v.depleted,
+                thrust_n=out[physics.OUT_THRUST_N],
+            )
+            prev[i] = vel
 
     def _battery(self, v: SimVehicle, tick_s: float) -> None:
         cap = v.spec.battery_capacity_ah
@@ -248,25 +273,6 @@ class World:
                 v.autopilot.reset_battery()
                 v.autopilot.events.append(StatusText(Severity.INFO, "Battery charged"))
 
-    def _telemetry(self, i: int, acc: Vec3, current_a: float) -> Telemetry:
-        s = self._state[i]
-        v = self.vehicles[i]
-        roll, pitch, yaw = physics.euler_from_quat(s[physics.QUAT])
-        return Telemetry(
-            t_s=self.t_s,
-            pos_enu_m=(float(s[0]), float(s[1]), float(s[2])),
-            vel_enu_m_s=(float(s[3]), float(s[4]), float(s[5])),
-            acc_enu_m_s2=acc,
-            roll_rad=roll, pitch_rad=pitch, yaw_rad=yaw,
-            rates_flu_rad_s=(float(s[10]), float(s[11]), float(s[12])),
-            on_ground=bool(self._out[i, physics.OUT_ON_GROUND] > 0.5) if self.tick_count else True,
-            current_a=current_a,
-            charge_used_ah=v.charge_used_ah,
-            capacity_ah=v.spec.battery_capacity_ah,
-            depleted=v.depleted,
-            thrust_n=float(self._out[i, physics.OUT_THRUST_N]),
-        )
-
     def _collisions(self) -> list[Collision]:
         now = self.t_s
         new: list[Collision] = []
@@ -279,20 +285,21 @@ class World:
             if key not in self._in_contact:
                 new.append(Collision(now, kind, sysid, other, value))
 
-        for v in self.vehicles:
-            i = v.index
-            r = v.spec.radius_m
-            for j, ob in enumerate(self.config.obstacles):
-                depth = r + ob.radius_m - math.dist(pos[i], ob.center_enu_m)
-                if depth > 0:
-                    hit(CollisionKind.OBSTACLE, v.sysid, j, depth)
-            impact = float(self._out[i, physics.OUT_IMPACT_SPEED_M_S])
-            if impact > self.config.ground_impact_m_s:
-                hit(CollisionKind.GROUND, v.sysid, -1, impact)
-            for w in self.vehicles[i + 1:]:
-                depth = r + w.spec.radius_m - math.dist(pos[i], pos[w.index])
-                if depth > 0:
-                    hit(CollisionKind.VEHICLE, v.sysid, w.sysid, depth)
+        vehicles = self.vehicles
+        if self.config.obstacles:
+            centers = self._obstacle_centers
+            depth = self._radii[:, None] + self._obstacle_radii[None, :] - np.sqrt(
+                ((pos[:, None, :] - centers[None, :, :]) ** 2).sum(axis=2))
+            for i, j in zip(*np.nonzero(depth > 0), strict=True):
+                hit(CollisionKind.OBSTACLE, vehicles[i].sysid, int(j), float(depth[i, j]))
+        impacts = self._out[:, physics.OUT_IMPACT_SPEED_M_S]
+        for i in np.nonzero(impacts > self.config.ground_impact_m_s)[0]:
+            hit(CollisionKind.GROUND, vehicles[i].sysid, -1, float(impacts[i]))
+        if len(vehicles) > 1:
+            gap = self._radii[:, None] + self._radii[None, :] - np.sqrt(
+                ((pos[:, None, :] - pos[None, :, :]) ** 2).sum(axis=2))
+            for i, j in zip(*np.nonzero(np.triu(gap, 1) > 0), strict=True):
+                hit(CollisionKind.VEHICLE, vehicles[i].sysid, vehicles[j].sysid, float(gap[i, j]))
         # A ground impact is an instant, not a contact; keep only lasting contacts for edge detection.
         self._in_contact = {k for k in contact if k[0] is not CollisionKind.GROUND}
         for c in new:

@@ -388,7 +388,9 @@ angles = st.floats(-math.pi, math.pi, allow_nan=False)
 def test_euler_quat_round_trip(roll: float, pitch: float, yaw: float) -> None:
     q = ph.quat_from_euler(roll, pitch, yaw)
     assert_allclose(np.linalg.norm(q), 1.0, atol=1e-14)
-    assert_allclose(ph.euler_from_quat(q), (roll, pitch, yaw), atol=1e-9)
+    got = np.array(ph.euler_from_quat(q))
+    # yaw = -pi and +pi are the same heading: compare angles on the circle.
+    assert_allclose(np.angle(np.exp(1j * (got - (roll, pitch, yaw)))), 0.0, atol=1e-9)
     assert_allclose(ph.rotation_matrix_from_quat(q), ph.rotation_matrix_from_euler(roll, pitch, yaw), atol=1e-14)
 
 
