@@ -22,17 +22,18 @@ from pathlib import Path
 HERE = Path(__file__).resolve().parent
 
 
-def lockstep_rtf(n: int, sim_seconds: float, controllers: int = 1) -> dict[str, float]:
+def lockstep_rtf(n: int, sim_seconds: float, spin_us: float) -> dict[str, float]:
     with tempfile.TemporaryDirectory() as tmp:
         ports = Path(tmp) / "ports.json"
         world = subprocess.Popen([sys.executable, "-m", "simvehicle", "--vehicles", str(n), "--port", "0",
                                   "--ports-file", str(ports), "--speed", "max", "--prearm-delay", "2",
-                                  "--log-level", "WARNING"])
+                                  "--log-level", "WARNING", "--spin-us", str(spin_us)])
         try:
             while not ports.exists():
                 time.sleep(0.02)
             out = subprocess.run([sys.executable, str(HERE / "lockstep_controller.py"), str(ports),
-                                  "--sim-seconds", str(sim_seconds)], capture_output=True, text=True, check=True,
+                                  "--sim-seconds", str(sim_seconds), "--spin-us", str(3 * spin_us)],
+                                 capture_output=True, text=True, check=True,
                                  env={**os.environ, "PYTHONPATH": str(HERE.parent)})
             return dict(json.loads(out.stdout.strip().splitlines()[-1]))
         finally:
@@ -63,11 +64,14 @@ def main() -> None:
     ap.add_argument("--realtime-seconds", type=float, default=20.0)
     args = ap.parse_args()
     print(f"machine: {platform.node()} {platform.machine()}, {os.cpu_count()} CPUs, Python {platform.python_version()}")
-    print("\n| vehicles | sim s | wall s | real-time factor (lockstep, 100 Hz external controller) |")
-    print("|---|---|---|---|")
+    print("\nReal-time factor in lockstep, one external controller process answering every vehicle at 100 Hz.")
+    print("'sleep': both sides block in select between ticks; 'spin': both busy-poll briefly first.\n")
+    print("| vehicles | sleep | spin |")
+    print("|---|---|---|")
     for n in args.vehicles:
-        r = lockstep_rtf(n, args.sim_seconds)
-        print(f"| {n} | {r['sim_s']:.1f} | {r['wall_s']:.2f} | {r['rtf']:.1f}x |", flush=True)
+        slept = lockstep_rtf(n, args.sim_seconds, 0.0)
+        spun = lockstep_rtf(n, args.sim_seconds, 300.0)
+        print(f"| {n} | {slept['rtf']:.1f}x | {spun['rtf']:.1f}x |", flush=True)
     rt = realtime_keeping(args.realtime_vehicles, args.realtime_seconds)
     print(f"\nreal-time mode, {args.realtime_vehicles} vehicles, {args.realtime_seconds:.0f} s: {rt:.3f}x")
 

@@ -22,8 +22,10 @@ def main() -> None:
     ap = argparse.ArgumentParser()
     ap.add_argument("ports_file")
     ap.add_argument("--sim-seconds", type=float, default=30.0)
+    ap.add_argument("--spin-us", type=float, default=0.0, help="busy-poll this long before sleeping in select")
     args = ap.parse_args()
-    vehicles = json.load(open(args.ports_file))["vehicles"]
+    with open(args.ports_file) as f:
+        vehicles = json.load(f)["vehicles"]
     sel = selectors.DefaultSelector()
     links = []
     for v in vehicles:
@@ -40,8 +42,13 @@ def main() -> None:
         links.append(link)
     wall0 = None
     done = 0
+    spin_s = args.spin_us * 1e-6
+    last_rx = time.perf_counter()
     while done < len(links):
-        for key, _ in sel.select(timeout=5.0):
+        events = sel.select(timeout=0.0 if time.perf_counter() - last_rx < spin_s else 5.0)
+        if events:
+            last_rx = time.perf_counter()
+        for key, _ in events:
             link = key.data
             s, codec = link["sock"], link["codec"]
             while True:
@@ -54,8 +61,9 @@ def main() -> None:
                         continue
                     t = m.time_boot_ms
                     if not link["armed"] and t >= 2100:
-                        s.send(codec.encode(codec.mav.command_long_encode(link["sysid"], 1, 400, 0, 1, 0, 0, 0, 0, 0, 0)))
-                        s.send(codec.encode(codec.mav.command_long_encode(link["sysid"], 1, 176, 0, 129, 6, 0, 0, 0, 0, 0)))
+                        sysid = link["sysid"]
+                        s.send(codec.encode(codec.mav.command_long_encode(sysid, 1, 400, 0, 1, 0, 0, 0, 0, 0, 0)))
+                        s.send(codec.encode(codec.mav.command_long_encode(sysid, 1, 176, 0, 129, 6, 0, 0, 0, 0, 0)))
                         link["armed"] = True
                         link["t0"] = t
                         if wall0 is None:

@@ -7,6 +7,7 @@ import asyncio
 import contextlib
 import logging
 import math
+import os
 import signal
 import sys
 import time
@@ -65,6 +66,18 @@ def _param(text: str) -> tuple[str, float]:
         raise argparse.ArgumentTypeError(f"expected NAME=VALUE, got {text!r}") from None
 
 
+def _spin(text: str) -> float | None:
+    if text == "auto":
+        return None
+    try:
+        value = float(text)
+    except ValueError:
+        raise argparse.ArgumentTypeError(f"expected microseconds or 'auto', got {text!r}") from None
+    if not 0 <= value <= 100_000:
+        raise argparse.ArgumentTypeError(f"spin must be 0..100000 us, got {text!r}")
+    return value
+
+
 def _port(text: str) -> int:
     try:
         value = int(text)
@@ -103,6 +116,9 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
                    help="drop (and count) unsigned and wrongly signed frames")
     p.add_argument("--grace", type=float, default=0.5, metavar="S",
                    help="lockstep: wall seconds to wait for a setpoint answer (default 0.5)")
+    p.add_argument("--spin-us", type=_spin, default=None, metavar="US|auto",
+                   help="lockstep: busy-poll this long for an answer before sleeping (default auto: 300 when "
+                        "there are spare cores for the clients, else 0)")
     p.add_argument("--log-level", default="INFO", choices=["DEBUG", "INFO", "WARNING", "ERROR"])
 
 
@@ -149,8 +165,12 @@ async def _run(args: argparse.Namespace, config: WorldConfig, signing: dict[int,
     servers = [VehicleServer(v, config.origin, signing.get(v.sysid), epoch_unix_s=time.time())
                for v in world.vehicles]
     tcp = args.tcp_port if args.tcp else None
+    spin_us = args.spin_us
+    if spin_us is None:
+        # Spinning only pays when every client process can have a core of its own while the world spins.
+        spin_us = 300.0 if len(servers) + 1 <= (os.cpu_count() or 1) else 0.0
     runner = SimRunner(world, servers, args.speed, host=args.host, udp_base_port=args.port, tcp_base_port=tcp,
-                       grace_s=args.grace)
+                       grace_s=args.grace, spin_s=spin_us * 1e-6)
     try:
         await runner.open()
     except OSError as err:

@@ -124,7 +124,7 @@ class SimRunner:
 
     def __init__(self, world: World, servers: list[VehicleServer], speed: float | None, *,
                  host: str = "127.0.0.1", udp_base_port: int = 14540, tcp_base_port: int | None = None,
-                 grace_s: float = 0.5) -> None:
+                 grace_s: float = 0.5, spin_s: float = 0.0) -> None:
         if speed is not None and not speed > 0:
             raise ValueError(f"speed must be positive or None (lockstep), got {speed}")
         self.world = world
@@ -134,6 +134,7 @@ class SimRunner:
         self.udp_base_port = udp_base_port
         self.tcp_base_port = tcp_base_port
         self.grace_s = grace_s
+        self.spin_s = spin_s
         self.stats = RunStats()
         self.udp: list[_UdpEndpoint] = []
         self.tcp_links: list[_TcpLink] = []
@@ -156,7 +157,7 @@ class SimRunner:
                 sock.close()
                 raise
             sock.setblocking(False)
-            transport, proto = await loop.create_datagram_endpoint(
+            _transport, proto = await loop.create_datagram_endpoint(
                 lambda s=server: _UdpEndpoint(self, s), sock=sock)  # type: ignore[misc]
             udp_port = sock.getsockname()[1]
             assert isinstance(proto, _UdpEndpoint)
@@ -235,12 +236,17 @@ class SimRunner:
         passes. One event-loop round trip per tick costs more than the whole physics step, so answers over
         UDP are taken here; anything else (TCP partners) falls back to the event loop."""
         pending = self._waiting_on()
-        slice_end = min(deadline, time.monotonic() + FAST_POLL_S)
+        now = time.monotonic()
+        slice_end = min(deadline, now + FAST_POLL_S)
+        spin_end = now + self.spin_s
         while pending:
-            remaining = slice_end - time.monotonic()
+            now = time.monotonic()
+            remaining = slice_end - now
             if remaining <= 0:
                 break
-            for key, _ in self._selector.select(remaining):
+            # Spin briefly before sleeping: a vCPU that halts and wakes up every tick pays more than the tick.
+            timeout = 0.0 if now < spin_end else remaining
+            for key, _ in self._selector.select(timeout):
                 cast(_UdpEndpoint, key.data).read_pending()
             pending = self._waiting_on()
         return pending
