@@ -252,7 +252,11 @@ class Autopilot:
         elif mode is FlightMode.LAND:
             self._hold_point = here
         elif mode is FlightMode.OFFBOARD and self.flavor is Flavor.ARDUPILOT:
+            # GUIDED starts by holding here; setpoints sent before (outside GUIDED, or in an earlier GUIDED
+            # session) are not acted on, as on ArduPilot.
             self._hold_point = here
+            self.latest_setpoint = None
+            self.latest_attitude = None
             self._ap_brake_stopped = False
             if not self.in_air:
                 self._guided_takeoff_done = False
@@ -357,7 +361,8 @@ class Autopilot:
             self._say(Severity.CRITICAL, "Mission rejected: no mission available")
             return MavResult.DENIED if self.flavor is Flavor.PX4 else MavResult.FAILED
         if mode is FlightMode.MISSION and self.mode is not FlightMode.MISSION:
-            self._mission = _Mission(current=self._mission.current if not self._mission.finished else 0)
+            restart = self._first_flown_seq()  # a finished mission starts over (ArduPilot: at item 1)
+            self._mission = _Mission(current=self._mission.current if not self._mission.finished else restart)
         self._set_mode(mode, now)
         return MavResult.ACCEPTED
 
@@ -396,8 +401,9 @@ class Autopilot:
             self._set_mode(FlightMode.HOLD, 0.0)
 
     def _first_flown_seq(self) -> int:
-        # ArduPilot keeps home in item 0 and starts AUTO at item 1.
-        return 1 if self.flavor is Flavor.ARDUPILOT and len(self.mission_items) > 1 else 0
+        # ArduPilot keeps home in item 0 and starts AUTO at item 1; a mission of only item 0 is no mission
+        # (MAVSDK's clear_mission() uploads exactly that).
+        return 1 if self.flavor is Flavor.ARDUPILOT else 0
 
     def _flyable_items(self) -> bool:
         return len(self.mission_items) > self._first_flown_seq()
@@ -716,7 +722,10 @@ class Autopilot:
             mode = {1: FlightMode.HOLD, 2: FlightMode.RTL, 3: FlightMode.LAND}.get(action)
         else:
             action, timeout = int(self.params.get("FS_GCS_ENABLE")), self.params.get("FS_GCS_TIMEOUT")
-            mode = {1: FlightMode.RTL, 2: FlightMode.RTL, 3: FlightMode.RTL, 5: FlightMode.LAND}.get(action)
+            # 3 SmartRTL-or-RTL, 4 SmartRTL-or-Land, 6 DO_LAND_START-or-RTL: no SmartRTL or landing
+            # sequence is simulated, so these take their fallbacks.
+            mode = {1: FlightMode.RTL, 2: FlightMode.RTL, 3: FlightMode.RTL, 4: FlightMode.LAND,
+                    5: FlightMode.LAND, 6: FlightMode.RTL}.get(action)
             if action == 2 and self.mode is FlightMode.MISSION:
                 mode = None
         if now - self.last_gcs_heartbeat_s < timeout:
@@ -759,8 +768,11 @@ class Autopilot:
                 self._say(Severity.CRITICAL, f"Battery 1 is {'low' if attr == 'low_done' else 'critical'} "
                           f"{remaining_mah:.0f}mAh")
                 act = int(p.get(act_name))
-                if self.in_air and act in (1, 2, 3):
-                    self._set_mode(FlightMode.LAND if act == 1 else FlightMode.RTL, now)
+                # BATT_FS_*_ACT: 1 Land, 2 RTL, 3 SmartRTL-or-RTL, 4 SmartRTL-or-Land, 6 DO_LAND_START-or-RTL.
+                mode = {1: FlightMode.LAND, 2: FlightMode.RTL, 3: FlightMode.RTL, 4: FlightMode.LAND,
+                        6: FlightMode.RTL}.get(act)
+                if self.in_air and mode is not None:
+                    self._set_mode(mode, now)
 
     def reset_battery(self) -> None:
         """After a recharge or battery swap: the failsafe levels re-arm."""
