@@ -91,7 +91,8 @@ def _port(text: str) -> int:
 def add_arguments(p: argparse.ArgumentParser) -> None:
     src = p.add_mutually_exclusive_group()
     src.add_argument("--vehicles", type=int, default=None, metavar="N", help="number of vehicles (default 1)")
-    src.add_argument("--scenario", type=Path, metavar="FILE", help="scenario TOML: its [world] and [[drones]]")
+    src.add_argument("--scenario", metavar="NAME|FILE",
+                     help="built-in scenario or TOML file: its [world] and [[drones]]")
     p.add_argument("--flavor", type=_flavors, default=[Flavor.PX4], metavar="px4|ardupilot[,...]",
                    help="autopilot flavour, one for all or one per vehicle (default px4)")
     p.add_argument("--speed", type=_speed, default=1.0, metavar="K|max",

@@ -196,4 +196,4 @@ def test_bad_scenario_file_names_file_and_key(tmp_path: Path) -> None:
     bad.write_text('[world]\nwind = 3\n[[drones]]\nid = 1\n')
     proc = subprocess.run([sys.executable, "-m", "simvehicle", "--scenario", str(bad)], capture_output=True,
                           text=True, timeout=60)
-    assert proc.returncode == 2 and "unknown key world.wind" in proc.stderr, proc.stderr
+    assert proc.returncode == 2 and "world.wind: unknown key" in proc.stderr, proc.stderr

@@ -1,0 +1,437 @@
+"""Scenario files: one TOML document describes a world, its drones and their mission.
+
+The simulator reads ``[world]`` and ``[[drones]]``, the onboard module ``[mission]`` and its own drone, the
+launcher all of it, so the schema and its validation live here, once. Every problem is reported as one
+`ScenarioError` naming the file, the key and what is wrong. Coordinates are the local ENU frame in metres,
+z up, origin at ``world.origin``; the ground is the plane z = 0.
+
+Built-in scenarios are the ``*.toml`` files in the repository's ``scenarios/`` folder; ``load_scenario``
+accepts a built-in name or a path.
+"""
+
+from __future__ import annotations
+
+import enum
+import math
+import tomllib
+from dataclasses import dataclass, field, replace
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+
+from skybid.flavors import Flavor
+from skybid.frames import GeoOrigin
+
+Vec3 = tuple[float, float, float]
+G_M_S2 = 9.81
+SCENARIO_DIR = Path(__file__).resolve().parent.parent / "scenarios"
+
+
+class ScenarioError(ValueError):
+    """A scenario that cannot be used; the message names the file, the key and the problem."""
+
+
+class MissionKind(enum.Enum):
+    WAYPOINTS = "waypoints"  # visit each waypoint once (the monitoring mission)
+    CIRCLE = "circle"  # track a circle (the paper's S1/S2 control scenarios)
+
+
+class Allocator(enum.Enum):
+    AUCTION = "auction"
+    CHAOS_BID = "chaos-bid"
+
+
+class ControllerKind(enum.Enum):
+    CLBF = "clbf"
+    PID_BF = "pid-bf"
+    GRID = "grid"
+
+
+@dataclass(frozen=True, slots=True)
+class Obstacle:
+    center_enu_m: Vec3
+    radius_m: float
+
+
+@dataclass(frozen=True, slots=True)
+class BatteryModel:
+    """The fitted rotor current model I = c·T^e per motor (control.md §1.3), for planning estimates."""
+
+    current_coeff_a: float = 0.611
+    current_exp: float = 1.385
+
+    def hover_current_a(self, mass_kg: float) -> float:
+        return float(4.0 * self.current_coeff_a * (mass_kg * G_M_S2 / 4.0) ** self.current_exp)
+
+
+@dataclass(frozen=True, slots=True)
+class DroneSpec:
+    drone_id: int
+    base_enu_m: Vec3
+    flavor: Flavor = Flavor.PX4
+    mass_kg: float = 0.65
+    battery_capacity_ah: float = 2.0
+    battery_reserve_frac: float = 0.1
+    initial_soc_frac: float = 1.0
+    charge_time_s: float = 0.0  # 0: no charging pad at the base
+    collision_radius_m: float | None = None  # None: the airframe's radius; 0: a point mass
+    prearm_delay_s: float | None = None
+    params: tuple[tuple[str, float], ...] = ()
+    yaw_deg: float = 0.0
+
+
+@dataclass(frozen=True, slots=True)
+class Waypoint:
+    waypoint_id: int
+    pos_enu_m: Vec3
+
+
+@dataclass(frozen=True, slots=True)
+class CircleSpec:
+    center_enu_m: Vec3 = (0.0, 0.0, 10.0)
+    radius_m: float = 5.0
+    period_s: float = 20.0
+    start_enu_m: Vec3 = (0.0, 0.0, 5.0)  # where tracking starts (7.07 m from the reference at t = 0)
+    duration_s: float = 40.0
+
+
+@dataclass(frozen=True, slots=True)
+class MissionSpec:
+    kind: MissionKind = MissionKind.WAYPOINTS
+    waypoints: tuple[Waypoint, ...] = ()
+    circle: CircleSpec | None = None
+    visit_radius_m: float = 0.5
+    allocator: Allocator = Allocator.AUCTION
+    controller: ControllerKind = ControllerKind.CLBF
+    cruise_speed_m_s: float = 3.04
+    takeoff_alt_m: float = 10.0
+    return_to_base: bool = True
+    rebid: bool = True
+    recharge_time_s: float = 20.0
+    safety_margin_m: float = 0.2  # δ of control.md §3.1
+    vehicle_radius_m: float = 0.0  # r_q used by the barriers (0 = the paper's point mass)
+    separation_m: float = 1.0  # D_s between drones
+    time_limit_s: float = 600.0
+
+
+@dataclass(frozen=True, slots=True)
+class Scenario:
+    name: str
+    description: str
+    seed: int
+    origin: GeoOrigin
+    obstacles: tuple[Obstacle, ...]
+    drones: tuple[DroneSpec, ...]
+    mission: MissionSpec
+    battery_model: BatteryModel = field(default_factory=BatteryModel)
+    source: str = "<memory>"
+    bridge: bool = False
+    tables: tuple[str, ...] = ()  # other top-level tables present (faults ...), for their owners
+
+    def drone(self, drone_id: int) -> DroneSpec:
+        for d in self.drones:
+            if d.drone_id == drone_id:
+                return d
+        raise KeyError(drone_id)
+
+    def with_mission(self, **changes: Any) -> Scenario:
+        return replace(self, mission=replace(self.mission, **changes))
+
+
+# -- reading ---------------------------------------------------------------------------------------------
+
+_TOP = {"name", "description", "seed", "world", "drones", "mission", "battery_model", "bridge", "faults"}
+_WORLD = {"origin", "obstacles"}
+_DRONE = {"id", "base", "flavor", "mass_kg", "battery_capacity_ah", "battery_reserve_frac", "initial_soc",
+          "charge_time_s", "collision_radius_m", "prearm_delay_s", "params", "yaw_deg"}
+_MISSION = {"kind", "waypoints", "random_waypoints", "circle", "visit_radius_m", "allocator", "controller",
+            "cruise_speed_m_s", "takeoff_alt_m", "return_to_base", "rebid", "recharge_time_s", "safety_margin_m",
+            "vehicle_radius_m", "separation_m", "time_limit_s"}
+_CIRCLE = {"center", "radius_m", "period_s", "start", "duration_s"}
+_RANDOM = {"count", "x_m", "y_m", "z_m", "first_id", "min_spacing_m"}
+
+
+class _Reader:
+    def __init__(self, source: str) -> None:
+        self.source = source
+
+    def fail(self, key: str, problem: str) -> ScenarioError:
+        return ScenarioError(f"{self.source}: {key}: {problem}")
+
+    def table(self, value: Any, key: str, allowed: set[str]) -> dict[str, Any]:
+        if not isinstance(value, dict):
+            raise self.fail(key, f"expected a table, got {type(value).__name__}")
+        for k in value:
+            if k not in allowed:
+                raise self.fail(f"{key}.{k}" if key else k, f"unknown key (known: {', '.join(sorted(allowed))})")
+        return value
+
+    def number(self, t: dict[str, Any], key: str, where: str, default: float | None = None, *,
+               positive: bool = False, non_negative: bool = False, upper: float | None = None) -> float:
+        if key not in t:
+            if default is None:
+                raise self.fail(f"{where}.{key}", "missing")
+            return default
+        v = t[key]
+        if isinstance(v, bool) or not isinstance(v, int | float) or not math.isfinite(v):
+            raise self.fail(f"{where}.{key}", f"expected a number, got {v!r}")
+        if positive and not v > 0:
+            raise self.fail(f"{where}.{key}", f"must be > 0, got {v!r}")
+        if non_negative and v < 0:
+            raise self.fail(f"{where}.{key}", f"must be >= 0, got {v!r}")
+        if upper is not None and v > upper:
+            raise self.fail(f"{where}.{key}", f"must be <= {upper}, got {v!r}")
+        return float(v)
+
+    def integer(self, t: dict[str, Any], key: str, where: str, default: int | None = None) -> int:
+        if key not in t:
+            if default is None:
+                raise self.fail(f"{where}.{key}", "missing")
+            return default
+        v = t[key]
+        if isinstance(v, bool) or not isinstance(v, int):
+            raise self.fail(f"{where}.{key}", f"expected an integer, got {v!r}")
+        return v
+
+    def boolean(self, t: dict[str, Any], key: str, where: str, default: bool) -> bool:
+        v = t.get(key, default)
+        if not isinstance(v, bool):
+            raise self.fail(f"{where}.{key}", f"expected true or false, got {v!r}")
+        return v
+
+    def vec3(self, v: Any, key: str) -> Vec3:
+        if (not isinstance(v, list) or len(v) != 3
+                or not all(isinstance(x, int | float) and not isinstance(x, bool) and math.isfinite(x) for x in v)):
+            raise self.fail(key, f"expected [x, y, z] in metres, got {v!r}")
+        return (float(v[0]), float(v[1]), float(v[2]))
+
+    def choice(self, t: dict[str, Any], key: str, where: str, enum_type: type[enum.Enum], default: enum.Enum) -> Any:
+        if key not in t:
+            return default
+        try:
+            return enum_type(t[key])
+        except ValueError:
+            options = ", ".join(repr(e.value) for e in enum_type)
+            raise self.fail(f"{where}.{key}", f"expected one of {options}, got {t[key]!r}") from None
+
+    def range2(self, v: Any, key: str) -> tuple[float, float]:
+        if (not isinstance(v, list) or len(v) != 2 or not all(isinstance(x, int | float) for x in v)
+                or not v[0] <= v[1]):
+            raise self.fail(key, f"expected [low, high] in metres, got {v!r}")
+        return float(v[0]), float(v[1])
+
+
+def scenario_from_dict(doc: dict[str, Any], source: str = "<memory>", name: str | None = None) -> Scenario:
+    """Validate a parsed TOML document; raise `ScenarioError` on the first problem."""
+    r = _Reader(source)
+    r.table(doc, "", _TOP)
+    seed = r.integer(doc, "seed", "scenario", 0)
+    world = r.table(doc.get("world", {}), "world", _WORLD)
+    origin = GeoOrigin()
+    if "origin" in world:
+        o = r.table(world["origin"], "world.origin", {"lat_deg", "lon_deg", "alt_amsl_m"})
+        origin = GeoOrigin(r.number(o, "lat_deg", "world.origin", origin.lat_deg),
+                           r.number(o, "lon_deg", "world.origin", origin.lon_deg),
+                           r.number(o, "alt_amsl_m", "world.origin", origin.alt_amsl_m))
+        if not (-90 <= origin.lat_deg <= 90 and -180 <= origin.lon_deg <= 180):
+            raise r.fail("world.origin", "latitude/longitude out of range")
+    obstacles = []
+    raw_obstacles = world.get("obstacles", [])
+    if not isinstance(raw_obstacles, list):
+        raise r.fail("world.obstacles", "expected an array of tables")
+    for i, ob in enumerate(raw_obstacles):
+        where = f"world.obstacles[{i}]"
+        t = r.table(ob, where, {"center", "radius_m"})
+        if "center" not in t:
+            raise r.fail(f"{where}.center", "missing")
+        obstacles.append(Obstacle(r.vec3(t["center"], f"{where}.center"),
+                                  r.number(t, "radius_m", where, positive=True)))
+
+    raw_drones = doc.get("drones")
+    if not isinstance(raw_drones, list) or not raw_drones:
+        raise r.fail("drones", "needs at least one [[drones]] table")
+    drones: list[DroneSpec] = []
+    for i, d in enumerate(raw_drones):
+        where = f"drones[{i}]"
+        t = r.table(d, where, _DRONE)
+        drone_id = r.integer(t, "id", where)
+        if not 1 <= drone_id <= 250:
+            raise r.fail(f"{where}.id", f"must be 1..250 (it is the MAVLink system id), got {drone_id}")
+        if any(x.drone_id == drone_id for x in drones):
+            raise r.fail(f"{where}.id", f"duplicate drone id {drone_id}")
+        if "base" not in t:
+            raise r.fail(f"{where}.base", "missing")
+        base = r.vec3(t["base"], f"{where}.base")
+        if base[2] < 0:
+            raise r.fail(f"{where}.base", f"below ground (z = {base[2]})")
+        params = r.table(t.get("params", {}), f"{where}.params", set(t.get("params", {})))
+        drones.append(DroneSpec(
+            drone_id=drone_id, base_enu_m=base,
+            flavor=r.choice(t, "flavor", where, Flavor, Flavor.PX4),
+            mass_kg=r.number(t, "mass_kg", where, 0.65, positive=True),
+            battery_capacity_ah=r.number(t, "battery_capacity_ah", where, 2.0, positive=True),
+            battery_reserve_frac=r.number(t, "battery_reserve_frac", where, 0.1, non_negative=True, upper=0.9),
+            initial_soc_frac=r.number(t, "initial_soc", where, 1.0, non_negative=True, upper=1.0),
+            charge_time_s=r.number(t, "charge_time_s", where, 0.0, non_negative=True),
+            collision_radius_m=(None if "collision_radius_m" not in t
+                                else r.number(t, "collision_radius_m", where, non_negative=True)),
+            prearm_delay_s=None if "prearm_delay_s" not in t else r.number(t, "prearm_delay_s", where,
+                                                                              non_negative=True),
+            params=tuple((str(k).upper(), r.number(params, k, f"{where}.params")) for k in params),
+            yaw_deg=r.number(t, "yaw_deg", where, 0.0),
+        ))
+
+    bm = r.table(doc.get("battery_model", {}), "battery_model", {"current_coeff_a", "current_exp"})
+    battery_model = BatteryModel(r.number(bm, "current_coeff_a", "battery_model", 0.611, positive=True),
+                                 r.number(bm, "current_exp", "battery_model", 1.385, positive=True))
+    mission = _mission(r, r.table(doc.get("mission", {}), "mission", _MISSION), seed, obstacles)
+    scenario = Scenario(
+        name=name or (doc["name"] if isinstance(doc.get("name"), str) else Path(source).stem),
+        description=doc["description"] if isinstance(doc.get("description"), str) else "",
+        seed=seed, origin=origin, obstacles=tuple(obstacles), drones=tuple(drones), mission=mission,
+        battery_model=battery_model, source=source, bridge=r.boolean(doc, "bridge", "scenario", False),
+        tables=tuple(k for k in doc if k == "faults"),
+    )
+    _check_batteries(r, scenario)
+    return scenario
+
+
+def _mission(r: _Reader, t: dict[str, Any], seed: int, obstacles: list[Obstacle]) -> MissionSpec:
+    w = "mission"
+    kind = r.choice(t, "kind", w, MissionKind, MissionKind.WAYPOINTS)
+    waypoints: list[Waypoint] = []
+    raw = t.get("waypoints", [])
+    if not isinstance(raw, list):
+        raise r.fail("mission.waypoints", "expected an array of tables")
+    for i, wp in enumerate(raw):
+        where = f"mission.waypoints[{i}]"
+        wt = r.table(wp, where, {"id", "position"})
+        wid = r.integer(wt, "id", where)
+        if "position" not in wt:
+            raise r.fail(f"{where}.position", "missing")
+        waypoints.append(Waypoint(wid, r.vec3(wt["position"], f"{where}.position")))
+    if "random_waypoints" in t:
+        rt = r.table(t["random_waypoints"], "mission.random_waypoints", _RANDOM)
+        waypoints += _random_waypoints(r, rt, seed, obstacles, first_id=max((x.waypoint_id for x in waypoints),
+                                                                             default=0) + 1)
+    ids = [x.waypoint_id for x in waypoints]
+    dup = sorted({i for i in ids if ids.count(i) > 1})
+    if dup:
+        raise r.fail("mission.waypoints", f"duplicate waypoint id(s) {dup}")
+    for i, wp in enumerate(waypoints):
+        if wp.pos_enu_m[2] <= 0:
+            raise r.fail(f"mission.waypoints[{i}]", f"waypoint {wp.waypoint_id} is at or below ground "
+                         f"(z = {wp.pos_enu_m[2]})")
+        for j, ob in enumerate(obstacles):
+            if math.dist(wp.pos_enu_m, ob.center_enu_m) <= ob.radius_m:
+                raise r.fail(f"mission.waypoints[{i}]", f"waypoint {wp.waypoint_id} is inside world.obstacles[{j}]")
+    circle = None
+    if "circle" in t:
+        ct = r.table(t["circle"], "mission.circle", _CIRCLE)
+        cd = CircleSpec()
+        circle = CircleSpec(
+            center_enu_m=r.vec3(ct["center"], "mission.circle.center") if "center" in ct else cd.center_enu_m,
+            radius_m=r.number(ct, "radius_m", "mission.circle", cd.radius_m, positive=True),
+            period_s=r.number(ct, "period_s", "mission.circle", cd.period_s, positive=True),
+            start_enu_m=r.vec3(ct["start"], "mission.circle.start") if "start" in ct else cd.start_enu_m,
+            duration_s=r.number(ct, "duration_s", "mission.circle", cd.duration_s, positive=True),
+        )
+    if kind is MissionKind.WAYPOINTS and not waypoints:
+        raise r.fail("mission.waypoints", "a waypoint mission needs at least one waypoint")
+    if kind is MissionKind.CIRCLE and circle is None:
+        raise r.fail("mission.circle", "a circle mission needs a [mission.circle] table")
+    d = MissionSpec()
+    return MissionSpec(
+        kind=kind, waypoints=tuple(waypoints), circle=circle,
+        visit_radius_m=r.number(t, "visit_radius_m", w, d.visit_radius_m, positive=True),
+        allocator=r.choice(t, "allocator", w, Allocator, d.allocator),
+        controller=r.choice(t, "controller", w, ControllerKind, d.controller),
+        cruise_speed_m_s=r.number(t, "cruise_speed_m_s", w, d.cruise_speed_m_s, positive=True, upper=15.0),
+        takeoff_alt_m=r.number(t, "takeoff_alt_m", w, d.takeoff_alt_m, positive=True, upper=120.0),
+        return_to_base=r.boolean(t, "return_to_base", w, d.return_to_base),
+        rebid=r.boolean(t, "rebid", w, d.rebid),
+        recharge_time_s=r.number(t, "recharge_time_s", w, d.recharge_time_s, non_negative=True),
+        safety_margin_m=r.number(t, "safety_margin_m", w, d.safety_margin_m, non_negative=True),
+        vehicle_radius_m=r.number(t, "vehicle_radius_m", w, d.vehicle_radius_m, non_negative=True),
+        separation_m=r.number(t, "separation_m", w, d.separation_m, positive=True),
+        time_limit_s=r.number(t, "time_limit_s", w, d.time_limit_s, positive=True),
+    )
+
+
+def _random_waypoints(r: _Reader, t: dict[str, Any], seed: int, obstacles: list[Obstacle],
+                      first_id: int) -> list[Waypoint]:
+    w = "mission.random_waypoints"
+    count = r.integer(t, "count", w)
+    if not 1 <= count <= 10_000:
+        raise r.fail(f"{w}.count", f"must be 1..10000, got {count}")
+    xs = r.range2(t.get("x_m", [-50, 50]), f"{w}.x_m")
+    ys = r.range2(t.get("y_m", [-50, 50]), f"{w}.y_m")
+    zs = r.range2(t.get("z_m", [8, 12]), f"{w}.z_m")
+    spacing = r.number(t, "min_spacing_m", w, 2.0, non_negative=True)
+    rng = np.random.default_rng(seed)
+    out: list[Waypoint] = []
+    tries = 0
+    while len(out) < count:
+        tries += 1
+        if tries > 200 * count:
+            raise r.fail(w, f"cannot place {count} waypoints {spacing} m apart in the given box")
+        p = (float(rng.uniform(*xs)), float(rng.uniform(*ys)), float(rng.uniform(*zs)))
+        if any(math.dist(p, ob.center_enu_m) <= ob.radius_m + 1.0 for ob in obstacles):
+            continue
+        if any(math.dist(p, q.pos_enu_m) < spacing for q in out):
+            continue
+        out.append(Waypoint(first_id + len(out), (round(p[0], 3), round(p[1], 3), round(p[2], 3))))
+    return out
+
+
+def _check_batteries(r: _Reader, s: Scenario) -> None:
+    """Reject batteries that cannot serve any waypoint: to the nearest one and back, with the reserve."""
+    m = s.mission
+    for i, d in enumerate(s.drones):
+        usable_ah = d.battery_capacity_ah * (d.initial_soc_frac - d.battery_reserve_frac)
+        current_a = 1.15 * s.battery_model.hover_current_a(d.mass_kg)
+        if m.kind is MissionKind.WAYPOINTS:
+            nearest = min(math.dist(d.base_enu_m, w.pos_enu_m) for w in m.waypoints)
+            need_s = 2 * nearest / m.cruise_speed_m_s + 2 * m.takeoff_alt_m / 1.0
+        else:
+            assert m.circle is not None
+            need_s = m.circle.duration_s + 2 * m.takeoff_alt_m / 1.0
+        need_ah = current_a * need_s / 3600.0
+        if usable_ah < need_ah:
+            raise r.fail(f"drones[{i}].battery_capacity_ah",
+                         f"drone {d.drone_id}'s battery ({d.battery_capacity_ah:g} Ah, "
+                         f"{d.battery_reserve_frac:.0%} reserve) cannot fly even the shortest task and back "
+                         f"(needs about {need_ah:.3f} Ah usable at {current_a:.1f} A)")
+
+
+def builtin_scenarios() -> list[tuple[str, str]]:
+    """(name, one-line description) of every built-in scenario."""
+    out = []
+    for path in sorted(SCENARIO_DIR.glob("*.toml")):
+        try:
+            desc = tomllib.loads(path.read_text()).get("description", "")
+        except (OSError, tomllib.TOMLDecodeError):
+            desc = "(unreadable)"
+        out.append((path.stem, str(desc).splitlines()[0] if desc else ""))
+    return out
+
+
+def load_scenario(name_or_path: str | Path) -> Scenario:
+    """A built-in scenario by name, or a TOML file by path."""
+    path = Path(name_or_path)
+    if not path.suffix and not path.exists():
+        candidate = SCENARIO_DIR / f"{name_or_path}.toml"
+        if not candidate.exists():
+            names = ", ".join(n for n, _ in builtin_scenarios())
+            raise ScenarioError(f"unknown scenario {str(name_or_path)!r} (built-ins: {names}; or give a .toml path)")
+        path = candidate
+    try:
+        text = path.read_text()
+    except OSError as err:
+        raise ScenarioError(f"{path}: cannot read: {err.strerror}") from None
+    try:
+        doc = tomllib.loads(text)
+    except tomllib.TOMLDecodeError as err:
+        raise ScenarioError(f"{path}: not valid TOML: {err}") from None
+    return scenario_from_dict(doc, str(path), name=None)
