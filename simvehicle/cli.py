@@ -16,6 +16,7 @@ from pathlib import Path
 from simvehicle.config import ConfigError, load_world
 from simvehicle.mavserver import VehicleServer
 from simvehicle.params import QuadParams
+from simvehicle.record import RunRecorder
 from simvehicle.run import SimRunner
 from simvehicle.world import VehicleSpec, World, WorldConfig
 from skybid.flavors import Flavor
@@ -120,6 +121,10 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
     p.add_argument("--spin-us", type=_spin, default=None, metavar="US|auto",
                    help="lockstep: busy-poll this long for an answer before sleeping (default auto: 300 when "
                         "there are spare cores for the clients, else 0)")
+    p.add_argument("--tlog-dir", type=Path, metavar="DIR", help="write vehicle<ID>.tlog for every vehicle")
+    p.add_argument("--events-file", type=Path, metavar="FILE", help="write collisions/depletions as JSON lines")
+    p.add_argument("--trace-file", type=Path, metavar="FILE", help="write a ground-truth trace CSV")
+    p.add_argument("--trace-hz", type=float, default=20.0, metavar="HZ", help="trace rate (default 20)")
     p.add_argument("--log-level", default="INFO", choices=["DEBUG", "INFO", "WARNING", "ERROR"])
 
 
@@ -163,8 +168,8 @@ def _signing(args: argparse.Namespace, sysids: list[int]) -> dict[int, SigningCo
 
 async def _run(args: argparse.Namespace, config: WorldConfig, signing: dict[int, SigningConfig]) -> int:
     world = World(config)
-    servers = [VehicleServer(v, config.origin, signing.get(v.sysid), epoch_unix_s=time.time())
-               for v in world.vehicles]
+    epoch = time.time()
+    servers = [VehicleServer(v, config.origin, signing.get(v.sysid), epoch_unix_s=epoch) for v in world.vehicles]
     tcp = args.tcp_port if args.tcp else None
     spin_us = args.spin_us
     if spin_us is None:
@@ -181,6 +186,11 @@ async def _run(args: argparse.Namespace, config: WorldConfig, signing: dict[int,
     for sig in (signal.SIGINT, signal.SIGTERM):
         with contextlib.suppress(NotImplementedError):
             loop.add_signal_handler(sig, runner.stop)
+    recorder = None
+    if args.tlog_dir or args.events_file or args.trace_file:
+        recorder = RunRecorder(world, servers, epoch, tlog_dir=args.tlog_dir, events_path=args.events_file,
+                               trace_path=args.trace_file, trace_hz=args.trace_hz)
+        runner.on_tick = recorder.after_tick
     if args.ports_file is not None:
         runner.write_ports_file(args.ports_file)
     for ep in runner.endpoints:
@@ -192,6 +202,9 @@ async def _run(args: argparse.Namespace, config: WorldConfig, signing: dict[int,
         stats = await runner.run(args.duration)
     finally:
         await runner.close()
+        if recorder is not None:
+            recorder.event("stopped", sim_s=round(world.t_s, 3))
+            recorder.close()
     dropped = sum(ch.codec.stats.frames_dropped for s in servers for ch in s.channels.values())
     log.info("stopped at t=%.2f s after %.2f s wall (%.1fx real time), %d collision(s), %d bad frame(s) dropped",
              stats.sim_s, stats.wall_s, stats.real_time_factor, len(stats.collisions), dropped)

@@ -18,6 +18,7 @@ from __future__ import annotations
 
 import logging
 import math
+from collections.abc import Callable
 from dataclasses import dataclass, field
 
 from simvehicle.autopilot import (
@@ -38,7 +39,7 @@ from simvehicle.world import SimVehicle, Telemetry
 from skybid import flavors, frames
 from skybid.flavors import Flavor, FlightMode
 from skybid.frames import GeoOrigin
-from skybid.mavcodec import MavCodec, MAVLinkMessage, SigningConfig
+from skybid.mavcodec import MavCodec, MAVLinkMessage, SigningConfig, raw_frame
 
 log = logging.getLogger(__name__)
 
@@ -127,6 +128,11 @@ class VehicleServer:
         self._statustext_id = 0
         self._home_announced = False
         self._mission_channel: Channel | None = None
+        #: Called with (vehicle time, frame bytes) for every frame received and every frame sent on the first
+        #: channel (a tlog records each message once; other channels carry the same messages).
+        self.recorder: Callable[[float, bytes], None] | None = None
+        self._record_channel: Channel | None = None
+        self._now = 0.0
         self.received_by_type: dict[str, int] = {}
 
     @property
@@ -144,6 +150,8 @@ class VehicleServer:
         codec = MavCodec(self.sysid, 1, signing)
         defaults = _PX4_STREAMS_HZ if self.flavor is Flavor.PX4 else _ARDUPILOT_STREAMS_HZ
         self.channels[cid] = Channel(codec, {m: 1.0 / hz for m, hz in defaults.items()})
+        if self._record_channel is None:
+            self._record_channel = self.channels[cid]
         return cid
 
     def close_channel(self, cid: int) -> None:
@@ -164,7 +172,10 @@ class VehicleServer:
         return data
 
     def _send(self, ch: Channel, msg: MAVLinkMessage) -> None:
-        ch.out += ch.codec.encode(msg)
+        frame = ch.codec.encode(msg)
+        ch.out += frame
+        if self.recorder is not None and ch is self._record_channel:
+            self.recorder(self._now, frame)
 
     def _broadcast(self, msg: MAVLinkMessage) -> None:
         for ch in self.channels.values():
@@ -174,7 +185,10 @@ class VehicleServer:
     def receive(self, cid: int, data: bytes, now: float, datagram: bool = True) -> None:
         ch = self.channels[cid]
         msgs = ch.codec.receive_datagram(data) if datagram else ch.codec.receive_data(data)
+        self._now = now
         for msg in msgs:
+            if self.recorder is not None:
+                self.recorder(now, raw_frame(msg))
             try:
                 self._handle(ch, msg, now)
             except (ValueError, TypeError, OverflowError, KeyError, IndexError):
@@ -562,6 +576,7 @@ class VehicleServer:
     # -- periodic output -----------------------------------------------------------------------------
     def tick(self, now: float) -> None:
         """Emit due streams and pending events on every channel (call once per world tick)."""
+        self._now = now
         ap = self.autopilot
         ch_up = self._mission_channel
         if ch_up is not None and ch_up in self.channels.values():

@@ -26,6 +26,7 @@ import logging
 import selectors
 import socket
 import time
+from collections.abc import Callable
 from dataclasses import dataclass, field
 from pathlib import Path
 from typing import cast
@@ -136,6 +137,7 @@ class SimRunner:
         self.grace_s = grace_s
         self.spin_s = spin_s
         self.stats = RunStats()
+        self.on_tick: Callable[[list[Collision]], None] | None = None  # e.g. a RunRecorder
         self.udp: list[_UdpEndpoint] = []
         self.tcp_links: list[_TcpLink] = []
         self.tcp_servers: list[asyncio.Server] = []
@@ -290,6 +292,8 @@ class SimRunner:
                             c.other, c.value)
             self.stats.collisions.extend(new)
             self.stats.ticks += 1
+            if self.on_tick is not None:
+                self.on_tick(new)
             now = world.t_s
             for s in self.servers:
                 s.tick(now)

@@ -181,6 +181,7 @@ class World:
         self._prev_vel: list[Vec3] = [(0.0, 0.0, 0.0)] * n
         self.tick_count = 0
         self.collisions: list[Collision] = []
+        self.depletions: list[tuple[float, int]] = []  # (t_s, sysid) when a battery ran empty
         self._in_contact: set[tuple[CollisionKind, int, int]] = set()
         self._radii = np.array([v.spec.radius_m for v in self.vehicles])
         self._obstacle_centers = np.array([ob.center_enu_m for ob in config.obstacles]).reshape(-1, 3)
@@ -236,7 +237,8 @@ class World:
         for v in self.vehicles:
             i = v.index
             s, out = states[i], outs[i]
-            v.charge_used_ah += out[physics.OUT_CHARGE_AH]
+            # An empty battery supplies nothing more (not even the avionics): used charge stops at capacity.
+            v.charge_used_ah = min(v.spec.battery_capacity_ah, v.charge_used_ah + out[physics.OUT_CHARGE_AH])
             self._battery(v, tick)
             pv = prev[i]
             vel = (s[3], s[4], s[5])
@@ -262,6 +264,7 @@ class World:
         if not v.depleted and v.charge_used_ah >= cap:
             v.depleted = True
             v.charge_used_ah = cap
+            self.depletions.append((self.t_s, v.sysid))
             v.autopilot.events.append(StatusText(Severity.EMERGENCY, "Battery depleted: motors stopped"))
         tel = v.telemetry
         if (v.spec.charge_time_s > 0 and not v.autopilot.armed and tel is not None and tel.on_ground
