@@ -34,7 +34,7 @@ from simvehicle.guidance import SpeedLimits, Target, horizontal_distance, track
 from simvehicle.mission import MissionItem
 from simvehicle.parameters import ParamTable
 from skybid.flavors import Flavor, FlightMode
-from skybid.frames import GeoOrigin
+from skybid.frames import GeoOrigin, wrap_pi
 
 Vec3 = tuple[float, float, float]
 G_M_S2 = 9.81
@@ -214,6 +214,7 @@ class Autopilot:
         self._dll_done = False
         self._prearm_reported = False
         self._ap_brake_stopped = False
+        self._yaw_rate_at_s: float | None = None  # when the yaw-rate setpoint was last integrated
 
     # -- status -------------------------------------------------------------------------------------
     def prearm_ok(self, now: float) -> bool:
@@ -573,8 +574,17 @@ class Autopilot:
             return None
         if sp.yaw_rad is not None:
             self.target_yaw_rad = sp.yaw_rad
+            self._yaw_rate_at_s = None
         elif sp.yaw_rate_rad_s is not None:
-            self.target_yaw_rad = s.yaw_rad + sp.yaw_rate_rad_s * 0.1
+            # Integrate the rate into the heading target. (A fixed lead ahead of the current heading would make
+            # the achieved rate depend on the yaw loop's gain.) The target stays within 0.5 rad of the heading so
+            # that a rate the vehicle cannot follow does not wind up.
+            dt = 0.0 if self._yaw_rate_at_s is None else min(max(now - self._yaw_rate_at_s, 0.0), 0.1)
+            self._yaw_rate_at_s = now
+            lead = wrap_pi(self.target_yaw_rad + sp.yaw_rate_rad_s * dt - s.yaw_rad)
+            self.target_yaw_rad = s.yaw_rad + max(-0.5, min(0.5, lead))
+        else:
+            self._yaw_rate_at_s = None
         return Target(sp.pos_enu_m, sp.vel_enu_m_s, sp.acc_enu_m_s2)
 
     def _land_target(self, s: SensedState) -> Target:
