@@ -6,7 +6,115 @@ Subcommands import their component lazily, so ``skybid sim`` never loads zenoh a
 from __future__ import annotations
 
 import argparse
+import asyncio
+import json
 import sys
+from pathlib import Path
+from typing import Any
+
+
+def _vehicle(text: str) -> tuple[int, str]:
+    head, sep, url = text.partition("=")
+    if not sep or not head.isdigit():
+        raise argparse.ArgumentTypeError(f"expected ID=URL (e.g. 1=udpout://127.0.0.1:14540), got {text!r}")
+    from skybid.endpoints import EndpointError, parse_endpoint
+
+    try:
+        parse_endpoint(url)
+    except EndpointError as err:
+        raise argparse.ArgumentTypeError(str(err)) from None
+    return int(head), url
+
+
+def _speed(text: str) -> str:
+    if text == "max":
+        return text
+    try:
+        if float(text) > 0:
+            return text
+    except ValueError:
+        pass
+    raise argparse.ArgumentTypeError(f"expected a positive number or 'max', got {text!r}")
+
+
+def _add_run_arguments(p: argparse.ArgumentParser) -> None:
+    from skybid.scenario import ControllerKind
+
+    p.add_argument("scenario", metavar="SCENARIO", help="built-in scenario name (see `skybid scenarios`) or TOML file")
+    p.add_argument("--speed", type=_speed, default="max", metavar="K|max",
+                   help="lockstep ('max', default) or K x real time")
+    p.add_argument("--out", type=Path, metavar="DIR", help="output folder (default: a new folder under runs/)")
+    p.add_argument("--vehicle", type=_vehicle, action="append", default=[], metavar="ID=URL",
+                   help="fly drone ID on an external autopilot instead of the simulator (repeatable)")
+    p.add_argument("--no-bypass", action="store_true", help="CLBF without bending the reference around conflicts")
+    p.add_argument("--quiet", action="store_true", help="do not echo the drones' event lines")
+    if p.prog.endswith("run"):
+        p.add_argument("--controller", choices=[c.value for c in ControllerKind], default=None,
+                       help="control law (default: the scenario's)")
+
+
+def _cmd_run(args: argparse.Namespace) -> int:
+    from bridge.launcher import RunRequest, run
+    from skybid.scenario import ControllerKind, ScenarioError
+
+    req = RunRequest(args.scenario, ControllerKind(args.controller) if args.controller else None, args.speed,
+                     args.out, dict(args.vehicle), bypass=not args.no_bypass, quiet=args.quiet)
+    try:
+        result = asyncio.run(run(req))
+    except ScenarioError as err:
+        print(f"skybid run: error: {err}", file=sys.stderr)
+        return 2
+    _print_summary(result)
+    return 0 if result["completed"] else 1
+
+
+_SUMMARY_KEYS = ("scenario", "controller", "completed", "convergence_time_s", "tracking_rmse_m",
+                 "min_obstacle_clearance_m", "avoidance_duration_s", "completion_time_s", "collisions", "depleted",
+                 "sim_time_s", "wall_time_s", "real_time_factor", "out_dir")
+
+
+def _print_summary(result: dict[str, Any]) -> None:
+    width = max(len(k) for k in _SUMMARY_KEYS)
+    for key in _SUMMARY_KEYS:
+        if key in result:
+            print(f"{key:<{width}}  {result[key]}")
+
+
+def _cmd_compare(args: argparse.Namespace) -> int:
+    from bridge.launcher import RunRequest, default_out_dir, run
+    from skybid.scenario import ControllerKind, ScenarioError, load_scenario
+
+    try:
+        scenario = load_scenario(args.scenario)
+    except ScenarioError as err:
+        print(f"skybid compare: error: {err}", file=sys.stderr)
+        return 2
+    out = args.out or default_out_dir(f"compare-{scenario.name}")
+    rows = []
+    for kind in ControllerKind:
+        req = RunRequest(args.scenario, kind, args.speed, out / kind.value, dict(args.vehicle),
+                         bypass=not args.no_bypass, quiet=True)
+        print(f"running {scenario.name} with {kind.value} ...", flush=True)
+        rows.append(asyncio.run(run(req)))
+    keys = [k for k in ("convergence_time_s", "tracking_rmse_m", "min_obstacle_clearance_m", "avoidance_duration_s",
+                        "completion_time_s", "collisions", "completed") if any(k in r for r in rows)]
+    table = ["| controller | " + " | ".join(keys) + " |", "|---" * (len(keys) + 1) + "|"]
+    table += ["| " + r["controller"] + " | " + " | ".join(str(r.get(k)) for k in keys) + " |" for r in rows]
+    text = "\n".join(table)
+    print(text)
+    (out / "compare.md").write_text(text + "\n")
+    (out / "compare.json").write_text(json.dumps(rows, indent=2))
+    return 0 if all(r["completed"] for r in rows) else 1
+
+
+def _cmd_scenarios(args: argparse.Namespace) -> int:
+    from skybid.scenario import builtin_scenarios
+
+    scenarios = builtin_scenarios()
+    width = max(len(name) for name, _ in scenarios)
+    for name, desc in scenarios:
+        print(f"{name:<{width}}  {desc}")
+    return 0
 
 
 def _build_parser() -> argparse.ArgumentParser:
@@ -22,6 +130,20 @@ def _build_parser() -> argparse.ArgumentParser:
                          description=sim_cli.__doc__)
     sim_cli.add_arguments(sim)
     sim.set_defaults(handler=sim_cli.run_from_args)
+
+    run = sub.add_parser("run", help="fly a scenario: simulated world + one onboard process per drone",
+                         description="Start a simulated world and one onboard process per drone, fly the "
+                                     "scenario, write result.json, plots, certificate logs and .tlogs.")
+    _add_run_arguments(run)
+    run.set_defaults(handler=_cmd_run)
+
+    compare = sub.add_parser("compare", help="fly a scenario with every controller (clbf, pid-bf, grid)",
+                             description="Run the scenario once per control law and print a comparison table.")
+    _add_run_arguments(compare)
+    compare.set_defaults(handler=_cmd_compare)
+
+    scen = sub.add_parser("scenarios", help="list the built-in scenarios", description="List built-in scenarios.")
+    scen.set_defaults(handler=_cmd_scenarios)
     return parser
 
 

@@ -1,0 +1,213 @@
+"""``skybid run``: start a simulated world and one onboard process per drone, collect what they record, and
+turn it into ``result.json``, plots and logs (adapter: processes and files).
+
+Processes: ``python -m simvehicle`` (lockstep by default) and ``python -m onboard`` per drone, talking
+MAVLink over loopback UDP on free ports. With ``--vehicle ID=URL`` a drone flies an external autopilot
+instead (a real PX4/ArduPilot SITL or a vehicle); then no simulator is started for it.
+"""
+
+from __future__ import annotations
+
+import asyncio
+import contextlib
+import csv
+import datetime
+import json
+import math
+import os
+import sys
+import time
+from collections.abc import Callable
+from dataclasses import dataclass, field
+from pathlib import Path
+from typing import Any
+
+from bridge import metrics, plots
+from skybid.scenario import ControllerKind, MissionKind, Scenario, load_scenario
+from skybid.testing import stop_process
+
+STARTUP_TIMEOUT_S = 60.0
+
+
+@dataclass(frozen=True, slots=True)
+class RunRequest:
+    scenario_ref: str  # built-in name or path, passed on to the child processes
+    controller: ControllerKind | None = None
+    speed: str = "max"
+    out_dir: Path | None = None
+    external_vehicles: dict[int, str] = field(default_factory=dict)
+    bypass: bool = True
+    quiet: bool = False
+
+
+def default_out_dir(name: str) -> Path:
+    stamp = datetime.datetime.now().strftime("%Y%m%d-%H%M%S")
+    base = Path("runs") / f"{name}-{stamp}"
+    out, n = base, 1
+    while out.exists():
+        n += 1
+        out = base.with_name(f"{base.name}-{n}")
+    return out
+
+
+async def _wait_file(path: Path, proc: asyncio.subprocess.Process, timeout_s: float) -> None:
+    async with asyncio.timeout(timeout_s):
+        while not path.exists():
+            if proc.returncode is not None:
+                raise RuntimeError(f"simulator exited with {proc.returncode}; see {path.parent / 'sim.log'}")
+            await asyncio.sleep(0.02)  # waiting for a condition, bounded above
+
+
+async def _pump_lines(stream: asyncio.StreamReader, sink: Path, echo: Callable[[str], None] | None) -> None:
+    with open(sink, "w") as f:
+        while line := await stream.readline():
+            text = line.decode(errors="replace").rstrip("\n")
+            f.write(text + "\n")
+            f.flush()
+            if echo is not None:
+                echo(text)
+
+
+async def run(req: RunRequest) -> dict[str, Any]:
+    scenario = load_scenario(req.scenario_ref)
+    ref = req.scenario_ref if not Path(req.scenario_ref).exists() else str(Path(req.scenario_ref).resolve())
+    out = req.out_dir or default_out_dir(scenario.name)
+    out.mkdir(parents=True, exist_ok=True)
+    controller = req.controller or scenario.mission.controller
+    wall0 = time.monotonic()
+    env = {**os.environ, "PYTHONUNBUFFERED": "1"}
+    echo = None if req.quiet else (lambda text: print(text, flush=True))
+    sim: asyncio.subprocess.Process | None = None
+    urls: dict[int, str] = dict(req.external_vehicles)
+    simulated = [d.drone_id for d in scenario.drones if d.drone_id not in urls]
+    onboards: dict[int, asyncio.subprocess.Process] = {}
+    pumps: list[asyncio.Task[None]] = []
+    try:
+        if simulated:
+            ports = out / "ports.json"
+            with open(out / "sim.log", "wb") as log:
+                sim = await asyncio.create_subprocess_exec(
+                    sys.executable, "-m", "simvehicle", "--scenario", ref, "--port", "0", "--ports-file", str(ports),
+                    "--speed", req.speed, "--tlog-dir", str(out), "--events-file", str(out / "sim_events.jsonl"),
+                    "--trace-file", str(out / "trace.csv"), "--log-level", "WARNING",
+                    stdin=asyncio.subprocess.DEVNULL, stdout=log, stderr=log, env=env)
+            await _wait_file(ports, sim, STARTUP_TIMEOUT_S)
+            for v in json.loads(ports.read_text())["vehicles"]:
+                if v["sysid"] in simulated:
+                    urls[v["sysid"]] = v["mavsdk_url"]
+        for d in scenario.drones:
+            ddir = out / f"drone{d.drone_id}"
+            ddir.mkdir(exist_ok=True)
+            args = [sys.executable, "-m", "onboard", "--scenario", ref, "--id", str(d.drone_id),
+                    "--vehicle", urls[d.drone_id], "--out", str(ddir), "--controller", controller.value]
+            if not req.bypass:
+                args.append("--no-bypass")
+            proc = await asyncio.create_subprocess_exec(*args, stdin=asyncio.subprocess.DEVNULL,
+                                                        stdout=asyncio.subprocess.PIPE,
+                                                        stderr=asyncio.subprocess.STDOUT, env=env)
+            assert proc.stdout is not None
+            onboards[d.drone_id] = proc
+            pumps.append(asyncio.create_task(_pump_lines(proc.stdout, ddir / "onboard.log", echo)))
+        budget_s = scenario.mission.time_limit_s * (1.0 if req.speed == "max" else 1.0 / float(req.speed)) + 120
+        codes: dict[int, int] = {}
+        try:
+            async with asyncio.timeout(budget_s):
+                for drone_id, proc in onboards.items():
+                    codes[drone_id] = await proc.wait()
+        except TimeoutError:
+            for drone_id, proc in onboards.items():
+                codes.setdefault(drone_id, await stop_process(proc))
+        for task in pumps:
+            with contextlib.suppress(Exception):
+                await task
+    finally:
+        for proc in onboards.values():
+            await stop_process(proc)
+        if sim is not None:
+            await stop_process(sim)
+    wall_s = time.monotonic() - wall0
+    result = collect(scenario, out, controller, codes, wall_s)
+    (out / "result.json").write_text(json.dumps(result, indent=2))
+    return result
+
+
+# -- results ----------------------------------------------------------------------------------------------
+
+def _read_csv(path: Path) -> list[dict[str, str]]:
+    if not path.exists():
+        return []
+    with open(path, newline="") as f:
+        return list(csv.DictReader(f))
+
+
+def _read_jsonl(path: Path) -> list[dict[str, Any]]:
+    if not path.exists():
+        return []
+    out = []
+    for line in path.read_text().splitlines():
+        with contextlib.suppress(json.JSONDecodeError):
+            out.append(json.loads(line))
+    return out
+
+
+def _finite(x: float | None) -> float | None:
+    return None if x is None or not math.isfinite(x) else round(x, 4)
+
+
+def collect(scenario: Scenario, out: Path, controller: ControllerKind, codes: dict[int, int],
+            wall_s: float) -> dict[str, Any]:
+    sim_events = _read_jsonl(out / "sim_events.jsonl")
+    collisions = [e for e in sim_events if e.get("event") == "collision"]
+    depleted = [e for e in sim_events if e.get("event") == "depleted"]
+    # Vehicle time of the last thing any drone did (the world free-runs a little while it is being stopped).
+    drone_events = [e for d in scenario.drones for e in _read_jsonl(out / f"drone{d.drone_id}" / "events.jsonl")]
+    sim_s = max((float(e["t_s"]) for e in drone_events if e.get("t_s") is not None), default=0.0)
+    obstacles = [(o.center_enu_m, o.radius_m) for o in scenario.obstacles]
+    result: dict[str, Any] = {
+        "scenario": scenario.name, "seed": scenario.seed, "controller": controller.value,
+        "exit_codes": {str(k): v for k, v in codes.items()},
+        "collisions": len(collisions), "collision_events": collisions, "depleted": len(depleted),
+        "wall_time_s": round(wall_s, 3), "sim_time_s": round(sim_s, 3),
+        "real_time_factor": round(sim_s / wall_s, 2) if wall_s > 0 else None,
+        "out_dir": str(out),
+    }
+    if scenario.mission.kind is MissionKind.CIRCLE:
+        result.update(_circle_result(scenario, out, obstacles))
+    result["completed"] = bool(all(c == 0 for c in codes.values()) and result.get("mission_completed", False)
+                               and not collisions and not depleted)
+    return result
+
+
+def _circle_result(scenario: Scenario, out: Path, obstacles: list[tuple[metrics.Vec3, float]]) -> dict[str, Any]:
+    drone = scenario.drones[0].drone_id
+    rows = _read_csv(out / f"drone{drone}" / "certificates.csv")
+    if not rows:
+        return {"mission_completed": False}
+    t = [float(r["t_s"]) for r in rows]
+    err = [float(r["err_m"]) for r in rows]
+    pos = [(float(r["x_m"]), float(r["y_m"]), float(r["z_m"])) for r in rows]
+    ref = [(float(r["ref_x_m"]), float(r["ref_y_m"]), float(r["ref_z_m"])) for r in rows]
+    m = metrics.tracking_metrics(t, err, pos, obstacles)
+    circle = scenario.mission.circle
+    assert circle is not None
+    done = t[-1] >= circle.duration_s - 0.02
+    plots.trajectory_plots(out, {f"drone {drone}": pos}, obstacles, reference=ref, title=scenario.name)
+    plots.time_plot(out / "tracking_error.png", {"|e|": (t, err)}, "tracking error [m]",
+                    f"{scenario.name}: tracking error", log_y=True,
+                    hlines=[(0.02, "2 cm"), (0.05, "5 cm"), (0.10, "10 cm")])
+    plots.time_plot(out / "lyapunov.png", {"V": (t, [max(float(r["V"]), 1e-9) for r in rows])}, "V",
+                    f"{scenario.name}: Lyapunov function", log_y=True)
+    if obstacles:
+        dist = [min(math.dist(p, c) - rad for c, rad in obstacles) for p in pos]
+        plots.time_plot(out / "obstacle_distance.png", {"distance to surface": (t, dist)}, "distance [m]",
+                        f"{scenario.name}: distance to the obstacle surface",
+                        hlines=[(scenario.mission.safety_margin_m, "margin δ"), (0.0, "surface")])
+    return {
+        "mission_completed": done,
+        "convergence_time_s": _finite(m.convergence_time_s), "tracking_rmse_m": _finite(m.tracking_rmse_m),
+        "min_obstacle_clearance_m": _finite(m.min_obstacle_clearance_m),
+        "avoidance_duration_s": _finite(m.avoidance_duration_s), "avoidance_start_s": _finite(m.avoidance_start_s),
+        "first_below_s": {k: _finite(v) for k, v in m.first_below_m.items()},
+        "max_tracking_error_after_5s_m": _finite(max((e for tt, e in zip(t, err, strict=True) if tt > 5.0),
+                                                     default=None)),
+    }

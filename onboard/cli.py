@@ -1,0 +1,94 @@
+"""``python -m onboard``: the per-drone onboard process (`skybid run` starts one per drone)."""
+
+from __future__ import annotations
+
+import argparse
+import asyncio
+import contextlib
+import logging
+import signal
+import sys
+import time
+from pathlib import Path
+
+from onboard.app import RunOptions, run_circle, write_json
+from onboard.events import EventLog
+from onboard.link import ActionError, ConnectError, LinkError, open_link, signing_from_key_file
+from onboard.link_core import LinkConfig
+from skybid.endpoints import EndpointError
+from skybid.flavors import Flavor
+from skybid.scenario import ControllerKind, MissionKind, ScenarioError, load_scenario
+from skybid.signing import SigningKeyError
+
+
+def add_arguments(p: argparse.ArgumentParser) -> None:
+    p.add_argument("--scenario", required=True, metavar="NAME|FILE", help="built-in scenario or TOML file")
+    p.add_argument("--id", type=int, required=True, dest="drone_id", help="this drone's id (= MAVLink sysid)")
+    p.add_argument("--vehicle", required=True, metavar="URL",
+                   help="autopilot: udpout://host:port, udpin://host:port, tcp://host:port, serial:///dev/X:baud")
+    p.add_argument("--controller", choices=[c.value for c in ControllerKind], default=None,
+                   help="control law (default: the scenario's)")
+    p.add_argument("--no-bypass", action="store_true", help="CLBF without bending the reference around conflicts")
+    p.add_argument("--flavor", choices=[f.value for f in Flavor], default=None,
+                   help="override the autopilot flavour read from HEARTBEAT")
+    p.add_argument("--signing-key", type=Path, metavar="FILE", help="MAVLink 2 signing key (64 hex characters)")
+    p.add_argument("--out", type=Path, metavar="DIR", help="write certificates.csv, events.jsonl, onboard.json")
+    p.add_argument("--log-level", default="WARNING", choices=["DEBUG", "INFO", "WARNING", "ERROR"])
+
+
+async def _main(args: argparse.Namespace) -> int:
+    scenario = load_scenario(args.scenario)
+    drone = scenario.drone(args.drone_id)
+    if args.out is not None:
+        args.out.mkdir(parents=True, exist_ok=True)
+    log = EventLog(args.drone_id, args.out / "events.jsonl" if args.out else None)
+    controller = ControllerKind(args.controller) if args.controller else scenario.mission.controller
+    options = RunOptions(controller, args.out, bypass=not args.no_bypass)
+    signing = signing_from_key_file(args.signing_key) if args.signing_key else None
+    config = LinkConfig(vehicle_sysid=args.drone_id, flavor=Flavor(args.flavor) if args.flavor else None,
+                        signing=signing)
+    wall0 = time.monotonic()
+    try:
+        async with open_link(args.vehicle, config) as link:
+            log("connected", link.state.vehicle_time_s, flavor=link.flavor.value if link.flavor else "?")
+            if scenario.mission.kind is MissionKind.CIRCLE:
+                summary = await run_circle(link, scenario, drone, options, log)
+            else:
+                log("error", reason="waypoint missions need the fleet runtime (not in this build)")
+                return 2
+    finally:
+        log.close()
+    if args.out is not None:
+        write_json(args.out / "onboard.json", {**summary, "wall_s": time.monotonic() - wall0,
+                                               "controller": controller.value})
+    return 0
+
+
+def main(argv: list[str] | None = None) -> int:
+    parser = argparse.ArgumentParser(prog="python -m onboard", description=__doc__)
+    add_arguments(parser)
+    args = parser.parse_args(argv)
+    return run_from_args(args)
+
+
+def run_from_args(args: argparse.Namespace) -> int:
+    logging.basicConfig(level=args.log_level, stream=sys.stderr,
+                        format="%(asctime)s %(levelname)s %(name)s: %(message)s")
+    loop = asyncio.new_event_loop()
+    task = loop.create_task(_main(args))
+    for sig in (signal.SIGINT, signal.SIGTERM):
+        with contextlib.suppress(NotImplementedError):
+            loop.add_signal_handler(sig, task.cancel)
+    try:
+        return loop.run_until_complete(task)
+    except asyncio.CancelledError:
+        print(f"drone={args.drone_id} event=stopped reason=signal", flush=True)
+        return 130
+    except (ScenarioError, EndpointError, SigningKeyError, KeyError) as err:
+        print(f"python -m onboard: error: {err}", file=sys.stderr)
+        return 2
+    except (ConnectError, ActionError, LinkError) as err:
+        print(f"drone={args.drone_id} event=failed reason=\"{err}\"", flush=True)
+        return 1
+    finally:
+        loop.close()
