@@ -89,7 +89,7 @@ async def run(req: RunRequest) -> dict[str, Any]:
                 sim = await asyncio.create_subprocess_exec(
                     sys.executable, "-m", "simvehicle", "--scenario", ref, "--port", "0", "--ports-file", str(ports),
                     "--speed", req.speed, "--tlog-dir", str(out), "--events-file", str(out / "sim_events.jsonl"),
-                    "--trace-file", str(out / "trace.csv"), "--log-level", "WARNING",
+                    "--trace-file", str(out / "trace.csv"), "--log-level", "WARNING", "--wait-for-clients",
                     stdin=asyncio.subprocess.DEVNULL, stdout=log, stderr=log, env=env)
             await _wait_file(ports, sim, STARTUP_TIMEOUT_S)
             for v in json.loads(ports.read_text())["vehicles"]:

@@ -121,6 +121,8 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
     p.add_argument("--spin-us", type=_spin, default=None, metavar="US|auto",
                    help="lockstep: busy-poll this long for an answer before sleeping (default auto: 300 when "
                         "there are spare cores for the clients, else 0)")
+    p.add_argument("--wait-for-clients", action="store_true",
+                   help="keep the clock at 0 until every vehicle has heard from a client")
     p.add_argument("--tlog-dir", type=Path, metavar="DIR", help="write vehicle<ID>.tlog for every vehicle")
     p.add_argument("--events-file", type=Path, metavar="FILE", help="write collisions/depletions as JSON lines")
     p.add_argument("--trace-file", type=Path, metavar="FILE", help="write a ground-truth trace CSV")
@@ -199,6 +201,8 @@ async def _run(args: argparse.Namespace, config: WorldConfig, signing: dict[int,
     mode = "lockstep" if args.speed is None else f"{args.speed:g}x real time"
     log.info("world running, %d vehicle(s), %s", len(servers), mode)
     try:
+        if args.wait_for_clients:
+            await runner.wait_for_clients()
         stats = await runner.run(args.duration)
     finally:
         await runner.close()

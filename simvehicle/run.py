@@ -71,6 +71,7 @@ class _UdpEndpoint(asyncio.DatagramProtocol):
             if len(self.peers) >= MAX_UDP_PEERS:
                 self.peers.pop(next(iter(self.peers)))
             self.peers[addr] = None
+            self.runner.on_client(self)
             greeting = self.server.greeting(self.runner.world.t_s)
             if greeting and self.transport is not None:
                 self.transport.sendto(greeting, addr)
@@ -146,6 +147,7 @@ class SimRunner:
         self._partner: dict[int, bool] = {s.sysid: False for s in servers}
         self._stop = asyncio.Event()
         self._selector = selectors.DefaultSelector()
+        self._all_connected = asyncio.Event()
 
     # -- sockets -------------------------------------------------------------------------------------
     async def open(self) -> None:
@@ -216,6 +218,10 @@ class SimRunner:
             link.writer.close()
 
     # -- clock ---------------------------------------------------------------------------------------
+    def on_client(self, endpoint: _UdpEndpoint) -> None:
+        if all(ep.peers for ep in self.udp):
+            self._all_connected.set()
+
     def on_answer(self, server: VehicleServer) -> None:
         self._partner[server.sysid] = True
         self._answer.set()
@@ -274,6 +280,17 @@ class SimRunner:
                 async with asyncio.timeout(remaining):
                     await self._answer.wait()
             pending = self._waiting_on()
+
+    async def wait_for_clients(self) -> None:
+        """Hold the clock at zero until every vehicle has heard from a client (ArduPilot SITL starts its
+        simulation when the first client connects); `stop` ends the wait too."""
+        stop = asyncio.ensure_future(self._stop.wait())
+        connected = asyncio.ensure_future(self._all_connected.wait())
+        try:
+            await asyncio.wait({stop, connected}, return_when=asyncio.FIRST_COMPLETED)
+        finally:
+            stop.cancel()
+            connected.cancel()
 
     async def run(self, duration_s: float | None = None) -> RunStats:
         """Run until ``duration_s`` of simulation time has passed, or `stop` is called."""
