@@ -48,6 +48,8 @@ def _add_run_arguments(p: argparse.ArgumentParser) -> None:
                    help="fly drone ID on an external autopilot instead of the simulator (repeatable)")
     p.add_argument("--no-bypass", action="store_true", help="CLBF without bending the reference around conflicts")
     p.add_argument("--quiet", action="store_true", help="do not echo the drones' event lines")
+    p.add_argument("--flavor", choices=["px4", "ardupilot"], default=None,
+                   help="fly every simulated drone with this autopilot flavour (default: the scenario's)")
     if p.prog.endswith("run"):
         p.add_argument("--controller", choices=[c.value for c in ControllerKind], default=None,
                        help="control law (default: the scenario's)")
@@ -58,7 +60,7 @@ def _cmd_run(args: argparse.Namespace) -> int:
     from skybid.scenario import ControllerKind, ScenarioError
 
     req = RunRequest(args.scenario, ControllerKind(args.controller) if args.controller else None, args.speed,
-                     args.out, dict(args.vehicle), bypass=not args.no_bypass, quiet=args.quiet)
+                     args.out, dict(args.vehicle), bypass=not args.no_bypass, quiet=args.quiet, flavor=args.flavor)
     try:
         result = asyncio.run(run(req))
     except ScenarioError as err:
@@ -93,7 +95,7 @@ def _cmd_compare(args: argparse.Namespace) -> int:
     rows = []
     for kind in ControllerKind:
         req = RunRequest(args.scenario, kind, args.speed, out / kind.value, dict(args.vehicle),
-                         bypass=not args.no_bypass, quiet=True)
+                         bypass=not args.no_bypass, quiet=True, flavor=args.flavor)
         print(f"running {scenario.name} with {kind.value} ...", flush=True)
         rows.append(asyncio.run(run(req)))
     keys = [k for k in ("convergence_time_s", "tracking_rmse_m", "min_obstacle_clearance_m", "avoidance_duration_s",

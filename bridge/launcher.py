@@ -38,6 +38,7 @@ class RunRequest:
     external_vehicles: dict[int, str] = field(default_factory=dict)
     bypass: bool = True
     quiet: bool = False
+    flavor: str | None = None  # override every simulated drone's autopilot flavour
 
 
 def default_out_dir(name: str) -> Path:
@@ -90,6 +91,7 @@ async def run(req: RunRequest) -> dict[str, Any]:
                     sys.executable, "-m", "simvehicle", "--scenario", ref, "--port", "0", "--ports-file", str(ports),
                     "--speed", req.speed, "--tlog-dir", str(out), "--events-file", str(out / "sim_events.jsonl"),
                     "--trace-file", str(out / "trace.csv"), "--log-level", "WARNING", "--wait-for-clients",
+                    *(["--flavor", req.flavor] if req.flavor else []),
                     stdin=asyncio.subprocess.DEVNULL, stdout=log, stderr=log, env=env)
             await _wait_file(ports, sim, STARTUP_TIMEOUT_S)
             for v in json.loads(ports.read_text())["vehicles"]:
@@ -187,7 +189,7 @@ def _circle_result(scenario: Scenario, out: Path, obstacles: list[tuple[metrics.
     err = [float(r["err_m"]) for r in rows]
     pos = [(float(r["x_m"]), float(r["y_m"]), float(r["z_m"])) for r in rows]
     ref = [(float(r["ref_x_m"]), float(r["ref_y_m"]), float(r["ref_z_m"])) for r in rows]
-    m = metrics.tracking_metrics(t, err, pos, obstacles)
+    m = metrics.tracking_metrics(t, err, pos, ref, obstacles)
     circle = scenario.mission.circle
     assert circle is not None
     done = t[-1] >= circle.duration_s - 0.02

@@ -6,8 +6,9 @@ Definitions (control.md §6.1–6.2 and the issue's list):
   end (None if it never settles).
 * ``tracking_rmse_m``: RMS tracking error after convergence.
 * ``min_obstacle_clearance_m``: minimum distance from the vehicle centre to any obstacle surface.
-* ``avoidance_duration_s``: from the first time the error exceeds 10 cm after tracking was established
-  (error below 5 cm) until it is back below 5 cm.
+* ``avoidance_duration_s``: from the first time the error exceeds 10 cm near an obstacle (the reference within
+  ``NEAR_OBSTACLE_M`` of its surface) after tracking was established (error below 5 cm), until it is back
+  below 5 cm. "Near" keeps a controller's own overshoot elsewhere from counting as avoidance.
 """
 
 from __future__ import annotations
@@ -21,6 +22,7 @@ Vec3 = tuple[float, float, float]
 CONVERGED_M = 0.02
 DEVIATION_M = 0.10
 RECOVERED_M = 0.05
+NEAR_OBSTACLE_M = 3.0
 
 
 @dataclass(frozen=True, slots=True)
@@ -54,15 +56,17 @@ def clearance(positions: Sequence[Vec3], obstacles: Sequence[tuple[Vec3, float]]
     return min(math.dist(p, c) - r for p in positions for c, r in obstacles)
 
 
-def avoidance(times: Sequence[float], errors: Sequence[float]) -> tuple[float | None, float | None]:
-    """(start, duration) of the first deviation above 10 cm after the error was below 5 cm."""
+def avoidance(times: Sequence[float], errors: Sequence[float], references: Sequence[Vec3],
+              obstacles: Sequence[tuple[Vec3, float]]) -> tuple[float | None, float | None]:
+    """(start, duration) of the first deviation above 10 cm near an obstacle after the error was below 5 cm."""
     tracking = False
     start: float | None = None
-    for t, e in zip(times, errors, strict=True):
+    for t, e, r in zip(times, errors, references, strict=True):
         if start is None:
             if e < RECOVERED_M:
                 tracking = True
-            elif tracking and e > DEVIATION_M:
+            elif tracking and e > DEVIATION_M and clearance([r], obstacles) is not None and \
+                    min(math.dist(r, c) - rad for c, rad in obstacles) < NEAR_OBSTACLE_M:
                 start = t
         elif e < RECOVERED_M:
             return start, t - start
@@ -70,13 +74,13 @@ def avoidance(times: Sequence[float], errors: Sequence[float]) -> tuple[float | 
 
 
 def tracking_metrics(times: Sequence[float], errors: Sequence[float], positions: Sequence[Vec3],
-                     obstacles: Sequence[tuple[Vec3, float]]) -> TrackingMetrics:
+                     references: Sequence[Vec3], obstacles: Sequence[tuple[Vec3, float]]) -> TrackingMetrics:
     conv = convergence_time(times, errors)
     rmse = None
     if conv is not None:
         tail = [e for t, e in zip(times, errors, strict=True) if t >= conv]
         rmse = math.sqrt(sum(e * e for e in tail) / len(tail)) if tail else None
-    start, duration = avoidance(times, errors) if obstacles else (None, None)
+    start, duration = avoidance(times, errors, references, obstacles) if obstacles else (None, None)
     return TrackingMetrics(
         convergence_time_s=conv, tracking_rmse_m=rmse,
         min_obstacle_clearance_m=clearance(positions, obstacles),

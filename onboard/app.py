@@ -48,14 +48,17 @@ def gains_for(scenario: Scenario, drone: DroneSpec, options: RunOptions) -> Clbf
                         "agent_separation_m": m.separation_m})
 
 
-def circle_mission(circle: CircleSpec, kind: ControllerKind) -> Mission:
+def circle_mission(circle: CircleSpec, kind: ControllerKind, obstacles: list[Sphere], gains: ClbfGains) -> Mission:
     ref = CircleReference(circle.center_enu_m, circle.radius_m, circle.period_s)
     if kind is not ControllerKind.GRID:
         return ref
-    # The grid planner flies waypoints, not a clock: give it the circle as a polyline, lap after lap.
+    # The grid planner flies waypoints, not a clock: give it the circle as a polyline, lap after lap, without
+    # the points that fall in cells it blocks around obstacles (radius + margins + half a cell diagonal).
     n = 24
     laps = math.ceil(circle.duration_s / abs(circle.period_s))
-    pts = tuple(ref.at(circle.period_s * k / n).pos_enu_m for k in range(1, n * laps + 1))
+    keep_out = [(o.center_enu_m, o.radius_m + gains.vehicle_radius_m + gains.margin_m + 0.9) for o in obstacles]
+    pts = tuple(p for k in range(1, n * laps + 1) if all(
+        math.dist(p := ref.at(circle.period_s * k / n).pos_enu_m, c) > r for c, r in keep_out))
     return WaypointRoute(pts, RouteParams(cruise_m_s=2 * math.pi * circle.radius_m / abs(circle.period_s)))
 
 
@@ -117,7 +120,8 @@ async def run_circle(link: VehicleLink, scenario: Scenario, drone: DroneSpec, op
                 t = sample.time_boot_ms / 1000.0 - t0
                 state = state_of(sample)
                 if steps == 0:
-                    controller.set_mission(0.0, state, circle_mission(circle, options.controller), obstacles)
+                    controller.set_mission(0.0, state, circle_mission(circle, options.controller, obstacles, gains),
+                                           obstacles)
                 out = controller.step(t, state, obstacles)
                 link.send_acceleration(sample, out.acc_enu_m_s2, out.yaw_rad)
                 if certs is not None:

@@ -5,6 +5,7 @@ from __future__ import annotations
 import argparse
 import asyncio
 import contextlib
+import dataclasses
 import logging
 import math
 import os
@@ -94,8 +95,8 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
     src.add_argument("--vehicles", type=int, default=None, metavar="N", help="number of vehicles (default 1)")
     src.add_argument("--scenario", metavar="NAME|FILE",
                      help="built-in scenario or TOML file: its [world] and [[drones]]")
-    p.add_argument("--flavor", type=_flavors, default=[Flavor.PX4], metavar="px4|ardupilot[,...]",
-                   help="autopilot flavour, one for all or one per vehicle (default px4)")
+    p.add_argument("--flavor", type=_flavors, default=None, metavar="px4|ardupilot[,...]",
+                   help="autopilot flavour, one for all or one per vehicle (default px4, or the scenario's)")
     p.add_argument("--speed", type=_speed, default=1.0, metavar="K|max",
                    help="K x real time, or 'max' for lockstep with the setpoint streams (default 1)")
     p.add_argument("--port", type=_port, default=14540, metavar="BASE",
@@ -131,12 +132,20 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
 
 
 def build_world(args: argparse.Namespace) -> WorldConfig:
+    flavors = args.flavor or [Flavor.PX4]
     if args.scenario is not None:
-        return load_world(args.scenario)
+        world = load_world(args.scenario)
+        if args.flavor is None:
+            return world
+        n = len(world.vehicles)
+        if len(flavors) not in (1, n):
+            raise ConfigError(f"--flavor lists {len(flavors)} flavours for {n} vehicles")
+        specs = tuple(dataclasses.replace(v, flavor=flavors[i if len(flavors) > 1 else 0])
+                      for i, v in enumerate(world.vehicles))
+        return dataclasses.replace(world, vehicles=specs)
     n = args.vehicles if args.vehicles is not None else 1
     if not 1 <= n <= 250:
         raise ConfigError(f"--vehicles must be 1..250, got {n}")
-    flavors = args.flavor
     if len(flavors) not in (1, n):
         raise ConfigError(f"--flavor lists {len(flavors)} flavours for {n} vehicles")
     if not args.battery_ah > 0:
