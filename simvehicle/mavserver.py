@@ -18,6 +18,7 @@ from __future__ import annotations
 
 import logging
 import math
+import struct
 from collections.abc import Callable
 from dataclasses import dataclass, field
 
@@ -87,6 +88,10 @@ CMD_REQUEST_AUTOPILOT_CAPABILITIES = 520
 PX4_FORCE_MAGIC, ARDUPILOT_FORCE_MAGIC = 21196, 2989
 
 _BOOT_TEXT_ARDUPILOT = b"Init Gyro***\n"
+_MAX_HOME_ALT_OFFSET_M = 100_000.0
+
+#: MAV_FRAMEs whose x/y are latitude/longitude (MISSION_ITEM carries them as float degrees).
+_GLOBAL_FRAMES = frozenset({0, 3, 5, 6, 10, 11})
 
 
 @dataclass(slots=True, eq=False)
@@ -229,8 +234,10 @@ class VehicleServer:
     def _safe_command(self, ch: Channel, cmd: _Command, now: float) -> MavResult | None:
         try:
             return self._command(ch, cmd, now)
-        except (ValueError, OverflowError, ParamError):
-            return MavResult.DENIED  # a parameter we cannot use (NaN where a number is needed ...)
+        except (ValueError, OverflowError, ParamError, struct.error):
+            # A parameter we cannot use: NaN where a number is needed, or one that does not fit the field of
+            # the reply (struct.error is not a ValueError).
+            return MavResult.DENIED
 
     def _ack(self, ch: Channel, cmd: _Command, result: MavResult | None) -> None:
         if result is None:
@@ -279,12 +286,14 @@ class VehicleServer:
             return self._set_interval(ch, int(p[0]), p[1], now)
         if c == CMD_GET_MESSAGE_INTERVAL:
             mid = int(p[0])
+            if not 0 <= mid <= 0xFFFF:  # MESSAGE_INTERVAL.message_id is a uint16
+                return MavResult.DENIED
             interval = ch.intervals_s.get(mid)
             us = -1 if interval is None else int(interval * 1e6)
             self._send(ch, ch.codec.mav.message_interval_encode(mid, us))
             return MavResult.ACCEPTED
         if c == CMD_REQUEST_MESSAGE:
-            return self._request_message(ch, int(p[0]), now)
+            return self._request_message(ch, int(p[0]), now, cmd.source)
         if c == CMD_REQUEST_AUTOPILOT_CAPABILITIES:
             self._ack(ch, cmd, MavResult.ACCEPTED)
             self._send(ch, self._autopilot_version_msg(ch))
@@ -336,6 +345,10 @@ class VehicleServer:
             lon = p[5] * 1e-7 if is_int else p[5]
             if not (math.isfinite(lat) and math.isfinite(lon) and math.isfinite(p[6])):
                 return MavResult.DENIED
+            # A home that is no place on Earth (or whose altitude difference overflows the int32 millimetres of
+            # GLOBAL_POSITION_INT.relative_alt) would make every later telemetry tick raise.
+            if abs(lat) > 90.0 or abs(lon) > 180.0 or abs(p[6] - self.origin.alt_amsl_m) > _MAX_HOME_ALT_OFFSET_M:
+                return MavResult.DENIED
             ap.home_enu_m = self.origin.to_enu(lat, lon, p[6])
         self._home_announced = False
         return MavResult.ACCEPTED
@@ -359,7 +372,7 @@ class VehicleServer:
             ch.next_due_s[mid] = now
         return MavResult.ACCEPTED
 
-    def _request_message(self, ch: Channel, mid: int, now: float) -> MavResult | None:
+    def _request_message(self, ch: Channel, mid: int, now: float, source: tuple[int, int]) -> MavResult | None:
         if mid == AUTOPILOT_VERSION:
             msg = self._autopilot_version_msg(ch)
         elif mid == HOME_POSITION:
@@ -370,8 +383,8 @@ class VehicleServer:
             msg = _BUILDERS[mid](self, ch, now)
         else:
             return MavResult.UNSUPPORTED
-        # ACK first, then the message, as PX4 does.
-        self._send(ch, ch.codec.mav.command_ack_encode(CMD_REQUEST_MESSAGE, 0, 0, 0, 0, 0))
+        # ACK first (to the sender, like every ACK), then the message, as PX4 does.
+        self._send(ch, ch.codec.mav.command_ack_encode(CMD_REQUEST_MESSAGE, 0, 0, 0, source[0], source[1]))
         self._send(ch, msg)
         return None
 
@@ -396,14 +409,19 @@ class VehicleServer:
             return (c * v[0] - s * v[1], s * v[0] + c * v[1], v[2])
 
         pos = None if mask & 0b111 else rot((m.x, m.y, m.z))
-        if pos is not None and frame in (7, 9):
+        if pos is not None and frame == 8 and self.flavor is Flavor.PX4:
+            pos = None  # PX4 BODY_NED: velocity and acceleration only, the position is ignored
+        if pos is not None and frame in (7, 8, 9):
+            # ArduPilot: LOCAL_OFFSET_NED, BODY_NED and BODY_OFFSET_NED positions are relative to the vehicle.
             here = frames.enu_to_ned(tel.pos_enu_m)
             pos = (here[0] + pos[0], here[1] + pos[1], here[2] + pos[2])
         vel = None if mask & 0b111000 else rot((m.vx, m.vy, m.vz))
         acc = None if mask & 0b111000000 else rot((m.afx, m.afy, m.afz))
         if acc is not None and mask & 0x200 and self.flavor is Flavor.PX4:
             return  # PX4 rejects force setpoints
-        self._apply_setpoint(m, mask, pos, vel, acc, now)
+        # ArduPilot reads a BODY_OFFSET_NED yaw relative to the current heading.
+        yaw_offset = yaw_ned_now if frame == 9 else 0.0
+        self._apply_setpoint(m, mask, pos, vel, acc, now, yaw_offset)
 
     def _on_set_position_target_global_int(self, ch: Channel, m: MAVLinkMessage, src: tuple[int, int],
                                            now: float) -> None:
@@ -425,11 +443,12 @@ class VehicleServer:
 
     def _apply_setpoint(self, m: MAVLinkMessage, mask: int, pos_ned: tuple[float, float, float] | None,
                         vel_ned: tuple[float, float, float] | None, acc_ned: tuple[float, float, float] | None,
-                        now: float) -> None:
+                        now: float, yaw_offset_ned: float = 0.0) -> None:
         values = [*(pos_ned or ()), *(vel_ned or ()), *(acc_ned or ())]
         if not all(math.isfinite(v) for v in values):
             return
-        yaw = None if mask & 0x400 or not math.isfinite(m.yaw) else frames.wrap_pi(math.pi / 2 - m.yaw)
+        yaw = (None if mask & 0x400 or not math.isfinite(m.yaw)
+               else frames.wrap_pi(math.pi / 2 - (m.yaw + yaw_offset_ned)))
         yaw_rate = None if mask & 0x800 or not math.isfinite(m.yaw_rate) else -m.yaw_rate
         sp = Setpoint(
             pos_enu_m=frames.ned_to_enu(pos_ned) if pos_ned else None,
@@ -507,7 +526,7 @@ class VehicleServer:
         self._mission_out(ch, self.mission.on_item(src, _item_from(m, m.x, m.y), now, legacy=False))
 
     def _on_mission_item(self, ch: Channel, m: MAVLinkMessage, src: tuple[int, int], now: float) -> None:
-        global_frame = m.frame in (0, 3, 10, 11)
+        global_frame = m.frame in _GLOBAL_FRAMES
         x = round(m.x * 1e7) if global_frame else round(m.x)
         y = round(m.y * 1e7) if global_frame else round(m.y)
         self._mission_out(ch, self.mission.on_item(src, _item_from(m, x, y), now, legacy=True))
@@ -541,7 +560,7 @@ class VehicleServer:
             elif isinstance(out, SendItem):
                 it = out.item
                 if out.legacy:
-                    global_frame = it.frame in (0, 3, 10, 11)
+                    global_frame = it.frame in _GLOBAL_FRAMES
                     x = it.x * 1e-7 if global_frame else float(it.x)
                     y = it.y * 1e-7 if global_frame else float(it.y)
                     msg = mav.mission_item_encode(out.target[0], out.target[1], it.seq, it.frame, it.command,
