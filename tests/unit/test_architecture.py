@@ -1,0 +1,178 @@
+"""The dependency rule and the no-I/O rule for cores (style guide Part A §1-§2), checked on the AST of every
+module, so that a violation anywhere in a file (inside a function, behind TYPE_CHECKING, via importlib) fails.
+
+- `simvehicle` imports nothing from `onboard` or `bridge`; `onboard` nothing from `bridge` or `simvehicle`;
+  the shared wire package `skybid` none of the three (its process-launching test kit `skybid/testing.py`
+  excepted).
+- Pure cores never import asyncio, socket, threading, time, zenoh or subprocess, and never call print;
+  only `skybid/mavcodec.py` may import pymavlink.
+"""
+
+from __future__ import annotations
+
+import ast
+from dataclasses import dataclass
+from pathlib import Path
+
+import pytest
+
+ROOT = Path(__file__).resolve().parents[2]
+PACKAGES = ("simvehicle", "onboard", "bridge", "skybid")
+
+FORBIDDEN_PACKAGES: dict[str, frozenset[str]] = {
+    "simvehicle": frozenset({"onboard", "bridge"}),
+    "onboard": frozenset({"bridge", "simvehicle"}),
+    "skybid": frozenset({"simvehicle", "onboard", "bridge"}),
+}
+EXEMPT = frozenset({"skybid/testing.py"})
+
+CORES = (
+    *(f"simvehicle/{m}.py" for m in ("physics", "params", "parameters", "mission", "autopilot", "guidance", "world",
+                                     "mavserver")),
+    *(f"onboard/{m}.py" for m in ("clbf", "reference", "baselines", "geometry", "auction", "routing", "optimal",
+                                  "instance")),
+    *(f"skybid/{m}.py" for m in ("frames", "endpoints", "flavors", "mavcodec")),
+)
+IO_MODULES = frozenset({"asyncio", "socket", "threading", "time", "zenoh", "subprocess"})
+PYMAVLINK_ALLOWED = frozenset({"skybid/mavcodec.py"})
+
+
+@dataclass(frozen=True)
+class Use:
+    what: str  # an imported module, or "print()"
+    line: int
+
+
+def _resolve(module: str | None, level: int, path: str) -> str:
+    """Absolute module name of an ImportFrom (relative imports resolved against the file's package)."""
+    if level == 0:
+        return module or ""
+    parts = path.removesuffix(".py").split("/")  # a/b/c.py and a/b/__init__.py both live in package a.b
+    return ".".join([*parts[:-level], *([module] if module else [])])
+
+
+def uses(source: str, path: str) -> list[Use]:
+    """Every module a file imports (statically or through importlib / __import__) and every print() call."""
+    out: list[Use] = []
+    for node in ast.walk(ast.parse(source, filename=path)):
+        if isinstance(node, ast.Import):
+            out += [Use(alias.name, node.lineno) for alias in node.names]
+        elif isinstance(node, ast.ImportFrom):
+            base = _resolve(node.module, node.level, path)
+            out.append(Use(base, node.lineno))
+            if node.module is None:  # "from . import x": x may be a module
+                out += [Use(f"{base}.{alias.name}", node.lineno) for alias in node.names]
+        elif isinstance(node, ast.Call):
+            f = node.func
+            name = f.id if isinstance(f, ast.Name) else f.attr if isinstance(f, ast.Attribute) else ""
+            if isinstance(f, ast.Name) and f.id == "print":
+                out.append(Use("print()", node.lineno))
+            elif name in ("import_module", "__import__") and node.args and isinstance(node.args[0], ast.Constant) \
+                    and isinstance(node.args[0].value, str):
+                out.append(Use(node.args[0].value, node.lineno))
+    return out
+
+
+def _top(module: str) -> str:
+    return module.split(".", 1)[0]
+
+
+def _modules() -> list[str]:
+    return sorted(str(p.relative_to(ROOT)) for pkg in PACKAGES for p in (ROOT / pkg).rglob("*.py"))
+
+
+def _uses_of(rel: str) -> list[Use]:
+    return uses((ROOT / rel).read_text(encoding="utf-8"), rel)
+
+
+def dependency_violations(rel: str, found: list[Use]) -> list[str]:
+    pkg = rel.split("/", 1)[0]
+    banned = FORBIDDEN_PACKAGES.get(pkg, frozenset())
+    if rel in EXEMPT:
+        return []
+    return [f"{rel}:{u.line} imports {u.what}" for u in found if _top(u.what) in banned]
+
+
+def core_violations(rel: str, found: list[Use]) -> list[str]:
+    bad = []
+    for u in found:
+        if u.what == "print()":
+            bad.append(f"{rel}:{u.line} calls print()")
+        elif _top(u.what) in IO_MODULES:
+            bad.append(f"{rel}:{u.line} imports {u.what}")
+        elif _top(u.what) == "pymavlink" and rel not in PYMAVLINK_ALLOWED:
+            bad.append(f"{rel}:{u.line} imports {u.what} (only skybid/mavcodec.py may)")
+    return bad
+
+
+# -- the rules, on the repository ----------------------------------------------------------------------
+def test_the_walk_sees_every_package() -> None:
+    mods = _modules()
+    for pkg in PACKAGES:
+        assert any(m.startswith(f"{pkg}/") for m in mods), pkg
+    assert len(mods) > 20
+
+
+@pytest.mark.parametrize("rel", _modules())
+def test_dependency_rule(rel: str) -> None:
+    assert dependency_violations(rel, _uses_of(rel)) == []
+
+
+@pytest.mark.parametrize("rel", CORES)
+def test_cores_do_no_io(rel: str) -> None:
+    assert (ROOT / rel).is_file(), f"{rel} is listed as a core but does not exist"
+    assert core_violations(rel, _uses_of(rel)) == []
+
+
+# -- the checker itself can fail -----------------------------------------------------------------------
+@pytest.mark.parametrize(("source", "rel", "expected"), [
+    ("from onboard.clbf import x\n", "simvehicle/world.py", ["onboard.clbf"]),
+    ("import bridge.cli\n", "onboard/app.py", ["bridge.cli"]),
+    ("def f():\n    import simvehicle.world\n", "onboard/auction.py", ["simvehicle.world"]),
+    ("from typing import TYPE_CHECKING\nif TYPE_CHECKING:\n    from onboard import bus\n", "skybid/frames.py",
+     ["onboard"]),
+    ("import importlib\nimportlib.import_module('bridge.metrics')\n", "skybid/flavors.py", ["bridge.metrics"]),
+])
+def test_checker_finds_forbidden_imports(source: str, rel: str, expected: list[str]) -> None:
+    found = uses(source, rel)
+    assert dependency_violations(rel, found), found
+    for e in expected:
+        assert any(u.what == e for u in found), (e, found)
+
+
+@pytest.mark.parametrize(("source", "rel", "expected"), [
+    ("from .frames import wrap_pi\n", "skybid/flavors.py", "skybid.frames"),
+    ("from .. import frames\n", "skybid/sub/x.py", "skybid.frames"),
+    ("from . import world\n", "simvehicle/__init__.py", "simvehicle.world"),
+])
+def test_relative_imports_are_resolved(source: str, rel: str, expected: str) -> None:
+    assert expected in [u.what for u in uses(source, rel)]
+
+
+def test_checker_allows_the_exemption_and_own_package() -> None:
+    assert dependency_violations("skybid/testing.py", uses("import simvehicle.cli\n", "skybid/testing.py")) == []
+    assert dependency_violations("onboard/app.py", uses("from onboard.bus import X\nimport skybid.mavcodec\n",
+                                                        "onboard/app.py")) == []
+    assert dependency_violations("bridge/cli.py", uses("from onboard.bus import X\n", "bridge/cli.py")) == []
+
+
+@pytest.mark.parametrize("source", [
+    "import asyncio\n", "import time\n", "from time import monotonic\n", "import socket as s\n",
+    "from threading import Thread\n", "import zenoh\n", "import subprocess\n", "print('hi')\n",
+    "def f():\n    print(1)\n", "from pymavlink import mavutil\n", "import asyncio.tasks\n",
+])
+def test_checker_finds_io_in_a_core(source: str) -> None:
+    assert core_violations("simvehicle/world.py", uses(source, "simvehicle/world.py"))
+
+
+@pytest.mark.parametrize("source", [
+    "import datetime\n", "import timeit_like_name\n", "x.print()\n", "import math, struct\n",
+    "from dataclasses import dataclass\n",
+])
+def test_checker_does_not_flag_innocent_code(source: str) -> None:
+    assert core_violations("simvehicle/world.py", uses(source, "simvehicle/world.py")) == []
+
+
+def test_mavcodec_may_import_pymavlink() -> None:
+    rel = "skybid/mavcodec.py"
+    assert core_violations(rel, uses("from pymavlink.dialects.v20 import common\n", rel)) == []
