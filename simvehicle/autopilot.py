@@ -415,6 +415,12 @@ class Autopilot:
         self.latest_setpoint_s = now
         self.latest_attitude = None
         self._ap_brake_stopped = False
+        if (self.flavor is Flavor.ARDUPILOT and self.mode is FlightMode.OFFBOARD and self._guided_takeoff_done
+                and not self.in_air):
+            # ArduCopter: a setpoint in GUIDED leaves the takeoff sub-mode (set_destination); a copter still
+            # on the ground stays at ground idle instead of climbing.
+            self._guided_takeoff_done = False
+            self._say(Severity.WARNING, "Takeoff cancelled by a GUIDED setpoint")
 
     def attitude_target(self, now: float, att: AttitudeTarget) -> None:
         self.latest_attitude = att

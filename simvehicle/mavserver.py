@@ -10,7 +10,7 @@ instances have. ``receive(channel, data, now)`` parses frames and turns each mes
 (STATUSTEXT, MISSION_ITEM_REACHED, MISSION_CURRENT) on all channels. ``take_output(channel)`` hands the
 adapter the bytes to send.
 
-For lockstep the server remembers the vehicle time of the last position telemetry it published
+For lockstep the server remembers the vehicle time of the last LOCAL_POSITION_NED it published
 (``position_published_ms``) and the newest ``time_boot_ms`` of any setpoint it received (``answered_ms``).
 """
 
@@ -626,7 +626,8 @@ class VehicleServer:
                 if mid in POSITION_MSGS:
                     if not position_valid:
                         continue
-                    published = True
+                    # Lockstep is keyed on LOCAL_POSITION_NED alone: it is what a controller answers.
+                    published = published or mid == LOCAL_POSITION_NED
                 self._send(ch, _BUILDERS[mid](self, ch, now))
         if published:
             self.position_published_ms = int(round(now * 1000))

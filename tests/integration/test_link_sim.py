@@ -92,8 +92,7 @@ async def test_udpout_takeoff_fly_to_a_point_10_m_away_and_land(flavor: str) -> 
 
 @pytest.mark.parametrize("flavor", ["px4", "ardupilot"])
 async def test_lockstep_world_is_paced_by_our_setpoints(flavor: str) -> None:
-    # ArduPilot: skybid sim does not model the GUIDED takeoff sub-mode, so the hold may be streamed during it.
-    config = LinkConfig(guided_takeoff_hold=flavor == "ardupilot")
+    config = LinkConfig()
     async with launch_world(1, flavor, "max") as world, open_link(f"udpout://{world.vehicles[0].udp}",
                                                                   config) as link:
         start = await take_off(link, 5.0)
@@ -106,9 +105,12 @@ async def test_lockstep_world_is_paced_by_our_setpoints(flavor: str) -> None:
                 await asyncio.sleep(0.02)
                 link.send_acceleration(s, (0.0, 0.0, 0.0), yaw_rad=0.0)
                 slow.append(s)
-                if len(slow) == 25:
+                if len(slow) == 30:
                     break
         slow_wall = time.monotonic() - wall0
+        # The world paces itself by us again from our first answer on (ArduPilot's takeoff is flown quietly,
+        # so until then it did not wait for us): skip the first samples.
+        slow = slow[5:]
         steps = {b.time_boot_ms - a.time_boot_ms for a, b in itertools.pairwise(slow)}
         assert steps == {10}, steps  # exactly one 10 ms world tick per answered sample
         assert slow_wall >= 24 * 0.02  # ... so vehicle time ran at half real time, paced by us
@@ -123,7 +125,8 @@ async def test_lockstep_world_is_paced_by_our_setpoints(flavor: str) -> None:
         assert vehicle_s > 4.0 and vehicle_s / fast_wall > 3.0, (vehicle_s, fast_wall)
 
         await link.land()
-        assert GRACE_LOG not in world.log(), "the world had to wait for a setpoint"
+        if flavor == "px4":  # ArduPilot's GUIDED takeoff is flown without setpoints: one grace wait there
+            assert GRACE_LOG not in world.log(), "the world had to wait for a setpoint"
 
 
 async def test_tcp_like_ardupilot_sitl_boot_text_skipped() -> None:

@@ -254,7 +254,7 @@ def test_full_flight_connect_takeoff_offboard_acceleration_land(flavor: Flavor) 
 @pytest.mark.parametrize("flavor", FLAVORS)
 def test_return_to_launch_lands_at_home(flavor: Flavor) -> None:
     params = (("RTL_RETURN_ALT", 10.0),) if flavor is Flavor.PX4 else (("RTL_ALT", 1000.0),)
-    pair = Pair(flavor, params=params, config=LinkConfig(guided_takeoff_hold=True))
+    pair = Pair(flavor, params=params)
     pair.fly_to_offboard(5.0)
     pair.core.take_control()
     pair.controller = pd_to((6.0, 4.0, 6.0))
@@ -264,16 +264,19 @@ def test_return_to_launch_lands_at_home(flavor: Flavor) -> None:
     pair.ok(pair.core.return_to_launch(), 120.0)
     assert math.hypot(pair.truth[0], pair.truth[1]) < 1.0 and pair.truth[2] < 0.05
     assert pair.of_type(OperatorTakeover) == []
-    assert pair.unanswered_at == []
+    if flavor is Flavor.PX4:  # ArduPilot's GUIDED takeoff is flown quietly (see the test below)
+        assert pair.unanswered_at == []
 
 
-def test_ardupilot_guided_takeoff_hold_answers_every_tick_in_the_simulator() -> None:
-    # skybid sim does not model ArduCopter's takeoff sub-mode, so holding at the takeoff target is harmless
-    # there and keeps a lockstep run free of grace-period waits.
+def test_ardupilot_setpoint_during_guided_takeoff_keeps_the_copter_on_the_ground() -> None:
+    # As on ArduCopter, a GUIDED setpoint leaves the takeoff sub-mode; a copter still on the ground stays at
+    # ground idle. That is why the link stays quiet during an ArduPilot takeoff by default.
     pair = Pair(Flavor.ARDUPILOT, config=LinkConfig(guided_takeoff_hold=True))
-    pair.fly_to_offboard(6.0)
-    assert pair.truth[2] >= 5.5
-    assert pair.unanswered_at == []
+    pair.ok(pair.core.wait_ready())
+    pair.ok(pair.core.arm())
+    result = pair.run_action(pair.core.takeoff(6.0), 150.0)
+    assert not result.ok
+    assert pair.truth[2] < 0.1
 
 
 def test_identity_heartbeat_one_hz_of_vehicle_time() -> None:
