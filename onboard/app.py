@@ -11,10 +11,8 @@ from __future__ import annotations
 import contextlib
 import json
 import math
-from collections.abc import AsyncGenerator
 from dataclasses import dataclass
 from pathlib import Path
-from typing import cast
 
 from onboard.baselines import make_controller
 from onboard.certlog import CertificateLog
@@ -62,10 +60,6 @@ def circle_mission(circle: CircleSpec, kind: ControllerKind, obstacles: list[Sph
     return WaypointRoute(pts, RouteParams(cruise_m_s=2 * math.pi * circle.radius_m / abs(circle.period_s)))
 
 
-def _samples(link: VehicleLink) -> AsyncGenerator[Sample, None]:
-    return cast(AsyncGenerator[Sample, None], link.samples())
-
-
 def state_of(sample: Sample) -> VehicleState:
     yaw = sample.yaw_rad if math.isfinite(sample.yaw_rad) else 0.0
     return VehicleState(sample.pos_enu_m, sample.vel_enu_m_s, yaw)
@@ -75,7 +69,7 @@ async def settle_at(link: VehicleLink, point: tuple[float, float, float], log: E
     """Hold position setpoints at ``point`` until the vehicle is at rest there; returns the last sample."""
     still_since: float | None = None
     first: float | None = None
-    async with contextlib.aclosing(_samples(link)) as samples:
+    async with contextlib.aclosing(link.samples()) as samples:
         async for sample in samples:
             t = sample.time_boot_ms / 1000.0
             first = t if first is None else first
@@ -115,7 +109,7 @@ async def run_circle(link: VehicleLink, scenario: Scenario, drone: DroneSpec, op
     certs = CertificateLog(options.out_dir / "certificates.csv", len(obstacles)) if options.out_dir else None
     steps = 0
     try:
-        async with contextlib.aclosing(_samples(link)) as samples:
+        async with contextlib.aclosing(link.samples()) as samples:
             async for sample in samples:
                 t = sample.time_boot_ms / 1000.0 - t0
                 state = state_of(sample)
