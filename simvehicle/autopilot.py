@@ -481,7 +481,9 @@ class Autopilot:
         if self.mode is FlightMode.TAKEOFF:
             return True
         if self.mode is FlightMode.MISSION:
-            return True
+            # A mission that has ended (its LAND item done) does not lift off again: the vehicle idles on the
+            # ground and auto-disarms, as both autopilots do.
+            return not self._mission.finished
         if self.mode is FlightMode.OFFBOARD:
             if self.flavor is Flavor.ARDUPILOT:
                 return self._guided_takeoff_done

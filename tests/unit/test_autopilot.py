@@ -811,3 +811,18 @@ def test_px4_offboard_attitude_target_sets_thrust_and_times_out() -> None:
     v.run(1.0, each)
     assert v.vel[2] > 0.5 and v.yaw == pytest.approx(0.3)  # more than hover thrust: climbing
     v.run_until(lambda s: s.ap.mode is FlightMode.HOLD, 1.5)
+
+
+@pytest.mark.parametrize("flavor", [PX4, AP])
+def test_finished_mission_on_the_ground_idles_and_disarms(flavor: Flavor) -> None:
+    v = airborne(flavor, 4.0)
+    v.ap.replace_mission(_mission_items(flavor, [(6.0, 0.0, 4.0)], land=(6.0, 0.0, 0.0)))
+    v.ap.set_mode(v.t, FlightMode.MISSION)
+    t_down = v.run_until(lambda s: s.on_ground, 60.0)
+    v.run(0.1)
+    s = SensedState(v.pos, v.vel, 0.0, 0.0, v.yaw, True, 0.0)
+    cmd = v.ap.update(v.t, s)
+    assert cmd.idle and cmd.motors_on  # not a hover command on the ground
+    t = v.run_until(lambda s: not s.ap.armed, 12.0)
+    delay = v.ap.params.get("COM_DISARM_LAND" if flavor is PX4 else "DISARM_DELAY")
+    assert t - t_down == pytest.approx(delay, abs=0.1)

@@ -309,3 +309,40 @@ def test_two_identical_runs_are_bit_identical() -> None:
     a, b = _scripted_run(), _scripted_run()
     assert a.shape == b.shape and np.array_equal(a, b)
     assert np.ptp(a[:, 2]) > 1.0  # the run did something
+
+
+@pytest.mark.parametrize("flavor", [PX4, AP])
+def test_a_mission_that_ends_with_land_stays_landed_and_disarms(flavor: Flavor) -> None:
+    from simvehicle.autopilot import LandedState
+    from simvehicle.mission import MissionItem
+
+    w = world(VehicleSpec(1, flavor, prearm_delay_s=0.0))
+    v = w.by_sysid[1]
+    ap = v.autopilot
+    origin = w.config.origin
+
+    def item(seq: int, cmd: int, e: float, n: float, alt: float) -> MissionItem:
+        lat, lon, _ = origin.to_geodetic((e, n, 0.0))
+        return MissionItem(seq, 6, cmd, int(seq == 0), 1, 0.0, 1.0, 0.0, math.nan, round(lat * 1e7),
+                           round(lon * 1e7), alt)
+
+    # What the MAVSDK integration test flies: takeoff, two waypoints, land.
+    ap.replace_mission([item(0, 22, 0, 0, 8.0), item(1, 16, 0, 15, 8.0), item(2, 16, 10, 15, 8.0),
+                        item(3, 21, 10, 15, 0.0)])
+    assert ap.arm(w.t_s) is MavResult.ACCEPTED
+    assert ap.mission_start(w.t_s) is MavResult.ACCEPTED
+    for _ in range(6000):
+        w.step()
+        if not ap.in_air and v.telemetry is not None and v.telemetry.on_ground and w.t_s > 5.0:
+            break
+    t_down = w.t_s
+    delay = ap.params.get("COM_DISARM_LAND" if flavor is PX4 else "DISARM_DELAY")
+    states = set()
+    for _ in range(round((delay + 1.0) / w.config.tick_s)):
+        w.step()
+        states.add(ap.landed_state)
+        if not ap.armed:
+            break
+    assert not ap.armed, "a vehicle that finished its mission on the ground must auto-disarm"
+    assert w.t_s - t_down == pytest.approx(delay, abs=0.1)
+    assert states == {LandedState.ON_GROUND}  # no hopping after touchdown
