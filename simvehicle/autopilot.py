@@ -184,7 +184,6 @@ class Autopilot:
                  options: VehicleOptions = VehicleOptions(), origin: GeoOrigin = GeoOrigin()) -> None:
         self.flavor = flavor
         self.origin = origin
-        self.amsl_home_m = origin.alt_amsl_m + home_enu_m[2]
         self.params = params
         self.options = options
         self.home_enu_m = home_enu_m
@@ -232,6 +231,11 @@ class Autopilot:
     def _param_capacity_ah(self) -> float:
         key = "BAT1_CAPACITY" if self.flavor is Flavor.PX4 else "BATT_CAPACITY"
         return self.params.get(key) / 1000.0
+
+    @property
+    def amsl_home_m(self) -> float:
+        """Home altitude above mean sea level (follows DO_SET_HOME)."""
+        return self.origin.alt_amsl_m + self.home_enu_m[2]
 
     @property
     def in_air(self) -> bool:

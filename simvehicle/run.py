@@ -283,7 +283,8 @@ class SimRunner:
 
     async def wait_for_clients(self) -> None:
         """Hold the clock at zero until every vehicle has heard from a client (ArduPilot SITL starts its
-        simulation when the first client connects); `stop` ends the wait too."""
+        simulation when the first client connects), then treat every vehicle as a lockstep partner; `stop`
+        ends the wait too."""
         stop = asyncio.ensure_future(self._stop.wait())
         connected = asyncio.ensure_future(self._all_connected.wait())
         try:
@@ -291,6 +292,10 @@ class SimRunner:
         finally:
             stop.cancel()
             connected.cancel()
+        # A client that made the world wait for it is taken as a lockstep partner from the first tick on, so
+        # a run is deterministic from t = 0 (it stops blocking after one missed grace period, as any partner).
+        for sysid in self._partner:
+            self._partner[sysid] = True
 
     async def run(self, duration_s: float | None = None) -> RunStats:
         """Run until ``duration_s`` of simulation time has passed, or `stop` is called."""

@@ -135,7 +135,7 @@ async def test_ardupilot_tcp_boot_text_and_streams_on_request() -> None:
 async def _lockstep_flight(ticks: int) -> list[tuple[int, float, float, float]]:
     """A deterministic external controller: answers every LOCAL_POSITION_NED with a position setpoint."""
     samples: list[tuple[int, float, float, float]] = []
-    async with launch_world(1, "px4", "max", extra_args=["--prearm-delay", "1"]) as world:
+    async with launch_world(1, "px4", "max", extra_args=["--prearm-delay", "1", "--wait-for-clients"]) as world:
         async with UdpClient(world.vehicles[0].host_port, 1, 191) as c:
             c.send(c.mav.command_long_encode(1, 1, SET_INTERVAL, 0, LOCAL_POSITION_NED, 10_000, 0, 0, 0, 0, 0))
             armed = False
