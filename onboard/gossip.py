@@ -19,8 +19,10 @@ wall-clock affair even when the vehicle runs lockstep).
   current epoch ``e`` is out of date:
 
   - *membership*: a member's liveliness token is gone (or it was never seen within
-    ``join_timeout_s``), a member reports ``leaving``, or a mission drone is alive, not a member and has
-    published its :class:`~onboard.bus.Progress` (a joiner, e.g. back from recharging);
+    ``join_timeout_s``), a member reports ``leaving``, or a mission drone that is alive but not a member
+    *asks* to join: a drone that finds itself outside the adopted epoch (late start, restart, taken for
+    dead, back from recharging) bumps its request counter. Seeing a non-member alive is not enough: the
+    observer's liveliness view may be older than the record that removed it;
   - *request*: a drone's request counter (bumped by :class:`ReleaseTasks`, :class:`Leave`,
     :class:`Rejoin`) is newer than the one the record incorporated;
   - *tasks*: the ground bridge announced waypoints (:class:`~onboard.bus.TaskAnnounce`) newer than the
@@ -781,7 +783,9 @@ class GossipNode:
             if p is not None and p.leaving:
                 continue
             if d in self._alive:
-                if d in members or p is not None:
+                # A member stays; a non-member joins only when it asked (a request newer than the record's):
+                # seeing it alive is not enough, our view may be older than the record that removed it.
+                if d in members or (p is not None and p.request > 0 and (p.incarnation, p.request) > mark):
                     out.add(d)
             elif d in members and d not in self._ever_alive and grace:
                 out.add(d)
@@ -798,26 +802,34 @@ class GossipNode:
         if not self._started:
             return []
         record = self._record
-        members = set(record.members)
+        members = set(self._members)
+        out: list[GossipOutput] = []
+        own = self._own
+        pending = own.request > 0 and (own.incarnation, own.request) > record.request_of(self.drone_id)
+        if self.drone_id not in members and not own.leaving and not pending:
+            # Alive, willing, but not in the epoch (late start, restart, or taken for dead): ask to join.
+            self._own = replace(own, seq=own.seq + 1, request=own.request + 1)
+            out.append(Publish(Topic.PROGRESS))
         if self.drone_id not in members and any(m in self._alive for m in members):
-            return []  # members propose; a non-member only when no member is left
+            return out  # members propose; a non-member only when no member is left
         desired = self._desired_members(now)
         if not desired:
-            return []
+            return out
         reason: EpochReason | None = None
         if desired != members:
             reason = EpochReason.MEMBERSHIP
         elif any(
-            p.request > 0 and (p.incarnation, p.request) > record.request_of(p.drone_id) for p in self._all_progress()
+            p.drone_id in desired and p.request > 0 and (p.incarnation, p.request) > record.request_of(p.drone_id)
+            for p in self._all_progress()
         ):
             reason = EpochReason.REQUEST
         elif self._tasks is not None and self._tasks.seq > record.tasks_seq:
             reason = EpochReason.TASKS
         if reason is None:
-            return []
+            return out
         proposal = self._build_record(desired, reason)
         self.stats.proposals += 1
-        return self._adopt(proposal, record_digest(proposal), now)
+        return out + self._adopt(proposal, record_digest(proposal), now)
 
     def _build_record(self, desired: set[int], reason: EpochReason) -> EpochRecord:
         record = self._record

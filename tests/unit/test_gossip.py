@@ -354,6 +354,39 @@ def test_a_dead_members_tasks_are_reauctioned_in_a_new_epoch() -> None:
         assert [e.record.epoch for e in started] == [0, 1]
 
 
+def test_a_record_removing_a_member_that_still_looks_alive_is_not_undone() -> None:
+    # Drone 3 gets drone 1's "drone 2 is gone" record before its own liveliness view of drone 2 changes:
+    # it must not propose drone 2 back (it did not ask to join).
+    inst = inst_of(3, 8, 30)
+    net = make_net(inst, seed=30)
+    net.start_all()
+    net.run_until(net.agreed())
+    net.alive.discard(2)
+    net.emit(1, net.nodes[1].handle(MemberDown(2), net.now))  # only drone 1 noticed so far
+    assert net.nodes[1].members == (1, 3)
+    net.run_until(lambda: net.nodes[3].members == (1, 3))
+    assert net.nodes[3].epoch == 1 and 2 in net.nodes[3].alive
+    net.emit(3, net.nodes[3].handle(MemberDown(2), net.now))
+    net.run_until(net.agreed(members=(1, 3)))
+    assert check_agreement(net).epoch == 1
+
+
+def test_a_drone_taken_for_dead_asks_to_join_again() -> None:
+    inst = inst_of(3, 8, 31)
+    net = make_net(inst, seed=31)
+    net.start_all()
+    net.run_until(net.agreed())
+    # A liveliness glitch: 1 and 3 see drone 2 vanish and come back; it is re-admitted because it asks.
+    for d in (1, 3):
+        net.emit(d, net.nodes[d].handle(MemberDown(2), net.now))
+    net.run_until(lambda: net.nodes[2].members == (1, 3))
+    assert net.nodes[2].progress_message().request == 1  # its join request
+    for d in (1, 3):
+        net.emit(d, net.nodes[d].handle(MemberUp(2), net.now))
+    net.run_until(net.agreed(members=(1, 2, 3)))
+    assert check_agreement(net).epoch == 2
+
+
 def test_concurrent_proposals_converge_on_the_lowest_digest() -> None:
     inst = inst_of(4, 8, 8)
     net = make_net(inst, seed=8)
