@@ -133,6 +133,14 @@ def _build_parser() -> argparse.ArgumentParser:
     sim_cli.add_arguments(sim)
     sim.set_defaults(handler=sim_cli.run_from_args)
 
+    from onboard import allocate_cli
+
+    alloc = sub.add_parser("allocate", help="allocate waypoints to drones (centrally, or --over-zenoh between "
+                           "drone processes)", description=allocate_cli.__doc__,
+                           formatter_class=argparse.RawDescriptionHelpFormatter)
+    allocate_cli.add_arguments(alloc)
+    alloc.set_defaults(handler=allocate_cli.run_from_args)
+
     run = sub.add_parser("run", help="fly a scenario: simulated world + one onboard process per drone",
                          description="Start a simulated world and one onboard process per drone, fly the "
                                      "scenario, write result.json, plots, certificate logs and .tlogs.")
