@@ -15,9 +15,10 @@ import datetime
 import json
 import math
 import os
+import socket
 import sys
 import time
-from collections.abc import Callable
+from collections.abc import Callable, Mapping, Sequence
 from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any
@@ -39,6 +40,12 @@ class RunRequest:
     bypass: bool = True
     quiet: bool = False
     flavor: str | None = None  # override every simulated drone's autopilot flavour
+
+
+def free_tcp_port() -> int:
+    with socket.socket(socket.AF_INET, socket.SOCK_STREAM) as s:
+        s.bind(("127.0.0.1", 0))
+        return int(s.getsockname()[1])
 
 
 def default_out_dir(name: str) -> Path:
@@ -97,11 +104,17 @@ async def run(req: RunRequest) -> dict[str, Any]:
             for v in json.loads(ports.read_text())["vehicles"]:
                 if v["sysid"] in simulated:
                     urls[v["sysid"]] = v["mavsdk_url"]
-        for d in scenario.drones:
+        seed_port = free_tcp_port()
+        mission_id = f"{scenario.name}-{os.getpid()}"[:64]
+        for k, d in enumerate(scenario.drones):
             ddir = out / f"drone{d.drone_id}"
             ddir.mkdir(exist_ok=True)
             args = [sys.executable, "-m", "onboard", "--scenario", ref, "--id", str(d.drone_id),
-                    "--vehicle", urls[d.drone_id], "--out", str(ddir), "--controller", controller.value]
+                    "--vehicle", urls[d.drone_id], "--out", str(ddir), "--controller", controller.value,
+                    "--mission", mission_id]
+            # Zenoh peer mode on loopback: the first drone listens on a known port, the others dial it and
+            # gossip finds the rest (explicit endpoints, multicast off: parallel runs never meet).
+            args += ["--zenoh-listen", str(seed_port)] if k == 0 else ["--zenoh-connect", str(seed_port)]
             if not req.bypass:
                 args.append("--no-bypass")
             proc = await asyncio.create_subprocess_exec(*args, stdin=asyncio.subprocess.DEVNULL,
@@ -161,6 +174,7 @@ def collect(scenario: Scenario, out: Path, controller: ControllerKind, codes: di
     sim_events = _read_jsonl(out / "sim_events.jsonl")
     collisions = [e for e in sim_events if e.get("event") == "collision"]
     depleted = [e for e in sim_events if e.get("event") == "depleted"]
+    trace = _read_csv(out / "trace.csv")
     # Vehicle time of the last thing any drone did (the world free-runs a little while it is being stopped).
     drone_events = [e for d in scenario.drones for e in _read_jsonl(out / f"drone{d.drone_id}" / "events.jsonl")]
     sim_s = max((float(e["t_s"]) for e in drone_events if e.get("t_s") is not None), default=0.0)
@@ -175,9 +189,98 @@ def collect(scenario: Scenario, out: Path, controller: ControllerKind, codes: di
     }
     if scenario.mission.kind is MissionKind.CIRCLE:
         result.update(_circle_result(scenario, out, obstacles))
+    else:
+        result.update(_waypoint_result(scenario, out, obstacles, trace, drone_events))
     result["completed"] = bool(all(c == 0 for c in codes.values()) and result.get("mission_completed", False)
                                and not collisions and not depleted)
     return result
+
+
+def _waypoint_result(scenario: Scenario, out: Path, obstacles: list[tuple[metrics.Vec3, float]],
+                     trace: list[dict[str, str]], drone_events: list[dict[str, Any]]) -> dict[str, Any]:
+    onboard = {}
+    for d in scenario.drones:
+        path = out / f"drone{d.drone_id}" / "onboard.json"
+        onboard[d.drone_id] = json.loads(path.read_text()) if path.exists() else {}
+    starts = [e["t_s"] for e in drone_events if e.get("event") == "takeoff_done" and e.get("t_s") is not None]
+    t0 = min(starts) if starts else 0.0
+    visits: dict[int, tuple[int, float]] = {}
+    for drone_id, doc in onboard.items():
+        for v in doc.get("visits", []):
+            if v["id"] not in visits or v["t_s"] < visits[v["id"]][1]:
+                visits[v["id"]] = (drone_id, v["t_s"])
+    waypoints = [{"id": w.waypoint_id, "position": list(w.pos_enu_m),
+                  "visited_by": visits[w.waypoint_id][0] if w.waypoint_id in visits else None,
+                  "visited_at_s": round(visits[w.waypoint_id][1] - t0, 3) if w.waypoint_id in visits else None}
+                 for w in scenario.mission.waypoints]
+    all_visited = all(w["visited_by"] is not None for w in waypoints)
+    landed = [e["t_s"] for e in drone_events if e.get("event") == "landed" and e.get("t_s") is not None]
+    finished = {e["drone"] for e in drone_events if e.get("event") == "finished"}
+    # Ground truth from the simulator's trace.
+    by_drone: dict[int, list[dict[str, str]]] = {}
+    for row in trace:
+        by_drone.setdefault(int(row["sysid"]), []).append(row)
+    pos = {k: [(float(r["x_m"]), float(r["y_m"]), float(r["z_m"])) for r in rows] for k, rows in by_drone.items()}
+    airborne = {k: [r["on_ground"] == "0" for r in rows] for k, rows in by_drone.items()}
+    min_sep = None
+    ids = sorted(pos)
+    for a_i, a in enumerate(ids):
+        for b in ids[a_i + 1:]:
+            for pa, pb, fa, fb in zip(pos[a], pos[b], airborne[a], airborne[b], strict=False):
+                if fa or fb:
+                    gap = math.dist(pa, pb)
+                    min_sep = gap if min_sep is None else min(min_sep, gap)
+    clear = metrics.clearance([p for k in ids for p in pos[k]], obstacles)
+    drones = []
+    for d in scenario.drones:
+        doc = onboard.get(d.drone_id, {})
+        socs = [float(r["soc_frac"]) for r in by_drone.get(d.drone_id, [])]
+        returns = doc.get("returns", [])
+        drones.append({
+            "id": d.drone_id, "visited": doc.get("visited", []),
+            "returns_to_base": sum(1 for r in returns if r["reason"] == "battery"),
+            "soc_at_returns": [round(r["charge_ah"] / d.battery_capacity_ah, 4) for r in returns],
+            "min_soc": round(min(socs), 4) if socs else None, "final_soc": round(socs[-1], 4) if socs else None,
+            "depleted": any(r["depleted"] == "1" for r in by_drone.get(d.drone_id, [])),
+        })
+    consensus = [doc.get("consensus", {}) for doc in onboard.values()]
+    last_visit = max((v[1] for v in visits.values()), default=None)
+    _waypoint_plots(scenario, out, pos, by_drone, obstacles, onboard, t0)
+    return {
+        "mission_completed": all_visited and finished == {d.drone_id for d in scenario.drones},
+        "completion_time_s": round(last_visit - t0, 3) if all_visited and last_visit is not None else None,
+        "all_landed_s": round(max(landed) - t0, 3) if landed else None,
+        "min_obstacle_clearance_m": _finite(clear), "min_separation_m": _finite(min_sep),
+        "assignment_agreed": all(c.get("epochs", 0) >= 1 for c in consensus) and bool(consensus),
+        "waypoints": waypoints, "drones": drones,
+        "consensus": {"epochs": max((c.get("epochs", 0) for c in consensus), default=0),
+                      "messages": sum(c.get("published", 0) for c in consensus),
+                      "malformed": sum(c.get("malformed", 0) for c in consensus)},
+    }
+
+
+def _waypoint_plots(scenario: Scenario, out: Path, pos: Mapping[int, Sequence[metrics.Vec3]],
+                    by_drone: dict[int, list[dict[str, str]]], obstacles: list[tuple[metrics.Vec3, float]],
+                    onboard: dict[int, dict[str, Any]], t0: float) -> None:
+    wps = [w.pos_enu_m for w in scenario.mission.waypoints]
+    returns: dict[str, list[metrics.Vec3]] = {}
+    for k, doc in onboard.items():
+        battery_returns = [r for r in doc.get("returns", []) if r["reason"] == "battery"]
+        if battery_returns and "return_positions" in doc:
+            returns[f"return drone {k}"] = [tuple(p) for p in doc["return_positions"]]
+    plots.trajectory_plots(out, {f"drone {k}": p for k, p in pos.items()}, obstacles, waypoints=wps,
+                           marks=returns, title=scenario.name)
+    soc_series = {f"drone {k}": ([float(r["t_s"]) - t0 for r in rows], [float(r["soc_frac"]) for r in rows])
+                  for k, rows in by_drone.items()}
+    moments = [(r["t_s"] - t0, f"drone {k} returns ({r['reason']})") for k, doc in onboard.items()
+               for r in doc.get("returns", [])]
+    plots.time_plot(out / "charge.png", soc_series, "state of charge", f"{scenario.name}: charge", vlines=moments)
+    if obstacles:
+        dist = {f"drone {k}": ([float(r["t_s"]) - t0 for r in rows],
+                               [min(math.dist((float(r["x_m"]), float(r["y_m"]), float(r["z_m"])), c) - rad
+                                    for c, rad in obstacles) for r in rows]) for k, rows in by_drone.items()}
+        plots.time_plot(out / "obstacle_distance.png", dist, "distance to obstacle surface [m]",
+                        f"{scenario.name}: distance to obstacles")
 
 
 def _circle_result(scenario: Scenario, out: Path, obstacles: list[tuple[metrics.Vec3, float]]) -> dict[str, Any]:

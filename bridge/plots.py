@@ -3,7 +3,7 @@
 from __future__ import annotations
 
 import math
-from collections.abc import Sequence
+from collections.abc import Mapping, Sequence
 from pathlib import Path
 
 import matplotlib
@@ -25,8 +25,8 @@ def _sphere(ax: object, center: Vec3, radius: float) -> None:
                     center[2] + radius * np.cos(v), color="tab:red", alpha=0.4, linewidth=0)
 
 
-def trajectory_plots(out: Path, tracks: dict[str, Sequence[Vec3]], obstacles: Obstacles,
-                     reference: Sequence[Vec3] = (), marks: dict[str, Sequence[Vec3]] | None = None,
+def trajectory_plots(out: Path, tracks: Mapping[str, Sequence[Vec3]], obstacles: Obstacles,
+                     reference: Sequence[Vec3] = (), marks: Mapping[str, Sequence[Vec3]] | None = None,
                      waypoints: Sequence[Vec3] = (), title: str = "") -> list[Path]:
     """3-D and top-down trajectories with obstacles (and the reference, waypoints and marked points)."""
     paths = []
@@ -78,7 +78,7 @@ def trajectory_plots(out: Path, tracks: dict[str, Sequence[Vec3]], obstacles: Ob
     return paths
 
 
-def time_plot(path: Path, series: dict[str, tuple[Sequence[float], Sequence[float]]], ylabel: str, title: str,
+def time_plot(path: Path, series: Mapping[str, tuple[Sequence[float], Sequence[float]]], ylabel: str, title: str,
               log_y: bool = False, hlines: Sequence[tuple[float, str]] = (),
               vlines: Sequence[tuple[float, str]] = ()) -> Path:
     fig, ax = plt.subplots(figsize=(8, 4))

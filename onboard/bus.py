@@ -72,6 +72,7 @@ __all__ = [
     "GossipState",
     "Kind",
     "NodeId",
+    "Pose",
     "Progress",
     "RequestMark",
     "Snapshot",
@@ -123,6 +124,7 @@ class Topic(enum.Enum):
     TASKS = "tasks"
     SNAPSHOT = "snapshot"
     ALIVE = "alive"
+    POSE = "pose"
 
 
 class Kind(enum.IntEnum):
@@ -133,6 +135,7 @@ class Kind(enum.IntEnum):
     PROGRESS = 3
     TASKS = 4
     SNAPSHOT = 5
+    POSE = 6
 
 
 class EpochReason(enum.Enum):
@@ -286,7 +289,17 @@ class Snapshot:
     tasks: TaskAnnounce | None = None
 
 
-BusMessage = GossipState | EpochRecord | Progress | TaskAnnounce | Snapshot
+@dataclass(frozen=True, slots=True)
+class Pose:
+    """A drone's position and velocity at a vehicle time (20 Hz): what other drones' barriers need."""
+
+    drone_id: int
+    time_boot_ms: int
+    pos_enu_m: Point3
+    vel_enu_m_s: Point3
+
+
+BusMessage = GossipState | EpochRecord | Progress | TaskAnnounce | Snapshot | Pose
 
 _TOPIC_OF: dict[type, Topic] = {
     GossipState: Topic.STATE,
@@ -294,6 +307,7 @@ _TOPIC_OF: dict[type, Topic] = {
     Progress: Topic.PROGRESS,
     TaskAnnounce: Topic.TASKS,
     Snapshot: Topic.SNAPSHOT,
+    Pose: Topic.POSE,
 }
 _KIND_OF: dict[type, Kind] = {
     GossipState: Kind.STATE,
@@ -301,6 +315,7 @@ _KIND_OF: dict[type, Kind] = {
     Progress: Kind.PROGRESS,
     TaskAnnounce: Kind.TASKS,
     Snapshot: Kind.SNAPSHOT,
+    Pose: Kind.POSE,
 }
 
 
@@ -456,6 +471,10 @@ def _enc_snapshot(s: Snapshot) -> list[object]:
     ]
 
 
+def _enc_pose(p: Pose) -> list[object]:
+    return [p.drone_id, p.time_boot_ms, _p(p.pos_enu_m), _p(p.vel_enu_m_s)]
+
+
 def encode(message: BusMessage) -> bytes:
     """The wire payload of ``message`` (msgpack ``[SCHEMA_VERSION, kind, *fields]``)."""
     body: list[object]
@@ -469,6 +488,8 @@ def encode(message: BusMessage) -> bytes:
         body = _enc_tasks(message)
     elif isinstance(message, Snapshot):
         body = _enc_snapshot(message)
+    elif isinstance(message, Pose):
+        body = _enc_pose(message)
     else:  # pragma: no cover - guarded by the type
         raise TypeError(f"not a bus message: {type(message).__name__}")
     out: bytes = msgpack.packb([SCHEMA_VERSION, int(_KIND_OF[type(message)]), *body], use_bin_type=True)
@@ -790,12 +811,19 @@ def _dec_snapshot(value: object, where: str) -> Snapshot:
     )
 
 
+def _dec_pose(value: object, where: str) -> Pose:
+    drone_id, t_ms, pos, vel = _list(value, where, 4)
+    return Pose(_drone_id(drone_id, f"{where}.drone_id"), _int(t_ms, f"{where}.time_boot_ms", 0, _I64_MAX),
+                _point(pos, f"{where}.pos_enu_m"), _point(vel, f"{where}.vel_enu_m_s"))
+
+
 _DECODERS: dict[Kind, tuple[str, Callable[[object, str], BusMessage]]] = {
     Kind.STATE: ("state", _dec_state),
     Kind.EPOCH: ("epoch", _dec_record),
     Kind.PROGRESS: ("progress", _dec_progress),
     Kind.TASKS: ("tasks", _dec_tasks),
     Kind.SNAPSHOT: ("snapshot", _dec_snapshot),
+    Kind.POSE: ("pose", _dec_pose),
 }
 
 
@@ -843,6 +871,8 @@ def _sender_of(message: BusMessage) -> NodeId | None:
         return message.sender_id
     if isinstance(message, TaskAnnounce):
         return GROUND
+    if isinstance(message, Pose):
+        return message.drone_id
     return None  # records are relayed: any drone may publish any record
 
 

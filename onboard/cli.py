@@ -33,6 +33,13 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
                    help="override the autopilot flavour read from HEARTBEAT")
     p.add_argument("--signing-key", type=Path, metavar="FILE", help="MAVLink 2 signing key (64 hex characters)")
     p.add_argument("--out", type=Path, metavar="DIR", help="write certificates.csv, events.jsonl, onboard.json")
+    p.add_argument("--zenoh", type=Path, metavar="FILE",
+                   help="zenoh config (json5) for the fleet mesh (default: a loopback peer with --zenoh-connect)")
+    p.add_argument("--zenoh-connect", action="append", default=[], metavar="PORT|LOCATOR",
+                   help="loopback peer to dial (repeatable) when no --zenoh file is given")
+    p.add_argument("--zenoh-listen", type=int, default=0, metavar="PORT", help="loopback port to listen on (0: any)")
+    p.add_argument("--mission", default=None, metavar="NAME",
+                   help="mission id on the bus (default: the scenario name); drones of one mission share it")
     p.add_argument("--log-level", default="WARNING", choices=["DEBUG", "INFO", "WARNING", "ERROR"])
 
 
@@ -54,8 +61,14 @@ async def _main(args: argparse.Namespace) -> int:
             if scenario.mission.kind is MissionKind.CIRCLE:
                 summary = await run_circle(link, scenario, drone, options, log)
             else:
-                log("error", reason="waypoint missions need the fleet runtime (not in this build)")
-                return 2
+                from onboard.fleet_app import run_fleet_mission
+                from onboard.zenoh_config import load_config, loopback_config
+
+                zcfg = (load_config(args.zenoh) if args.zenoh else
+                        loopback_config(listen_port=args.zenoh_listen,
+                                        connect=[int(c) if c.isdigit() else c for c in args.zenoh_connect]))
+                summary = await run_fleet_mission(link, scenario, drone, options, log, zcfg,
+                                                  args.mission or scenario.name)
     finally:
         log.close()
     if args.out is not None:

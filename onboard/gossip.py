@@ -18,11 +18,13 @@ wall-clock affair even when the vehicle runs lockstep).
 * **When a new epoch starts** (allocation.md §5.4). A drone proposes epoch ``e + 1`` when its view of the
   current epoch ``e`` is out of date:
 
-  - *membership*: a member's liveliness token is gone (or it was never seen within
-    ``join_timeout_s``), a member reports ``leaving``, or a mission drone that is alive but not a member
-    *asks* to join: a drone that finds itself outside the adopted epoch (late start, restart, taken for
-    dead, back from recharging) bumps its request counter. Seeing a non-member alive is not enough: the
-    observer's liveliness view may be older than the record that removed it;
+  - *membership*: a member's liveliness token disappeared during the epoch (or the member was not seen
+    alive within ``join_timeout_s`` of the epoch's start: a record may be newer than our liveliness view,
+    so a member we have not seen yet gets that long), a member reports ``leaving``, or a mission drone
+    that is alive but not a member *asks* to join: a drone that finds itself outside the adopted epoch
+    (late start, restart, taken for dead, back from recharging) bumps its request counter. Seeing a
+    non-member alive is not enough: the observer's liveliness view may be older than the record that
+    removed it;
   - *request*: a drone's request counter (bumped by :class:`ReleaseTasks`, :class:`Leave`,
     :class:`Rejoin`) is newer than the one the record incorporated;
   - *tasks*: the ground bridge announced waypoints (:class:`~onboard.bus.TaskAnnounce`) newer than the
@@ -80,6 +82,7 @@ from onboard.bus import (
     EpochReason,
     EpochRecord,
     GossipState,
+    Pose,
     Progress,
     Snapshot,
     TaskAnnounce,
@@ -174,6 +177,9 @@ class GossipConfig:
     resend_busy_s : float
         While this drone's epoch is not agreed, re-publish the state when nothing was published for this
         long (loss recovery of last resort; never fires while the auction progresses).
+    resend_lossy_s : float
+        The same while losses are observed (the only recovery between two drones, which have nobody to
+        relay for them).
     resend_idle_s : float
         Full-state and progress re-publish period once agreed (late and lossy peers still converge).
     record_resend_s : float
@@ -181,7 +187,8 @@ class GossipConfig:
     record_min_interval_s : float
         Least time between two record publishes triggered by peers seen on other records.
     join_timeout_s : float
-        A member never seen alive this long after start is treated as lost (new epoch without it).
+        A member not alive in this drone's view this long after the epoch started (and not seen leaving
+        during it, which drops it at once) is treated as lost (new epoch without it).
     agree_timeout_s : float
         Timeout fallback: fly the own result this long after finishing if not every hash was seen.
     max_pending : int
@@ -191,6 +198,7 @@ class GossipConfig:
     relay_delay_s: float = 0.005
     relay_loss: float = 0.02
     resend_busy_s: float = 0.05
+    resend_lossy_s: float = 0.015
     resend_idle_s: float = 0.5
     record_resend_s: float = 1.0
     record_min_interval_s: float = 0.02
@@ -202,6 +210,7 @@ class GossipConfig:
         for name in (
             "relay_delay_s",
             "resend_busy_s",
+            "resend_lossy_s",
             "resend_idle_s",
             "record_resend_s",
             "join_timeout_s",
@@ -392,7 +401,8 @@ class GossipNode:
         self._started = False
         self._started_at = 0.0
         self._alive: set[int] = set()
-        self._ever_alive: set[int] = set()
+        self._down_at: dict[int, float] = {}  # when a drone's token last disappeared
+        self._epoch_at = 0.0  # when the current epoch was entered
         self._progress: dict[int, Progress] = {}
         me = mission.instance.drone(drone_id)
         charge = None if me.battery is None else me.battery.charge_ah
@@ -465,6 +475,11 @@ class GossipNode:
         return self._lost / total if total >= 4 else 0.0
 
     @property
+    def visited(self) -> frozenset[int]:
+        """Every waypoint any drone of the mission has reported visited."""
+        return frozenset(self._visited)
+
+    @property
     def alive(self) -> frozenset[int]:
         """Drones whose liveliness token is present (this drone included once started)."""
         return frozenset(self._alive | ({self.drone_id} if self._started else set()))
@@ -483,8 +498,7 @@ class GossipNode:
             return None
         if publish:
             self._pub_seq += 1
-            cfg = self.config
-            self._next_resend = self._now + (cfg.resend_idle_s if self._quiet() else cfg.resend_busy_s)
+            self._next_resend = self._now + self._resend_interval()
         msg = node.state_message()
         r = node.round_index
         closed_from = 0
@@ -539,10 +553,13 @@ class GossipNode:
             return self._on_tasks(event, now)
         if isinstance(event, Snapshot):
             return self._on_snapshot(event, now)
+        if isinstance(event, Pose):
+            return []  # poses feed other drones' barriers, not the allocation
         if isinstance(event, MemberUp):
             return self._on_up(event.drone_id, now)
         if isinstance(event, MemberDown):
             self._alive.discard(event.drone_id)
+            self._down_at[event.drone_id] = now
             return self._maybe_propose(now)
         return self._on_command(event, now)
 
@@ -557,7 +574,7 @@ class GossipNode:
             quiet = self._quiet()
             if self._node is not None:
                 out.append(self._publish_state(full=quiet))
-            self._next_resend = now + (cfg.resend_idle_s if quiet else cfg.resend_busy_s)
+            self._next_resend = now + self._resend_interval()
         elif self._relay_due is not None and now >= self._relay_due and self._node is not None:
             out.append(self._publish_state())
         if now >= self._next_progress:
@@ -583,8 +600,8 @@ class GossipNode:
         if self._fallback_pending():
             assert self._done_at is not None
             times.append(self._done_at + self.config.agree_timeout_s)
-        join_deadline = self._started_at + self.config.join_timeout_s
-        if join_deadline > self._now and any(m not in self._ever_alive and m != self.drone_id for m in self._members):
+        join_deadline = self._epoch_at + self.config.join_timeout_s
+        if join_deadline > self._now and any(m not in self._alive and m != self.drone_id for m in self._members):
             times.append(join_deadline)
         return min(times)
 
@@ -670,7 +687,6 @@ class GossipNode:
         if drone_id == self.drone_id or drone_id not in self._mission_ids:
             return []
         self._alive.add(drone_id)
-        self._ever_alive.add(drone_id)
         if not self._started:
             return []
         # A newcomer declared its subscribers before its token: give it everything now (zenoh.md 3.2 #8).
@@ -755,6 +771,7 @@ class GossipNode:
         self._peer_complete = set()
         self._relay_due = None
         self._agreement, self._verdict, self._disagreed, self._done_at = None, False, False, None
+        self._epoch_at = now
         self.stats.epochs += 1
         self._next_resend = now + self.config.resend_busy_s
         out: list[GossipOutput] = [EpochStarted(record, node is not None)]
@@ -769,7 +786,7 @@ class GossipNode:
         """Who should be a member, from this drone's view (see the module notes)."""
         record = self._record
         members = set(self._members)
-        grace = now < self._started_at + self.config.join_timeout_s
+        grace = now < self._epoch_at + self.config.join_timeout_s
         out: set[int] = set()
         for d in self._mission_ids:
             if d == self.drone_id:
@@ -787,7 +804,9 @@ class GossipNode:
                 # seeing it alive is not enough, our view may be older than the record that removed it.
                 if d in members or (p is not None and p.request > 0 and (p.incarnation, p.request) > mark):
                     out.add(d)
-            elif d in members and d not in self._ever_alive and grace:
+            elif d in members and grace and self._down_at.get(d, -1.0) < self._epoch_at:
+                # Not alive in our view, but not seen leaving during this epoch either: the record's
+                # proposer saw it (or it is still starting); give our liveliness view time to catch up.
                 out.add(d)
         return out
 
@@ -918,6 +937,12 @@ class GossipNode:
                 self._disagreed = True
                 out.append(Disagreed(self._record.epoch, o.hashes))
         return out
+
+    def _resend_interval(self) -> float:
+        cfg = self.config
+        if self._quiet():
+            return cfg.resend_idle_s
+        return cfg.resend_lossy_s if self.loss_estimate >= cfg.relay_loss else cfg.resend_busy_s
 
     def _quiet(self) -> bool:
         """Agreed, and every peer's last state showed it agreed too (or not a member): re-publish slowly."""

@@ -7,9 +7,11 @@ Theory of operation
 
 * **Declarations, in the order of zenoh.md §3.2 #8.** One subscriber on ``skybid/<mission>/**`` (state,
   epoch, progress, tasks of every node), a liveliness subscriber on ``skybid/<mission>/*/alive`` (with
-  history), the queryable ``skybid/<mission>/<drone>/snapshot``; then a snapshot query to every other
-  drone (late-joiner catch-up); only then this drone's liveliness token, so that whoever sees the token
-  can already reach our subscribers. Then the core starts (unless ``autostart=False``: :meth:`ZenohBus.start`).
+  history), the queryable ``skybid/<mission>/<drone>/snapshot``; then, once a peer's token shows that
+  peers are reachable (at most ``snapshot_timeout_s``), a snapshot query to every other drone
+  (late-joiner catch-up); only then this drone's liveliness token, so that whoever sees the token can
+  already reach our subscribers and queryable. Then the core starts (unless ``autostart=False``:
+  :meth:`ZenohBus.start`).
 * **Threads.** zenoh callbacks run on zenoh threads and only copy the key and bytes out into the inbox
   and, if the loop is not already due to drain it, call ``loop.call_soon_threadsafe`` once (a closed loop
   is ignored): a burst of samples costs one loop wake-up. Queries are handed over the same way and
@@ -191,6 +193,16 @@ def _register_exit_close(session: zenoh.Session) -> None:
             register(close)
 
 
+@dataclass(frozen=True, slots=True)
+class PoseSeen:
+    """Another drone's last pose and the local wall time (s, monotonic) it arrived."""
+
+    pos_enu_m: Point3
+    vel_enu_m_s: Point3
+    time_boot_ms: int
+    wall_s: float
+
+
 class ZenohBus:
     """A drone's zenoh bus: session, declarations, asyncio pump and the gossip core. Use :func:`open_bus`."""
 
@@ -239,6 +251,8 @@ class ZenohBus:
         self._last_payload: dict[str, bytes] = {}
         self._started = False
         self._held = False
+        #: Latest pose of every other drone (for the barriers), with the local wall time it arrived.
+        self.poses: dict[int, PoseSeen] = {}
 
     # -- application API -----------------------------------------------------------------------------
 
@@ -284,6 +298,16 @@ class ZenohBus:
             return False
         return True
 
+    async def _wait_any_peer(self, timeout_s: float) -> bool:
+        try:
+            async with asyncio.timeout(timeout_s):
+                while not self.core.alive - {self.drone_id}:
+                    self._alive_changed.clear()
+                    await self._alive_changed.wait()
+        except TimeoutError:
+            return False
+        return True
+
     async def next_notification(self) -> Notification:
         """The next :data:`Notification` (epoch started, agreed, disagreed, rejected)."""
         return await self._notes.get()
@@ -310,6 +334,15 @@ class ZenohBus:
         """Publish own progress (position ENU m, charge Ah, visited waypoints, current target)."""
         self._command(ReportProgress(pos_enu_m, charge_ah, visited, target))
 
+    def publish_pose(self, time_boot_ms: int, pos_enu_m: Point3, vel_enu_m_s: Point3) -> None:
+        """Publish this drone's pose (best effort: a lost pose is replaced by the next one)."""
+        pub = self._publishers.get(Topic.POSE)
+        if pub is None:
+            return
+        pose = bus.Pose(self.drone_id, time_boot_ms, pos_enu_m, vel_enu_m_s)
+        with contextlib.suppress(zenoh.ZError):
+            pub.put(bus.encode(pose))
+
     def release(self, waypoint_ids: tuple[int, ...]) -> None:
         """Give up waypoints and ask for a re-auction (new epoch)."""
         self._command(ReleaseTasks(tuple(waypoint_ids)))
@@ -327,7 +360,8 @@ class ZenohBus:
 
     # -- open / close --------------------------------------------------------------------------------
 
-    async def _open(self, autostart: bool) -> None:
+    async def _open(self) -> None:
+        """Open the session and declare subscribers, queryable and publishers (no token yet)."""
         loop = asyncio.get_running_loop()
         self._loop = loop
         cfg = to_zenoh(self._zconfig)
@@ -354,6 +388,9 @@ class ZenohBus:
         except zenoh.ZError as exc:
             await self._close()
             raise BusError(f"zenoh declaration failed: {exc}") from None
+
+    async def _join(self, autostart: bool) -> None:
+        """Catch up from peers' snapshots, then show our token (and start). The pump must be running."""
         await self._fetch_snapshots()
         self._token = self.session.liveliness().declare_token(
             bus.key(self.mission.mission_id, self.drone_id, Topic.ALIVE)
@@ -370,14 +407,21 @@ class ZenohBus:
             s.liveliness().declare_subscriber(bus.key_pattern(m, Topic.ALIVE), self._on_alive, history=True)
         )
         self._entities.append(s.declare_queryable(bus.key(m, me, Topic.SNAPSHOT), self._on_query))
-        for topic in (Topic.STATE, Topic.EPOCH, Topic.PROGRESS):
+        for topic in (Topic.STATE, Topic.EPOCH, Topic.PROGRESS, Topic.POSE):
             self._publishers[topic] = s.declare_publisher(bus.key(m, me, topic))
 
     async def _fetch_snapshots(self) -> None:
-        """Late-joiner catch-up: ask every drone's queryable for its snapshot before starting."""
+        """Late-joiner catch-up: ask every drone's queryable for its snapshot before starting.
+
+        Right after ``open()`` the other drones' queryables may not be routable yet (a query would find
+        none). Every drone declares its queryable before its liveliness token, so we first wait (at most
+        ``snapshot_timeout_s``) for one peer's token; no peer by then means there is nobody to catch up from.
+        """
         selector = bus.key_pattern(self.mission.mission_id, Topic.SNAPSHOT)
         timeout = self._snapshot_timeout_s
         session = self.session
+        if not await self._wait_any_peer(timeout):
+            return
 
         def query() -> list[tuple[str, bytes]]:
             out: list[tuple[str, bytes]] = []
@@ -532,6 +576,9 @@ class ZenohBus:
         if node == self.drone_id:
             self.stats.own_echo += 1
             return
+        if isinstance(msg, bus.Pose):
+            self.poses[msg.drone_id] = PoseSeen(msg.pos_enu_m, msg.vel_enu_m_s, msg.time_boot_ms, self._clock())
+            return
         self._last_payload[key_expr] = payload
         outputs += self.core.handle(msg, now)
 
@@ -636,11 +683,12 @@ async def open_bus(
     """
     zbus = ZenohBus(mission, drone_id, zenoh_config, **options)
     try:
-        await zbus._open(autostart)
+        await zbus._open()
         async with asyncio.TaskGroup() as tg:
             pump = tg.create_task(zbus._pump(), name=f"skybid-bus-pump-{drone_id}")
             timer = tg.create_task(zbus._timer(), name=f"skybid-bus-timer-{drone_id}")
             try:
+                await zbus._join(autostart)
                 yield zbus
             finally:
                 pump.cancel()

@@ -1,0 +1,241 @@
+"""The monitoring mission of one drone (adapter): vehicle link + zenoh bus + CLBF + the mission logic.
+
+Per sortie: wait until the fleet has agreed an assignment that gives this drone waypoints, arm, take off,
+switch to OFFBOARD/GUIDED and answer every position sample with the controller's acceleration towards the
+remaining waypoints of the route, avoiding obstacles and the other drones (their poses arrive over zenoh).
+Visited waypoints are gossiped as they happen. When the route is done, or the battery flag fires, the drone
+flies to the point above its base and lands; after a battery return it recharges on the pad and rejoins the
+bidding. The process ends when every waypoint of the mission has been visited and it has landed.
+
+Lockstep: while the fleet is deciding an epoch this drone belongs to, its answer to the current tick is
+held until the epoch agrees (bounded by ``AGREE_HOLD_S`` of wall time), so allocation takes no vehicle time.
+"""
+
+from __future__ import annotations
+
+import contextlib
+import math
+import time
+from dataclasses import dataclass
+from typing import Any
+
+from onboard.app import RunOptions, gains_for, state_of
+from onboard.baselines import make_controller
+from onboard.certlog import CertificateLog
+from onboard.clbf import Controller, Neighbour
+from onboard.events import EventLog
+from onboard.fleet import energy_model, gossip_mission, start_position
+from onboard.geometry import Sphere
+from onboard.link import VehicleLink
+from onboard.mission_logic import Phase, ReturnReason, WaypointMission
+from onboard.reference import RouteParams, WaypointRoute
+from onboard.zenoh_bus import ZenohBus, open_bus
+from skybid.scenario import DroneSpec, Scenario
+
+AGREE_HOLD_S = 2.0  # wall seconds a tick answer may be held for an epoch to agree
+FLEET_WAIT_S = 60.0  # wall seconds to wait for every drone of the mission to appear on the bus
+PROGRESS_PERIOD_S = 0.05  # vehicle seconds between pose/progress reports (20 Hz)
+NEIGHBOUR_STALE_S = 0.5  # wall seconds after which a neighbour pose is not used
+
+
+@dataclass(slots=True)
+class _Pose:
+    pos_enu_m: tuple[float, float, float]
+    vel_enu_m_s: tuple[float, float, float]
+    wall_s: float
+
+
+def _charge_ah(link: VehicleLink, drone: DroneSpec) -> float:
+    b = link.state.battery
+    if b is None or b.soc_frac is None:
+        return drone.battery_capacity_ah * drone.initial_soc_frac
+    return b.soc_frac * drone.battery_capacity_ah
+
+
+class FleetRunner:
+    def __init__(self, link: VehicleLink, bus: ZenohBus, scenario: Scenario, drone: DroneSpec, options: RunOptions,
+                 log: EventLog) -> None:
+        self.link = link
+        self.bus = bus
+        self.scenario = scenario
+        self.drone = drone
+        self.options = options
+        self.log = log
+        m = scenario.mission
+        self.waypoints = {w.waypoint_id: w.pos_enu_m for w in m.waypoints}
+        self.all_ids = set(self.waypoints)
+        self.logic = WaypointMission(drone.drone_id, drone.base_enu_m, self.waypoints, energy_model(scenario, drone),
+                                     cruise_alt_m=m.takeoff_alt_m, visit_radius_m=m.visit_radius_m, rebid=m.rebid,
+                                     recharge_time_s=m.recharge_time_s)
+        self.obstacles = [Sphere(o.center_enu_m, o.radius_m) for o in scenario.obstacles]
+        self.gains = gains_for(scenario, drone, options)
+        self.controller: Controller = make_controller(options.controller.value, self.gains)
+        self.route_params = RouteParams(cruise_m_s=m.cruise_speed_m_s)
+        self.epoch_seen = -1
+        self.route_flown: tuple[tuple[float, float, float], ...] = ()
+        self.last_report_t = -math.inf
+        self.visit_log: list[dict[str, Any]] = []
+        self.soc_log: list[tuple[float, float]] = []
+        self.return_positions: list[list[float]] = []
+        self.certs = (CertificateLog(options.out_dir / "certificates.csv", len(self.obstacles))
+                      if options.out_dir else None)
+
+    # -- fleet state ------------------------------------------------------------------------------------
+    def fleet_visited(self) -> set[int]:
+        return set(self.bus.core.visited) | set(self.logic.visited)
+
+    def neighbours(self) -> list[Neighbour]:
+        now = time.monotonic()
+        out = []
+        for drone_id, pose in self.bus.poses.items():
+            if drone_id != self.drone.drone_id and now - pose.wall_s < NEIGHBOUR_STALE_S:
+                out.append(Neighbour(pose.pos_enu_m, pose.vel_enu_m_s, drone_id))
+        return out
+
+    def take_agreement(self) -> bool:
+        """Adopt the latest agreed epoch's route for this drone; True if it changed."""
+        agreement = self.bus.agreement
+        if agreement is None or agreement.epoch == self.epoch_seen:
+            return False
+        self.epoch_seen = agreement.epoch
+        try:
+            route = agreement.result.assignment.route_of(self.drone.drone_id)
+        except KeyError:
+            route = ()
+        self.logic.assign(tuple(route))
+        self.log("assignment", self.link.state.vehicle_time_s, epoch=agreement.epoch,
+                 route=list(route), fallback=agreement.fallback)
+        return True
+
+    # -- the mission ------------------------------------------------------------------------------------
+    async def run(self) -> dict[str, Any]:
+        link, bus, log = self.link, self.bus, self.log
+        await link.wait_ready()
+        log("ready", link.state.vehicle_time_s)
+        if not await bus.wait_alive({d.drone_id for d in self.scenario.drones}, FLEET_WAIT_S):
+            log("fleet_incomplete", link.state.vehicle_time_s, alive=sorted(bus.core.alive))
+        agreement = await bus.wait_agreed(FLEET_WAIT_S)
+        if agreement is None:
+            raise RuntimeError("no agreed assignment")
+        self.take_agreement()
+        try:
+            while self.logic.phase is not Phase.FINISHED:
+                if self.logic.phase is Phase.PREFLIGHT:
+                    if not await self.wait_for_tasks():
+                        break
+                    await self.sortie()
+                elif self.logic.phase is Phase.CHARGING:
+                    await self.charge()
+                else:  # pragma: no cover - sortie() ends landed
+                    raise RuntimeError(f"unexpected phase {self.logic.phase}")
+        finally:
+            if self.certs is not None:
+                self.certs.close()
+        log("finished", link.state.vehicle_time_s, visited=self.logic.visited)
+        return {"visited": self.logic.visited, "returns": [
+            {"t_s": t, "charge_ah": q, "reason": r.value} for t, q, r in self.logic.returns],
+            "visits": self.visit_log, "soc": self.soc_log, "return_positions": self.return_positions}
+
+    async def wait_for_tasks(self) -> bool:
+        """On the ground until an agreed route gives this drone waypoints; False when the mission is over."""
+        async with contextlib.aclosing(self.link.samples()) as samples:
+            async for sample in samples:
+                self.link.send_position(sample, sample.pos_enu_m)
+                self.report(sample.time_boot_ms / 1000.0, sample.pos_enu_m, sample.vel_enu_m_s)
+                self.take_agreement()
+                if self.all_ids <= self.fleet_visited():
+                    self.logic.phase = Phase.FINISHED
+                    return False
+                remaining = [w for w in self.logic.route if w not in self.fleet_visited()]
+                if remaining and not self.bus.deciding:
+                    return True
+        return False
+
+    def report(self, t_s: float, pos: tuple[float, float, float], vel: tuple[float, float, float]) -> None:
+        if t_s - self.last_report_t < PROGRESS_PERIOD_S:
+            return
+        self.last_report_t = t_s
+        charge = _charge_ah(self.link, self.drone)
+        self.bus.publish_pose(int(t_s * 1000), pos, vel)
+        self.bus.report_progress(pos, charge, tuple(self.logic.visited), self.logic.route[0] if self.logic.route
+                                 else None)
+        self.soc_log.append((round(t_s, 2), round(charge / self.drone.battery_capacity_ah, 5)))
+
+    async def sortie(self) -> None:
+        link, log = self.link, self.log
+        await link.arm()
+        await link.takeoff(self.scenario.mission.takeoff_alt_m)
+        log("takeoff_done", link.state.vehicle_time_s)
+        await link.start_offboard()
+        self.logic.took_off()
+        self.route_flown = ()
+        async with contextlib.aclosing(link.samples()) as samples:
+            async for sample in samples:
+                t = sample.time_boot_ms / 1000.0
+                if self.bus.deciding:
+                    await self.bus.wait_agreed(AGREE_HOLD_S)  # hold this tick's answer (lockstep hook)
+                self.take_agreement()
+                state = state_of(sample)
+                step = self.logic.step(t, sample.pos_enu_m, _charge_ah(link, self.drone), self.fleet_visited(),
+                                       landed=False, all_waypoint_ids=self.all_ids)
+                for w in step.visited:
+                    self.visit_log.append({"id": w, "t_s": round(t, 3), "position": list(sample.pos_enu_m)})
+                    log("visited", t, waypoint=w)
+                if step.return_reason is not None:
+                    self.return_positions.append(list(sample.pos_enu_m))
+                    log("return", t, reason=step.return_reason.value,
+                        soc=round(_charge_ah(link, self.drone) / self.drone.battery_capacity_ah, 4))
+                    if step.return_reason is ReturnReason.BATTERY and step.release:
+                        self.bus.release(step.release)
+                        log("released", t, waypoints=list(step.release))
+                if step.visited or step.return_reason is not None:
+                    self.last_report_t = -math.inf  # report now
+                self.report(t, sample.pos_enu_m, sample.vel_enu_m_s)
+                if step.route_enu_m and step.route_enu_m != self.route_flown:
+                    self.route_flown = step.route_enu_m
+                    self.controller.set_mission(t, state, WaypointRoute(step.route_enu_m, self.route_params),
+                                                self.obstacles)
+                out = self.controller.step(t, state, self.obstacles, self.neighbours())
+                link.send_acceleration(sample, out.acc_enu_m_s2, out.yaw_rad)
+                if self.certs is not None:
+                    ref = out.reference
+                    self.certs.write(t, sample.time_boot_ms, state, ref, out)
+                if step.land:
+                    break
+        await link.land(wait_disarmed=True)
+        log("landed", link.state.vehicle_time_s)
+        self.logic.step(link.state.vehicle_time_s or 0.0, self.drone.base_enu_m, _charge_ah(link, self.drone),
+                        self.fleet_visited(), landed=True, all_waypoint_ids=self.all_ids)
+
+    async def charge(self) -> None:
+        link, log = self.link, self.log
+        battery_return = bool(self.logic.returns) and self.logic.returns[-1][2] is ReturnReason.BATTERY
+        if battery_return and self.scenario.mission.rebid:
+            self.bus.leave()
+        log("charging", link.state.vehicle_time_s, soc=round(_charge_ah(link, self.drone)
+                                                           / self.drone.battery_capacity_ah, 4))
+        async with contextlib.aclosing(link.samples()) as samples:
+            async for sample in samples:
+                t = sample.time_boot_ms / 1000.0
+                link.send_position(sample, sample.pos_enu_m)
+                self.report(t, sample.pos_enu_m, sample.vel_enu_m_s)
+                self.take_agreement()
+                step = self.logic.step(t, sample.pos_enu_m, _charge_ah(link, self.drone), self.fleet_visited(),
+                                       landed=True, all_waypoint_ids=self.all_ids)
+                if step.rejoin:
+                    if battery_return and self.scenario.mission.rebid:
+                        self.bus.rejoin(start_position(self.scenario, self.drone), _charge_ah(link, self.drone))
+                    log("rejoin", t, soc=round(_charge_ah(link, self.drone) / self.drone.battery_capacity_ah, 4))
+                    return
+                if self.logic.phase is Phase.FINISHED:
+                    return
+
+
+async def run_fleet_mission(link: VehicleLink, scenario: Scenario, drone: DroneSpec, options: RunOptions,
+                            log: EventLog, zenoh_config: Any, mission_id: str) -> dict[str, Any]:
+    mission = gossip_mission(scenario, mission_id)
+    async with open_bus(mission, drone.drone_id, zenoh_config) as bus:
+        runner = FleetRunner(link, bus, scenario, drone, options, log)
+        result = await runner.run()
+        result["consensus"] = bus.stats.as_dict() | {"epochs": bus.core.epoch + 1}
+        return result
