@@ -371,6 +371,30 @@ def test_a_record_removing_a_member_that_still_looks_alive_is_not_undone() -> No
     assert check_agreement(net).epoch == 1
 
 
+def test_a_joiner_added_by_a_newer_record_is_kept_while_our_liveliness_view_catches_up() -> None:
+    inst = inst_of(3, 8, 32)
+    net = make_net(inst, seed=32)
+    for d in (1, 2, 3):
+        net.spawn(d)
+    net.up(1)
+    net.up(2)
+    net.run_until(net.agreed(members=(1, 2)))  # drone 3 missed the join timeout
+    # Drone 3 comes up, but only drone 1's liveliness view sees it for now.
+    node3 = net.nodes[3]
+    for d in (1, 2):
+        node3.handle(MemberUp(d), net.now)
+    net.alive.add(3)
+    net.emit(3, node3.start(net.now))
+    net.emit(1, net.nodes[1].handle(MemberUp(3), net.now))
+    net.run_until(lambda: net.nodes[2].members == (1, 2, 3))
+    assert 3 not in net.nodes[2].alive
+    net.run_for(0.5)  # drone 2 must not drop drone 3 again (it never saw it leave)
+    assert net.nodes[2].members == (1, 2, 3)
+    net.emit(2, net.nodes[2].handle(MemberUp(3), net.now))
+    net.run_until(net.agreed(members=(1, 2, 3)))
+    assert check_agreement(net).epoch == 2
+
+
 def test_a_drone_taken_for_dead_asks_to_join_again() -> None:
     inst = inst_of(3, 8, 31)
     net = make_net(inst, seed=31)
