@@ -48,6 +48,8 @@ def _add_run_arguments(p: argparse.ArgumentParser) -> None:
                    help="fly drone ID on an external autopilot instead of the simulator (repeatable)")
     p.add_argument("--no-bypass", action="store_true", help="CLBF without bending the reference around conflicts")
     p.add_argument("--quiet", action="store_true", help="do not echo the drones' event lines")
+    p.add_argument("--no-rebid", action="store_true",
+                   help="a drone returning for charge keeps its tasks (the paper's comparison)")
     p.add_argument("--flavor", choices=["px4", "ardupilot"], default=None,
                    help="fly every simulated drone with this autopilot flavour (default: the scenario's)")
     if p.prog.endswith("run"):
@@ -60,7 +62,8 @@ def _cmd_run(args: argparse.Namespace) -> int:
     from skybid.scenario import ControllerKind, ScenarioError
 
     req = RunRequest(args.scenario, ControllerKind(args.controller) if args.controller else None, args.speed,
-                     args.out, dict(args.vehicle), bypass=not args.no_bypass, quiet=args.quiet, flavor=args.flavor)
+                     args.out, dict(args.vehicle), bypass=not args.no_bypass, quiet=args.quiet, flavor=args.flavor,
+                     rebid=not args.no_rebid)
     try:
         result = asyncio.run(run(req))
     except ScenarioError as err:
@@ -136,7 +139,7 @@ def _build_parser() -> argparse.ArgumentParser:
     from onboard import allocate_cli
 
     alloc = sub.add_parser("allocate", help="allocate waypoints to drones (centrally, or --over-zenoh between "
-                           "drone processes)", description=allocate_cli.__doc__,
+                           "drone processes)", description=allocate_cli.DESCRIPTION,
                            formatter_class=argparse.RawDescriptionHelpFormatter)
     allocate_cli.add_arguments(alloc)
     alloc.set_defaults(handler=allocate_cli.run_from_args)

@@ -40,6 +40,7 @@ class RunRequest:
     bypass: bool = True
     quiet: bool = False
     flavor: str | None = None  # override every simulated drone's autopilot flavour
+    rebid: bool = True  # False: --no-rebid, a returning drone keeps its tasks
 
 
 def free_tcp_port() -> int:
@@ -117,6 +118,8 @@ async def run(req: RunRequest) -> dict[str, Any]:
             args += ["--zenoh-listen", str(seed_port)] if k == 0 else ["--zenoh-connect", str(seed_port)]
             if not req.bypass:
                 args.append("--no-bypass")
+            if not req.rebid:
+                args.append("--no-rebid")
             proc = await asyncio.create_subprocess_exec(*args, stdin=asyncio.subprocess.DEVNULL,
                                                         stdout=asyncio.subprocess.PIPE,
                                                         stderr=asyncio.subprocess.STDOUT, env=env)
@@ -141,7 +144,7 @@ async def run(req: RunRequest) -> dict[str, Any]:
         if sim is not None:
             await stop_process(sim)
     wall_s = time.monotonic() - wall0
-    result = collect(scenario, out, controller, codes, wall_s)
+    result = collect(scenario if req.rebid else scenario.with_mission(rebid=False), out, controller, codes, wall_s)
     (out / "result.json").write_text(json.dumps(result, indent=2))
     return result
 
@@ -181,6 +184,7 @@ def collect(scenario: Scenario, out: Path, controller: ControllerKind, codes: di
     obstacles = [(o.center_enu_m, o.radius_m) for o in scenario.obstacles]
     result: dict[str, Any] = {
         "scenario": scenario.name, "seed": scenario.seed, "controller": controller.value,
+        "rebid": scenario.mission.rebid,
         "exit_codes": {str(k): v for k, v in codes.items()},
         "collisions": len(collisions), "collision_events": collisions, "depleted": len(depleted),
         "wall_time_s": round(wall_s, 3), "sim_time_s": round(sim_s, 3),

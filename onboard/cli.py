@@ -29,6 +29,8 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
     p.add_argument("--controller", choices=[c.value for c in ControllerKind], default=None,
                    help="control law (default: the scenario's)")
     p.add_argument("--no-bypass", action="store_true", help="CLBF without bending the reference around conflicts")
+    p.add_argument("--no-rebid", action="store_true",
+                   help="a drone returning for charge keeps its tasks and finishes them after recharging")
     p.add_argument("--flavor", choices=[f.value for f in Flavor], default=None,
                    help="override the autopilot flavour read from HEARTBEAT")
     p.add_argument("--signing-key", type=Path, metavar="FILE", help="MAVLink 2 signing key (64 hex characters)")
@@ -45,6 +47,8 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
 
 async def _main(args: argparse.Namespace) -> int:
     scenario = load_scenario(args.scenario)
+    if args.no_rebid:
+        scenario = scenario.with_mission(rebid=False)
     drone = scenario.drone(args.drone_id)
     if args.out is not None:
         args.out.mkdir(parents=True, exist_ok=True)

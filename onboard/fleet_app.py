@@ -77,6 +77,7 @@ class FleetRunner:
         self.visit_log: list[dict[str, Any]] = []
         self.soc_log: list[tuple[float, float]] = []
         self.return_positions: list[list[float]] = []
+        self.awaiting_epoch_after: int | None = None  # set by our own release/leave/rejoin requests
         self.certs = (CertificateLog(options.out_dir / "certificates.csv", len(self.obstacles))
                       if options.out_dir else None)
 
@@ -91,6 +92,26 @@ class FleetRunner:
             if drone_id != self.drone.drone_id and now - pose.wall_s < NEIGHBOUR_STALE_S:
                 out.append(Neighbour(pose.pos_enu_m, pose.vel_enu_m_s, drone_id))
         return out
+
+    async def hold_for_decisions(self) -> None:
+        """Lockstep hook: hold this tick's answer while the fleet decides an epoch that concerns us (bounded),
+        so that allocation takes no vehicle time."""
+        bus = self.bus
+        deadline = time.monotonic() + AGREE_HOLD_S
+        while time.monotonic() < deadline:
+            pending = self.awaiting_epoch_after
+            agreement = bus.agreement
+            if pending is not None and agreement is not None and agreement.epoch > pending:
+                self.awaiting_epoch_after = None
+                pending = None
+            if pending is None and not bus.deciding:
+                return
+            await bus.wait_agreed(0.02)
+        self.awaiting_epoch_after = None
+
+    def request_epoch(self) -> None:
+        agreement = self.bus.agreement
+        self.awaiting_epoch_after = agreement.epoch if agreement is not None else -1
 
     def take_agreement(self) -> bool:
         """Adopt the latest agreed epoch's route for this drone; True if it changed."""
@@ -140,6 +161,7 @@ class FleetRunner:
         """On the ground until an agreed route gives this drone waypoints; False when the mission is over."""
         async with contextlib.aclosing(self.link.samples()) as samples:
             async for sample in samples:
+                await self.hold_for_decisions()
                 self.link.send_position(sample, sample.pos_enu_m)
                 self.report(sample.time_boot_ms / 1000.0, sample.pos_enu_m, sample.vel_enu_m_s)
                 self.take_agreement()
@@ -172,8 +194,7 @@ class FleetRunner:
         async with contextlib.aclosing(link.samples()) as samples:
             async for sample in samples:
                 t = sample.time_boot_ms / 1000.0
-                if self.bus.deciding:
-                    await self.bus.wait_agreed(AGREE_HOLD_S)  # hold this tick's answer (lockstep hook)
+                await self.hold_for_decisions()
                 self.take_agreement()
                 state = state_of(sample)
                 step = self.logic.step(t, sample.pos_enu_m, _charge_ah(link, self.drone), self.fleet_visited(),
@@ -186,6 +207,7 @@ class FleetRunner:
                     log("return", t, reason=step.return_reason.value,
                         soc=round(_charge_ah(link, self.drone) / self.drone.battery_capacity_ah, 4))
                     if step.return_reason is ReturnReason.BATTERY and step.release:
+                        self.request_epoch()
                         self.bus.release(step.release)
                         log("released", t, waypoints=list(step.release))
                 if step.visited or step.return_reason is not None:
@@ -211,19 +233,24 @@ class FleetRunner:
         link, log = self.link, self.log
         battery_return = bool(self.logic.returns) and self.logic.returns[-1][2] is ReturnReason.BATTERY
         if battery_return and self.scenario.mission.rebid:
+            self.request_epoch()
             self.bus.leave()
         log("charging", link.state.vehicle_time_s, soc=round(_charge_ah(link, self.drone)
                                                            / self.drone.battery_capacity_ah, 4))
         async with contextlib.aclosing(link.samples()) as samples:
             async for sample in samples:
                 t = sample.time_boot_ms / 1000.0
+                await self.hold_for_decisions()
                 link.send_position(sample, sample.pos_enu_m)
                 self.report(t, sample.pos_enu_m, sample.vel_enu_m_s)
                 self.take_agreement()
                 step = self.logic.step(t, sample.pos_enu_m, _charge_ah(link, self.drone), self.fleet_visited(),
                                        landed=True, all_waypoint_ids=self.all_ids)
                 if step.rejoin:
-                    if battery_return and self.scenario.mission.rebid:
+                    if self.scenario.mission.rebid:
+                        # Back with a full battery: ask for a new epoch, so waypoints nobody could take (or that
+                        # others released meanwhile) are bid again with this drone's fresh charge.
+                        self.request_epoch()
                         self.bus.rejoin(start_position(self.scenario, self.drone), _charge_ah(link, self.drone))
                     log("rejoin", t, soc=round(_charge_ah(link, self.drone) / self.drone.battery_capacity_ah, 4))
                     return

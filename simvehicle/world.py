@@ -141,7 +141,15 @@ class SimVehicle:
     def __init__(self, index: int, spec: VehicleSpec, origin: GeoOrigin) -> None:
         self.index = index
         self.spec = spec
-        self.params = ParamTable(spec.flavor, spec.sysid, dict(spec.param_overrides))
+        # The autopilot is told the battery it flies with (as a user sets BAT1_CAPACITY / BATT_CAPACITY); an
+        # explicit parameter override still wins.
+        capacity_param = "BAT1_CAPACITY" if spec.flavor is Flavor.PX4 else "BATT_CAPACITY"
+        mah = spec.battery_capacity_ah * 1000.0
+        params: dict[str, float] = {capacity_param: round(mah)}
+        if spec.flavor is Flavor.ARDUPILOT:  # thresholds in mAh: keep them at PX4's fractions of this battery
+            params |= {"BATT_LOW_MAH": round(0.15 * mah), "BATT_CRT_MAH": round(0.07 * mah)}
+        params |= dict(spec.param_overrides)
+        self.params = ParamTable(spec.flavor, spec.sysid, params)
         prearm = spec.prearm_delay_s
         if prearm is None:
             prearm = 2.0 if spec.flavor is Flavor.PX4 else 8.0
