@@ -1,0 +1,56 @@
+"""The monitoring missions end to end: a lockstep world, one onboard process per drone, zenoh peer gossip on
+loopback, no central controller. Results must be complete, safe and agreed."""
+
+from __future__ import annotations
+
+from pathlib import Path
+
+import pytest
+
+from bridge.launcher import RunRequest, run
+from skybid.scenario import ControllerKind, load_scenario
+
+pytestmark = [pytest.mark.integration, pytest.mark.timeout(400)]
+
+
+def _check_safe_and_complete(result: dict, scenario_name: str) -> None:  # type: ignore[type-arg]
+    scenario = load_scenario(scenario_name)
+    assert result["completed"], result
+    assert result["collisions"] == 0 and result["depleted"] == 0
+    assert result["assignment_agreed"]
+    assert all(w["visited_by"] is not None for w in result["waypoints"])
+    assert {w["id"] for w in result["waypoints"]} == {w.waypoint_id for w in scenario.mission.waypoints}
+    # Each waypoint visited once, by one drone, and the drones' lists partition the mission.
+    visited = [w for d in result["drones"] for w in d["visited"]]
+    assert sorted(visited) == sorted(w.waypoint_id for w in scenario.mission.waypoints)
+    assert result["min_separation_m"] >= scenario.mission.separation_m - 0.05
+    assert result["min_obstacle_clearance_m"] >= 0.0
+    assert all(not d["depleted"] for d in result["drones"])
+
+
+async def test_paper_multi_two_drones_eight_waypoints(tmp_path: Path) -> None:
+    result = await run(RunRequest("paper-multi", ControllerKind.CLBF, out_dir=tmp_path, quiet=True))
+    _check_safe_and_complete(result, "paper-multi")
+    assert result["completion_time_s"] is not None and result["completion_time_s"] < 60
+    for name in ("result.json", "trajectory_3d.png", "trajectory_top.png", "charge.png", "obstacle_distance.png",
+                 "vehicle1.tlog", "vehicle2.tlog", "trace.csv"):
+        assert (tmp_path / name).exists(), name
+
+
+async def test_paper_battery_returns_rebids_and_recharges(tmp_path: Path) -> None:
+    result = await run(RunRequest("paper-battery", ControllerKind.CLBF, out_dir=tmp_path, quiet=True))
+    _check_safe_and_complete(result, "paper-battery")
+    drones = {d["id"]: d for d in result["drones"]}
+    # The battery flag fired mid-route for drone 1; its released waypoint was taken by drone 2 after recharging.
+    assert drones[1]["returns_to_base"] >= 1
+    assert 5 not in drones[1]["visited"] and 5 in drones[2]["visited"]
+    reserve = load_scenario("paper-battery").drone(1).battery_reserve_frac
+    assert drones[1]["min_soc"] >= reserve * 0.9  # returned with (about) the reserve left, never empty
+    assert result["consensus"]["epochs"] >= 3
+
+
+async def test_paper_battery_without_rebid_keeps_tasks(tmp_path: Path) -> None:
+    result = await run(RunRequest("paper-battery", ControllerKind.CLBF, out_dir=tmp_path, quiet=True, rebid=False))
+    _check_safe_and_complete(result, "paper-battery")
+    drones = {d["id"]: d for d in result["drones"]}
+    assert drones[1]["returns_to_base"] >= 1 and 5 in drones[1]["visited"]
