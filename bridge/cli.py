@@ -55,6 +55,9 @@ def _add_run_arguments(p: argparse.ArgumentParser) -> None:
     if p.prog.endswith("run"):
         p.add_argument("--controller", choices=[c.value for c in ControllerKind], default=None,
                        help="control law (default: the scenario's)")
+    else:
+        p.add_argument("--controllers", action="store_true",
+                       help="compare the control laws even for a scenario with charging pads")
 
 
 def _cmd_run(args: argparse.Namespace) -> int:
@@ -95,16 +98,37 @@ def _cmd_compare(args: argparse.Namespace) -> int:
         print(f"skybid compare: error: {err}", file=sys.stderr)
         return 2
     out = args.out or default_out_dir(f"compare-{scenario.name}")
+    # A scenario with charging pads compares re-bidding against --no-rebid (the paper's §3.3); any other
+    # compares the control laws (the paper's Table 3 and Figs. 8-9).
+    by_rebid = any(d.charge_time_s > 0 for d in scenario.drones) and not args.controllers
+    variants: list[tuple[str, RunRequest]] = []
+    if by_rebid:
+        for rebid in (True, False):
+            name = "rebid" if rebid else "no-rebid"
+            variants.append((name, RunRequest(args.scenario, None, args.speed, out / name, dict(args.vehicle),
+                                              bypass=not args.no_bypass, quiet=True, flavor=args.flavor,
+                                              rebid=rebid)))
+    else:
+        for kind in ControllerKind:
+            variants.append((kind.value, RunRequest(args.scenario, kind, args.speed, out / kind.value,
+                                                    dict(args.vehicle), bypass=not args.no_bypass, quiet=True,
+                                                    flavor=args.flavor)))
     rows = []
-    for kind in ControllerKind:
-        req = RunRequest(args.scenario, kind, args.speed, out / kind.value, dict(args.vehicle),
-                         bypass=not args.no_bypass, quiet=True, flavor=args.flavor)
-        print(f"running {scenario.name} with {kind.value} ...", flush=True)
-        rows.append(asyncio.run(run(req)))
-    keys = [k for k in ("convergence_time_s", "tracking_rmse_m", "min_obstacle_clearance_m", "avoidance_duration_s",
-                        "completion_time_s", "collisions", "completed") if any(k in r for r in rows)]
-    table = ["| controller | " + " | ".join(keys) + " |", "|---" * (len(keys) + 1) + "|"]
-    table += ["| " + r["controller"] + " | " + " | ".join(str(r.get(k)) for k in keys) + " |" for r in rows]
+    for name, req in variants:
+        print(f"running {scenario.name} ({name}) ...", flush=True)
+        result = asyncio.run(run(req))
+        result["variant"] = name
+        rows.append(result)
+    candidates = ("convergence_time_s", "tracking_rmse_m", "min_obstacle_clearance_m", "avoidance_duration_s",
+                  "completion_time_s", "min_separation_m", "collisions", "completed")
+    keys = [k for k in candidates if any(k in r for r in rows)]
+    table = ["| variant | " + " | ".join(keys) + " |", "|---" * (len(keys) + 1) + "|"]
+    table += ["| " + r["variant"] + " | " + " | ".join(str(r.get(k)) for k in keys) + " |" for r in rows]
+    if by_rebid:
+        table.append("")
+        table += [f"{r['variant']}: " + ", ".join(f"drone {d['id']} returns {d['returns_to_base']}, "
+                                                    f"SoC at returns {d['soc_at_returns']}, min SoC {d['min_soc']}"
+                                                    for d in r.get("drones", [])) for r in rows]
     text = "\n".join(table)
     print(text)
     (out / "compare.md").write_text(text + "\n")

@@ -21,7 +21,7 @@ import time
 from collections.abc import Callable, Mapping, Sequence
 from dataclasses import dataclass, field
 from pathlib import Path
-from typing import Any
+from typing import Any, ClassVar
 
 from bridge import metrics, plots
 from skybid.scenario import ControllerKind, MissionKind, Scenario, load_scenario
@@ -41,6 +41,42 @@ class RunRequest:
     quiet: bool = False
     flavor: str | None = None  # override every simulated drone's autopilot flavour
     rebid: bool = True  # False: --no-rebid, a returning drone keeps its tasks
+
+
+class Progress:
+    """Live progress of a run from the drones' event lines: one status line whenever something changes."""
+
+    _PHASES: ClassVar[dict[str, str]] = {"ready": "ready", "takeoff_done": "flying", "return": "returning", "landed": "landed",
+               "charging": "charging", "rejoin": "ready", "finished": "finished", "failed": "FAILED"}
+
+    def __init__(self, scenario: Scenario) -> None:
+        self.total = len(scenario.mission.waypoints)
+        self.visited: set[int] = set()
+        self.phase = {d.drone_id: "starting" for d in scenario.drones}
+        self.soc: dict[int, str] = {}
+        self.t_s = 0.0
+
+    def __call__(self, line: str) -> None:
+        fields = dict(part.split("=", 1) for part in line.split() if "=" in part)
+        try:
+            drone = int(fields.get("drone", "0"))
+            self.t_s = max(self.t_s, float(fields.get("t", self.t_s)))
+        except ValueError:
+            print(line, flush=True)
+            return
+        event = fields.get("event", "")
+        if event == "visited":
+            self.visited.add(int(fields.get("waypoint", "-1")))
+        if "soc" in fields:
+            self.soc[drone] = f"{float(fields['soc']) * 100:.0f}%"
+        if event in self._PHASES and drone in self.phase:
+            self.phase[drone] = self._PHASES[event]
+        if event in ("visited", "return", "released", "landed", "charging", "rejoin", "finished", "failed",
+                     "takeoff_done", "assignment"):
+            drones = "  ".join(f"drone {d}: {p}{' ' + self.soc[d] if d in self.soc else ''}"
+                               for d, p in sorted(self.phase.items()))
+            waypoints = f"visited {len(self.visited)}/{self.total}  " if self.total else ""
+            print(f"[t={self.t_s:7.2f} s] {waypoints}{drones}   <- {line.split('event=', 1)[-1]}", flush=True)
 
 
 def free_tcp_port() -> int:
@@ -85,7 +121,7 @@ async def run(req: RunRequest) -> dict[str, Any]:
     controller = req.controller or scenario.mission.controller
     wall0 = time.monotonic()
     env = {**os.environ, "PYTHONUNBUFFERED": "1"}
-    echo = None if req.quiet else (lambda text: print(text, flush=True))
+    echo: Callable[[str], None] | None = None if req.quiet else Progress(scenario)
     sim: asyncio.subprocess.Process | None = None
     urls: dict[int, str] = dict(req.external_vehicles)
     simulated = [d.drone_id for d in scenario.drones if d.drone_id not in urls]
