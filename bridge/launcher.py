@@ -46,8 +46,9 @@ class RunRequest:
 class Progress:
     """Live progress of a run from the drones' event lines: one status line whenever something changes."""
 
-    _PHASES: ClassVar[dict[str, str]] = {"ready": "ready", "takeoff_done": "flying", "return": "returning", "landed": "landed",
-               "charging": "charging", "rejoin": "ready", "finished": "finished", "failed": "FAILED"}
+    _PHASES: ClassVar[dict[str, str]] = {
+        "ready": "ready", "takeoff_done": "flying", "return": "returning", "landed": "landed",
+        "charging": "charging", "rejoin": "ready", "finished": "finished", "failed": "FAILED"}
 
     def __init__(self, scenario: Scenario) -> None:
         self.total = len(scenario.mission.waypoints)
