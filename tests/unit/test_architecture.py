@@ -30,8 +30,10 @@ CORES = (
     *(f"simvehicle/{m}.py" for m in ("physics", "params", "parameters", "mission", "autopilot", "guidance", "world",
                                      "mavserver")),
     *(f"onboard/{m}.py" for m in ("clbf", "reference", "baselines", "geometry", "auction", "routing", "optimal",
-                                  "instance")),
-    *(f"skybid/{m}.py" for m in ("frames", "endpoints", "flavors", "mavcodec")),
+                                  "instance", "link_core", "telemetry", "energy", "mission_logic", "fleet", "bus",
+                                  "gossip")),
+    *(f"skybid/{m}.py" for m in ("frames", "endpoints", "flavors", "mavcodec", "scenario")),
+    "bridge/metrics.py",
 )
 IO_MODULES = frozenset({"asyncio", "socket", "threading", "time", "zenoh", "subprocess"})
 PYMAVLINK_ALLOWED = frozenset({"skybid/mavcodec.py"})
