@@ -46,6 +46,7 @@ class Run:
     received_per_drone: float
     bytes_per_drone: float
     correct: bool
+    go_skew_s: float  # spread of the moments the drones received "go" (included in agree_s)
 
 
 def _instance_file(inst: Instance, folder: Path, name: str) -> Path:
@@ -69,6 +70,7 @@ async def run_once(n: int, m: int, loss: float, seed: int, rule: str, folder: Pa
         agreed = await fleet.wait_agreed(ids, timeout_s, epoch=0)
         stats = await fleet.stop_all()
     t_go = min(e["t_go"] for e in agreed.values())
+    skew = max(e["t_go"] for e in agreed.values()) - t_go
     t_done = max(e["t"] for e in agreed.values())
     # Messages until agreement: counters reported with each drone's agreement.
     pub = statistics.fmean(e["stats"]["published"] for e in agreed.values())
@@ -89,6 +91,7 @@ async def run_once(n: int, m: int, loss: float, seed: int, rule: str, folder: Pa
         rec,
         byt,
         hashes == {expected},
+        skew,
     )
 
 
@@ -105,7 +108,7 @@ async def main_async(
                         print(
                             f"  {rule} {n}x{m} loss={loss:.1f} seed={seed}: agree {1e3 * r.agree_s:.1f} ms, "
                             f"{r.rounds} rounds, {r.published_per_drone:.0f} published/drone, "
-                            f"start-up {r.startup_s:.2f} s, correct={r.correct}",
+                            f"start-up {r.startup_s:.2f} s, go skew {1e3 * r.go_skew_s:.1f} ms, correct={r.correct}",
                             file=sys.stderr,
                             flush=True,
                         )

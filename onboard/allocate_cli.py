@@ -39,6 +39,7 @@ from onboard.auction import AllocatorConfig, AllocatorKind, allocate_json, alloc
 from onboard.instance import Instance, InstanceError, instance_from_json
 
 __all__ = [
+    "DESCRIPTION",
     "CliError",
     "Fleet",
     "FleetError",
@@ -53,6 +54,12 @@ __all__ = [
 log = logging.getLogger("skybid.allocate")
 
 PROG = "skybid allocate"
+DESCRIPTION = """Allocate an instance's waypoints to its drones and print the assignment as JSON.
+
+By default the allocation runs in this process. With --over-zenoh one process per drone is started on
+loopback zenoh (peer mode, multicast off); they agree over gossip and the agreed assignment is printed,
+which is exactly the centralised one (plus an "over_zenoh" entry with epoch, rounds, messages, wall time).
+Bad input: one error line on stderr, exit status 2. See docs/zenoh.md."""
 _MAX_ID = (1 << 31) - 1
 _I64 = 1 << 63
 
@@ -127,12 +134,6 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
         type=_positive,
         default=120.0,
         help="with --over-zenoh: seconds to wait for agreement (default 120)",
-    )
-    p.add_argument(
-        "--zenoh-config",
-        metavar="FILE.json5",
-        default=None,
-        help="with --over-zenoh: drones use this zenoh config file instead of loopback peers",
     )
     p.add_argument(
         "--log-level",
@@ -237,7 +238,7 @@ def _print(doc: Mapping[str, object]) -> None:
 
 def main(argv: Sequence[str] | None = None) -> int:
     parser = argparse.ArgumentParser(
-        prog=PROG, description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter
+        prog=PROG, description=DESCRIPTION, formatter_class=argparse.RawDescriptionHelpFormatter
     )
     add_arguments(parser)
     return run_from_args(parser.parse_args(argv))
@@ -251,8 +252,6 @@ def main(argv: Sequence[str] | None = None) -> int:
 async def _allocate_over_zenoh(args: argparse.Namespace, instance: Instance) -> dict[str, Any]:
     ids = sorted(d.drone_id for d in instance.drones)
     extra = ["--loss", str(args.loss), "--latency-ms", str(args.latency_ms), "--seed", str(args.seed)]
-    if args.zenoh_config:
-        extra += ["--zenoh-config", str(Path(args.zenoh_config).resolve())]
     t0 = time.monotonic()
     async with launch_fleet(args.instance, ids, rule=args.rule, extra_args=extra) as fleet:
         agreed = await fleet.wait_agreed(ids, timeout_s=args.timeout)
@@ -336,13 +335,13 @@ async def _worker(args: argparse.Namespace, instance: Instance, config: Allocato
     from onboard import bus
     from onboard.gossip import Agreed, Disagreed, EpochStarted, GossipConfig, Mission
     from onboard.zenoh_bus import FaultConfig, open_bus
-    from onboard.zenoh_config import load_config, loopback_config
+    from onboard.zenoh_config import loopback_config
 
     me = args.drone
     mission = Mission(args.mission or "allocate", instance, config)
     if me not in mission.drone_ids:
         raise CliError(f"--drone {me} is not a drone of {args.instance}")
-    zcfg: Any = load_config(args.zenoh_config) if args.zenoh_config else loopback_config(connect=args.connect)
+    zcfg = loopback_config(connect=args.connect)
     gossip = GossipConfig(join_timeout_s=args.join_timeout, agree_timeout_s=args.agree_timeout)
     latency, jitter = args.latency_ms / 1000.0, min(args.jitter_ms, args.latency_ms) / 1000.0
     faults = FaultConfig(args.loss, latency, jitter, args.seed)
@@ -470,7 +469,8 @@ class Fleet:
 
     The seed listens on ``tcp/127.0.0.1:<any free port>`` (read back from the admin space, so no port
     race); every worker listens on its own free port, dials the seed, and gossip scouting completes the
-    mesh. Workers are separate processes (``spawn``, never ``fork``, after zenoh is open in the parent).
+    mesh. Workers are fresh interpreters (fork + exec): no forked copy of this zenoh-holding process
+    ever runs Python (zenoh.md 3.2 #5).
     """
 
     def __init__(

@@ -113,6 +113,19 @@ async def test_fleet_agrees_on_the_centralised_replay(
     assert all(s["malformed"] == 0 and s["rejected"] == 0 for s in stats.values())
 
 
+@integration
+@pytest.mark.timeout(180)
+async def test_injected_latency_and_jitter_reorder_messages_but_not_the_result(tmp_path: Path) -> None:
+    inst = random_instance(np.random.default_rng(20), 3, 10)
+    path = write_instance(inst, tmp_path / "instance.json")
+    extra = ["--loss", "0.2", "--latency-ms", "3", "--jitter-ms", "2.5", "--seed", "9"]
+    async with launch_fleet(path, [1, 2, 3], extra_args=extra) as fleet:
+        agreed = await fleet.wait_agreed([1, 2, 3], TIMEOUT_S, epoch=0)
+        check_agreed(agreed)
+        assert agreed[1]["hash"] == centralised_replay(inst).assignment_hash
+        await stop_cleanly(fleet)
+
+
 # ----------------------------------------------------------------------------------------------------
 # Membership: a killed drone, a late joiner
 # ----------------------------------------------------------------------------------------------------
