@@ -165,7 +165,9 @@ def snapshots(draw: st.DrawFn) -> Snapshot:
     )
 
 
-messages = st.one_of(gossip_states(), records(), progresses, tasks, snapshots())
+poses = st.builds(bus.Pose, drone_id=ids, time_boot_ms=nat, pos_enu_m=point, vel_enu_m_s=point)
+
+messages = st.one_of(gossip_states(), records(), progresses, tasks, snapshots(), poses)
 
 
 # ----------------------------------------------------------------------------------------------------
@@ -423,6 +425,13 @@ MALFORMED: list[tuple[str, bytes, str]] = [
         "progress.leaving: expected true or false",
     ),
     ("tasks: seq 0", _pack(1, 4, 0, []), "tasks.seq: expected an integer in 1.."),
+    ("pose: missing velocity", _pack(1, 6, 1, 0, [0.0, 0.0, 0.0]), "pose: expected a list of 4"),
+    (
+        "pose: negative time",
+        _pack(1, 6, 1, -1, [0.0] * 3, [0.0] * 3),
+        "pose.time_boot_ms: expected an integer >= 0, got -1",
+    ),
+    ("pose: NaN velocity", _pack(1, 6, 1, 0, [0.0] * 3, [0.0, float("nan"), 0.0]), "pose.vel_enu_m_s[1]"),
     (
         "tasks: duplicate waypoint",
         _pack(1, 4, 1, [[1, 0.0, 0.0, 0.0], [1, 1.0, 0.0, 0.0]]),
@@ -508,6 +517,10 @@ def test_decode_sample_checks_topic_sender_and_mission() -> None:
         decode_sample("m", "skybid/m/4/tasks", announce)
     with pytest.raises(BusProtocolError, match="the ground node only publishes tasks"):
         decode_sample("m", "skybid/m/ground/epoch", GOOD_RECORD)
+    pose = encode(bus.Pose(4, 1200, (1.0, 2.0, 3.0), (0.0, 0.5, 0.0)))
+    assert decode_sample("m", "skybid/m/4/pose", pose)[0] == 4
+    with pytest.raises(BusProtocolError, match="differs from the key's node 5"):
+        decode_sample("m", "skybid/m/5/pose", pose)
     # Records are relayed: any drone may publish any record.
     assert isinstance(decode_sample("m", "skybid/m/9/epoch", GOOD_RECORD)[1], EpochRecord)
 
