@@ -6,23 +6,13 @@ conversion from MAVLink's NED happens once, in `onboard.link_core`, through `sky
 
 from __future__ import annotations
 
-import enum
 import math
 from dataclasses import dataclass
 
 from skybid.flavors import Flavor, FlightMode
+from skybid.mavenums import LandedState as LandedState  # re-exported: part of this module's API
 
 Vec3 = tuple[float, float, float]
-
-
-class LandedState(enum.IntEnum):
-    """MAV_LANDED_STATE, as EXTENDED_SYS_STATE reports it."""
-
-    UNDEFINED = 0
-    ON_GROUND = 1
-    IN_AIR = 2
-    TAKEOFF = 3
-    LANDING = 4
 
 
 @dataclass(frozen=True, slots=True)

@@ -35,43 +35,12 @@ from simvehicle.mission import MissionItem
 from simvehicle.parameters import ParamTable
 from skybid.flavors import Flavor, FlightMode
 from skybid.frames import GeoOrigin, wrap_pi
+from skybid.mavenums import LandedState as LandedState  # re-exported: part of this module's API
+from skybid.mavenums import MavResult as MavResult
+from skybid.mavenums import Severity as Severity
 
 Vec3 = tuple[float, float, float]
 G_M_S2 = 9.81
-
-
-class MavResult(enum.IntEnum):
-    """MAV_RESULT."""
-
-    ACCEPTED = 0
-    TEMPORARILY_REJECTED = 1
-    DENIED = 2
-    UNSUPPORTED = 3
-    FAILED = 4
-    IN_PROGRESS = 5
-
-
-class LandedState(enum.IntEnum):
-    """MAV_LANDED_STATE."""
-
-    UNDEFINED = 0
-    ON_GROUND = 1
-    IN_AIR = 2
-    TAKEOFF = 3
-    LANDING = 4
-
-
-class Severity(enum.IntEnum):
-    """MAV_SEVERITY."""
-
-    EMERGENCY = 0
-    ALERT = 1
-    CRITICAL = 2
-    ERROR = 3
-    WARNING = 4
-    NOTICE = 5
-    INFO = 6
-    DEBUG = 7
 
 
 @dataclass(frozen=True, slots=True)
