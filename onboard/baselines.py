@@ -34,7 +34,7 @@ from onboard.clbf import (
     VehicleState,
     clbf_step,
     filtered_step,
-    reference_source,
+    next_source,
 )
 from onboard.geometry import Geofence, Sphere, Vec3, distance, vec3
 from onboard.reference import (
@@ -43,8 +43,6 @@ from onboard.reference import (
     Mission,
     Reference,
     ReferenceSource,
-    RouteTracker,
-    WaypointRoute,
 )
 
 __all__ = [
@@ -156,11 +154,7 @@ class PidBfController:
         self, t_s: float, state: VehicleState, mission: Mission, obstacles: Sequence[Sphere] = ()
     ) -> None:
         """Start or replace the mission (integrator reset)."""
-        src = self._source
-        if isinstance(mission, WaypointRoute) and isinstance(src, RouteTracker):
-            src.replace(mission, t_s, state.pos_enu_m, state.vel_enu_m_s)
-        else:
-            self._source = reference_source(t_s, state, mission)
+        self._source = next_source(self._source, t_s, state, mission)
         self._integral = (0.0, 0.0, 0.0)
         self._t_last = None
 

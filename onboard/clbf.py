@@ -1101,6 +1101,16 @@ class Controller(Protocol):
         ...
 
 
+def next_source(current: ReferenceSource | None, t_s: float, state: VehicleState, mission: Mission
+                ) -> ReferenceSource:
+    """The source after (re)assigning ``mission``: a running route tracker is re-routed from where the
+    vehicle is (keeping its speed), anything else starts afresh."""
+    if isinstance(mission, WaypointRoute) and isinstance(current, RouteTracker):
+        current.replace(mission, t_s, state.pos_enu_m, state.vel_enu_m_s)
+        return current
+    return reference_source(t_s, state, mission)
+
+
 def reference_source(t_s: float, state: VehicleState, mission: Mission) -> ReferenceSource:
     """Turn a mission into a reference source: circle/hold as is, a route into a :class:`RouteTracker`."""
     if isinstance(mission, CircleReference | HoldReference):
@@ -1140,11 +1150,7 @@ class ClbfController:
         self, t_s: float, state: VehicleState, mission: Mission, obstacles: Sequence[Sphere] = ()
     ) -> None:
         """Start or replace the mission; a route starts from the current position and speed."""
-        src = self._source
-        if isinstance(mission, WaypointRoute) and isinstance(src, RouteTracker):
-            src.replace(mission, t_s, state.pos_enu_m, state.vel_enu_m_s)
-        else:
-            self._source = reference_source(t_s, state, mission)
+        self._source = next_source(self._source, t_s, state, mission)
 
     def step(
         self,
