@@ -316,12 +316,45 @@ def _waypoint_plots(scenario: Scenario, out: Path, pos: Mapping[int, Sequence[me
     moments = [(r["t_s"] - t0, f"drone {k} returns ({r['reason']})") for k, doc in onboard.items()
                for r in doc.get("returns", [])]
     plots.time_plot(out / "charge.png", soc_series, "state of charge", f"{scenario.name}: charge", vlines=moments)
+    _assignment_and_objective_plots(scenario, out, by_drone, obstacles, onboard, t0)
     if obstacles:
         dist = {f"drone {k}": ([float(r["t_s"]) - t0 for r in rows],
                                [min(math.dist((float(r["x_m"]), float(r["y_m"]), float(r["z_m"])), c) - rad
                                     for c, rad in obstacles) for r in rows]) for k, rows in by_drone.items()}
         plots.time_plot(out / "obstacle_distance.png", dist, "distance to obstacle surface [m]",
                         f"{scenario.name}: distance to obstacles")
+
+
+def _assignment_and_objective_plots(scenario: Scenario, out: Path, by_drone: dict[int, list[dict[str, str]]],
+                                    obstacles: list[tuple[metrics.Vec3, float]], onboard: dict[int, dict[str, Any]],
+                                    t0: float) -> None:
+    wp = {w.waypoint_id: w.pos_enu_m for w in scenario.mission.waypoints}
+    first_routes: dict[int, list[int]] = {}
+    for d in scenario.drones:
+        for e in _read_jsonl(out / f"drone{d.drone_id}" / "events.jsonl"):
+            if e.get("event") == "assignment" and d.drone_id not in first_routes:
+                first_routes[d.drone_id] = [int(w) for w in e.get("route", [])]
+    alt = scenario.mission.takeoff_alt_m
+    starts = {f"drone {d.drone_id}": (d.base_enu_m[0], d.base_enu_m[1], d.base_enu_m[2] + alt) for d in scenario.drones}
+    plots.assignment_plot(out / "assignment.png", starts,
+                          {f"drone {k}": [wp[w] for w in r if w in wp] for k, r in first_routes.items()}, wp, obstacles,
+                          f"{scenario.name}: agreed assignment (epoch 0) and expected routes")
+    # Distance from each drone to the waypoint it is heading for (the next one it visits).
+    series: dict[str, tuple[list[float], list[float]]] = {}
+    for k, rows in by_drone.items():
+        visits = sorted((v["t_s"], v["id"]) for v in onboard.get(k, {}).get("visits", []))
+        ts, ds = [], []
+        for r in rows:
+            t = float(r["t_s"])
+            nxt = next((w for tv, w in visits if tv >= t), None)
+            if nxt is None or r["on_ground"] == "1":
+                continue
+            ts.append(t - t0)
+            ds.append(math.dist((float(r["x_m"]), float(r["y_m"]), float(r["z_m"])), wp[nxt]))
+        series[f"drone {k}"] = (ts, ds)
+    plots.time_plot(out / "objective_distance.png", series, "distance to next waypoint [m]",
+                    f"{scenario.name}: distance to objectives", hlines=[(scenario.mission.visit_radius_m,
+                                                                         "visit radius")])
 
 
 def _circle_result(scenario: Scenario, out: Path, obstacles: list[tuple[metrics.Vec3, float]]) -> dict[str, Any]:

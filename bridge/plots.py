@@ -99,3 +99,29 @@ def time_plot(path: Path, series: Mapping[str, tuple[Sequence[float], Sequence[f
     fig.savefig(path, dpi=110)
     plt.close(fig)
     return path
+
+
+def assignment_plot(path: Path, starts: Mapping[str, Vec3], routes: Mapping[str, Sequence[Vec3]],
+                    waypoints: Mapping[int, Vec3], obstacles: Obstacles, title: str) -> Path:
+    """Top view of an assignment: each drone's expected route from its start through its waypoints."""
+    fig, ax = plt.subplots(figsize=(7, 6))
+    for c, r in obstacles:
+        ax.add_patch(Circle((c[0], c[1]), r, color="tab:red", alpha=0.5))
+    for name, route in routes.items():
+        start = starts[name]
+        xs = [start[0], *(p[0] for p in route)]
+        ys = [start[1], *(p[1] for p in route)]
+        (line,) = ax.plot(xs, ys, "--", lw=1.2, marker=">", markevery=[0], label=name)
+        ax.scatter([start[0]], [start[1]], marker="s", color=line.get_color())
+    for wid, p in waypoints.items():
+        ax.scatter([p[0]], [p[1]], marker="x", color="k")
+        ax.annotate(str(wid), (p[0], p[1]), textcoords="offset points", xytext=(4, 4), fontsize=8)
+    ax.set_aspect("equal")
+    ax.set_xlabel("x east [m]")
+    ax.set_ylabel("y north [m]")
+    ax.set_title(title)
+    ax.grid(True, alpha=0.3)
+    ax.legend(fontsize=7)
+    fig.savefig(path, dpi=110)
+    plt.close(fig)
+    return path
