@@ -136,6 +136,33 @@ def _cmd_compare(args: argparse.Namespace) -> int:
     return 0 if all(r["completed"] for r in rows) else 1
 
 
+def _cmd_onboard(args: argparse.Namespace) -> int:
+    if args.dry_run:
+        from onboard.dryrun import DryRunRequest, main_dry_run
+        from onboard.link import ConnectError, LinkError
+        from skybid.endpoints import EndpointError
+
+        zcfg = None
+        if not args.no_fleet:
+            from onboard.zenoh_config import load_config, loopback_config
+
+            zcfg = load_config(args.zenoh) if args.zenoh else loopback_config(
+                connect=[int(c) if c.isdigit() else c for c in args.zenoh_connect])
+        req = DryRunRequest(args.vehicle, args.drone_id, args.mission or "skybid", zcfg, args.signing_key)
+        try:
+            return main_dry_run(req, need_fleet=not args.no_fleet)
+        except (ConnectError, EndpointError, LinkError) as err:
+            print(f"skybid onboard: error: {err}", file=sys.stderr)
+            return 1 if isinstance(err, LinkError) else 2
+    if args.scenario is None:
+        print("skybid onboard: error: flying needs --scenario (the mission file); use --dry-run to check readiness",
+              file=sys.stderr)
+        return 2
+    from onboard import cli as onboard_cli
+
+    return onboard_cli.run_from_args(args)
+
+
 def _cmd_scenarios(args: argparse.Namespace) -> int:
     from skybid.scenario import builtin_scenarios
 
@@ -178,6 +205,19 @@ def _build_parser() -> argparse.ArgumentParser:
                              description="Run the scenario once per control law and print a comparison table.")
     _add_run_arguments(compare)
     compare.set_defaults(handler=_cmd_compare)
+
+    from onboard import cli as onboard_cli
+
+    onb = sub.add_parser("onboard", help="the per-drone onboard process (field daemon); --dry-run checks readiness",
+                         description=onboard_cli.__doc__)
+    onboard_cli.add_arguments(onb)
+    for action in onb._actions:
+        if action.dest == "scenario":
+            action.required = False
+    onb.add_argument("--dry-run", action="store_true",
+                     help="connect to the autopilot and the fleet, report readiness and exit without arming")
+    onb.add_argument("--no-fleet", action="store_true", help="with --dry-run: do not look for the fleet")
+    onb.set_defaults(handler=_cmd_onboard)
 
     scen = sub.add_parser("scenarios", help="list the built-in scenarios", description="List built-in scenarios.")
     scen.set_defaults(handler=_cmd_scenarios)
