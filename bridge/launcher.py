@@ -24,7 +24,7 @@ from pathlib import Path
 from typing import Any, ClassVar
 
 from bridge import metrics, plots
-from skybid.scenario import ControllerKind, MissionKind, Scenario, load_scenario
+from skybid.scenario import ControllerKind, MissionKind, Scenario, ScenarioError, load_scenario
 from skybid.testing import stop_process
 
 STARTUP_TIMEOUT_S = 60.0
@@ -116,6 +116,9 @@ async def _pump_lines(stream: asyncio.StreamReader, sink: Path, echo: Callable[[
 
 async def run(req: RunRequest) -> dict[str, Any]:
     scenario = load_scenario(req.scenario_ref)
+    if scenario.bridge:
+        raise ScenarioError(f"{scenario.source}: bridge: the ground bridge (skybid bridge) is not part of this "
+                            "build yet; remove 'bridge = true' to fly without it")
     ref = req.scenario_ref if not Path(req.scenario_ref).exists() else str(Path(req.scenario_ref).resolve())
     out = req.out_dir or default_out_dir(scenario.name)
     out.mkdir(parents=True, exist_ok=True)
