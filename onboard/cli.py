@@ -6,6 +6,7 @@ import argparse
 import asyncio
 import contextlib
 import logging
+import os
 import signal
 import sys
 import time
@@ -13,12 +14,14 @@ from pathlib import Path
 
 from onboard.app import RunOptions, run_circle, write_json
 from onboard.events import EventLog
-from onboard.link import ActionError, ConnectError, LinkError, open_link, signing_from_key_file
+from onboard.link import ActionError, ConnectError, LinkError, open_link, signing_from_key_file, spin_loop
 from onboard.link_core import LinkConfig
 from skybid.endpoints import EndpointError
 from skybid.flavors import Flavor
 from skybid.scenario import ControllerKind, MissionKind, ScenarioError, load_scenario
 from skybid.signing import SigningKeyError
+
+AUTO_SPIN_US = 300.0  # busy-poll of the vehicle link when every process of the run has a core (--spin-us auto)
 
 
 def add_arguments(p: argparse.ArgumentParser) -> None:
@@ -42,7 +45,35 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
     p.add_argument("--zenoh-listen", type=int, default=0, metavar="PORT", help="loopback port to listen on (0: any)")
     p.add_argument("--mission", default=None, metavar="NAME",
                    help="mission id on the bus (default: the scenario name); drones of one mission share it")
+    p.add_argument("--spin-us", type=_spin, default=None, metavar="US|auto",
+                   help=f"busy-poll the vehicle link this long before sleeping (default auto: {AUTO_SPIN_US:g} when "
+                        "the world and every drone of the scenario can have a core each, else 0)")
     p.add_argument("--log-level", default="WARNING", choices=["DEBUG", "INFO", "WARNING", "ERROR"])
+
+
+def _spin(text: str) -> float | None:
+    if text == "auto":
+        return None
+    try:
+        value = float(text)
+    except ValueError:
+        raise argparse.ArgumentTypeError(f"expected microseconds or 'auto', got {text!r}") from None
+    if not 0 <= value <= 100_000:
+        raise argparse.ArgumentTypeError(f"spin must be 0..100000 us, got {text!r}")
+    return value
+
+
+def spin_seconds(args: argparse.Namespace) -> float:
+    """``--spin-us`` in seconds; auto: spin only when the world and every drone's process have a core each
+    (the world's own rule, `python -m simvehicle --spin-us`), as busy-polling on a shared core only delays
+    the process that would do the work."""
+    if args.spin_us is not None:
+        return float(args.spin_us) * 1e-6
+    try:
+        processes = len(load_scenario(args.scenario).drones) + 1
+    except (ScenarioError, OSError):
+        return 0.0  # _main reports the error
+    return AUTO_SPIN_US * 1e-6 if processes <= (os.cpu_count() or 1) else 0.0
 
 
 async def _main(args: argparse.Namespace) -> int:
@@ -91,7 +122,7 @@ def main(argv: list[str] | None = None) -> int:
 def run_from_args(args: argparse.Namespace) -> int:
     logging.basicConfig(level=args.log_level, stream=sys.stderr,
                         format="%(asctime)s %(levelname)s %(name)s: %(message)s")
-    loop = asyncio.new_event_loop()
+    loop = spin_loop(spin_seconds(args))
     task = loop.create_task(_main(args))
     for sig in (signal.SIGINT, signal.SIGTERM):
         with contextlib.suppress(NotImplementedError):

@@ -17,11 +17,11 @@ Theory of operation
 -------------------
 Transports only move bytes: a UDP `DatagramProtocol` (``udpout://`` sends to a fixed address, ``udpin://``
 binds and answers whoever sent last), a TCP stream (``tcp://``, a client, as to ArduPilot SITL's 5760) or a
-serial port (``serial:///dev/ttyX:baud``, termios raw mode + ``loop.add_reader``). What arrives is queued and
-one task feeds it to the core with ``time.monotonic()``; a ticker calls ``core.tick`` every ``tick_s``. After
-each step the frames the core produced are written and its events dispatched: action and command results
-resolve futures, samples go to the one `samples` consumer (latest only, so a slow controller never works on
-stale data), everything else to `events` subscribers.
+serial port (``serial:///dev/ttyX:baud``, termios raw mode + ``loop.add_reader``). What arrives is fed to the
+core at once, from the transport's callback, with ``time.monotonic()``; a ticker calls ``core.tick`` every
+``tick_s``. After each step the frames the core produced are written and its events dispatched: action and
+command results resolve futures, samples go to the one `samples` consumer (latest only, so a slow controller
+never works on stale data), everything else to `events` subscribers.
 
 All timeouts live in the core and run on vehicle time; the wall clock here is only its safety net.
 """
@@ -33,6 +33,7 @@ import contextlib
 import dataclasses
 import logging
 import os
+import selectors
 import termios
 import time
 from collections import deque
@@ -248,6 +249,45 @@ class _Serial(_Transport):
         os.close(self.fd)
 
 
+# -- event loop ----------------------------------------------------------------------------------------------
+
+class SpinSelector(selectors.DefaultSelector):
+    """A selector that busy-polls up to ``spin_s`` before it blocks.
+
+    In lockstep with a simulated world the next sample arrives a few hundred microseconds after our answer; a
+    process that sleeps in ``epoll_wait`` in between is woken by an interrupt and then runs its Python code
+    markedly slower (cold caches, a halted vCPU). Spinning costs a core while it lasts, so it only pays when
+    every process of the run can have a core of its own (see `spin_loop`).
+    """
+
+    def __init__(self, spin_s: float) -> None:
+        super().__init__()
+        self.spin_s = spin_s
+
+    def select(self, timeout: float | None = None) -> list[tuple[selectors.SelectorKey, int]]:
+        if (timeout is not None and timeout <= 0) or self.spin_s <= 0:
+            return super().select(timeout)
+        now = time.monotonic()
+        end = now + (self.spin_s if timeout is None else min(self.spin_s, timeout))
+        while True:
+            ready = super().select(0)
+            if ready:
+                return ready
+            left = end - time.monotonic()
+            if left <= 0:
+                break
+        if timeout is not None:
+            timeout = max(0.0, now + timeout - time.monotonic())
+        return super().select(timeout)
+
+
+def spin_loop(spin_s: float) -> asyncio.AbstractEventLoop:
+    """A new event loop; with ``spin_s > 0`` it busy-polls that long before each sleep (`SpinSelector`)."""
+    if spin_s <= 0:
+        return asyncio.new_event_loop()
+    return asyncio.SelectorEventLoop(SpinSelector(spin_s))
+
+
 # -- the link ------------------------------------------------------------------------------------------------
 
 class VehicleLink:
@@ -258,7 +298,7 @@ class VehicleLink:
         self.endpoint = endpoint
         self.tick_s = tick_s
         self._transport: _Transport | None = None
-        self._inbox: deque[tuple[bytes, bool]] = deque()
+        self._failure: Exception | None = None  # raised by the receive task
         self._wake = asyncio.Event()
         self._found = asyncio.Event()
         self._actions: dict[int, asyncio.Future[ActionFinished]] = {}
@@ -398,21 +438,25 @@ class VehicleLink:
             raise self._closed
 
     def _feed(self, data: bytes, datagram: bool) -> None:
-        self._inbox.append((data, datagram))
-        self._wake.set()
+        # Fast path: feed the core straight from the transport's callback, so a sample reaches the app (and
+        # its answer the wire) one event-loop iteration after the datagram, not two. A failure of the core is
+        # handed to the receive task, which raises it as before.
+        if self._failure is not None:
+            return
+        try:
+            if datagram:
+                self.core.receive_datagram(data, time.monotonic())
+            else:
+                self.core.receive_data(data, time.monotonic())
+            self._pump()
+        except Exception as err:
+            self._failure = err
+            self._wake.set()
 
     async def _receive_loop(self) -> None:
-        core = self.core
-        while True:
-            await self._wake.wait()
-            self._wake.clear()
-            while self._inbox:
-                data, datagram = self._inbox.popleft()
-                if datagram:
-                    core.receive_datagram(data, time.monotonic())
-                else:
-                    core.receive_data(data, time.monotonic())
-            self._pump()
+        await self._wake.wait()
+        if self._failure is not None:
+            raise self._failure
 
     async def _tick_loop(self) -> None:
         while True:
