@@ -134,6 +134,7 @@ async def run(req: RunRequest) -> dict[str, Any]:
     try:
         if simulated:
             ports = out / "ports.json"
+            ports.unlink(missing_ok=True)  # a reused --out folder must not hand us a previous run's ports
             with open(out / "sim.log", "wb") as log:
                 sim = await asyncio.create_subprocess_exec(
                     sys.executable, "-m", "simvehicle", "--scenario", ref, "--port", "0", "--ports-file", str(ports),
