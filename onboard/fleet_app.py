@@ -14,6 +14,7 @@ held until the epoch agrees (bounded by ``AGREE_HOLD_S`` of wall time), so alloc
 from __future__ import annotations
 
 import contextlib
+import dataclasses
 import math
 import time
 from dataclasses import dataclass
@@ -25,7 +26,7 @@ from onboard.certlog import CertificateLog
 from onboard.clbf import Controller, Neighbour
 from onboard.events import EventLog
 from onboard.fleet import energy_model, gossip_mission, start_position
-from onboard.geometry import Sphere
+from onboard.geometry import Geofence, Sphere
 from onboard.link import VehicleLink
 from onboard.mission_logic import Phase, ReturnReason, WaypointMission
 from onboard.reference import RouteParams, WaypointRoute
@@ -36,6 +37,7 @@ AGREE_HOLD_S = 2.0  # wall seconds a tick answer may be held for an epoch to agr
 FLEET_WAIT_S = 60.0  # wall seconds to wait for every drone of the mission to appear on the bus
 PROGRESS_PERIOD_S = 0.05  # vehicle seconds between pose/progress reports (20 Hz)
 NEIGHBOUR_STALE_S = 0.5  # wall seconds after which a neighbour pose is not used
+FLOOR_ALT_M = 3.0  # the route is flown above this height over the base (or half the take-off altitude)
 
 
 @dataclass(slots=True)
@@ -68,8 +70,16 @@ class FleetRunner:
                                      cruise_alt_m=m.takeoff_alt_m, visit_radius_m=m.visit_radius_m, rebid=m.rebid,
                                      recharge_time_s=m.recharge_time_s)
         self.obstacles = [Sphere(o.center_enu_m, o.radius_m) for o in scenario.obstacles]
-        self.gains = gains_for(scenario, drone, options)
-        self.controller: Controller = make_controller(options.controller.value, self.gains)
+        gains = gains_for(scenario, drone, options)
+        # Bend the reference around static obstacles only: bending around other drones from their gossiped
+        # 20 Hz poses made the reference jump and the command chatter between its limits (a drone fell in
+        # fleet-10x100); the agent barrier rows still keep the separation.
+        self.gains = dataclasses.replace(gains, bypass=dataclasses.replace(gains.bypass, agents=False))
+        # A floor barrier while flying the route: other drones' barriers (and obstacles) can push a drone down,
+        # and without a floor row nothing would stop it before the ground (seen in fleet-10x100).
+        floor_m = drone.base_enu_m[2] + min(FLOOR_ALT_M, 0.5 * m.takeoff_alt_m)
+        self.controller: Controller = make_controller(options.controller.value, self.gains,
+                                                      fence=Geofence(drone.base_enu_m, alt_min_m=floor_m))
         self.route_params = RouteParams(cruise_m_s=m.cruise_speed_m_s)
         self.epoch_seen = -1
         self.route_flown: tuple[tuple[float, float, float], ...] = ()
