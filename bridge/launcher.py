@@ -290,7 +290,7 @@ def _waypoint_result(scenario: Scenario, out: Path, obstacles: list[tuple[metric
         })
     consensus = [doc.get("consensus", {}) for doc in onboard.values()]
     last_visit = max((v[1] for v in visits.values()), default=None)
-    _waypoint_plots(scenario, out, pos, by_drone, obstacles, onboard, t0)
+    _waypoint_plots(scenario, out, pos, by_drone, obstacles, onboard, t0, drone_events)
     return {
         "mission_completed": all_visited and finished == {d.drone_id for d in scenario.drones},
         "completion_time_s": round(last_visit - t0, 3) if all_visited and last_visit is not None else None,
@@ -306,7 +306,7 @@ def _waypoint_result(scenario: Scenario, out: Path, obstacles: list[tuple[metric
 
 def _waypoint_plots(scenario: Scenario, out: Path, pos: Mapping[int, Sequence[metrics.Vec3]],
                     by_drone: dict[int, list[dict[str, str]]], obstacles: list[tuple[metrics.Vec3, float]],
-                    onboard: dict[int, dict[str, Any]], t0: float) -> None:
+                    onboard: dict[int, dict[str, Any]], t0: float, drone_events: list[dict[str, Any]]) -> None:
     wps = [w.pos_enu_m for w in scenario.mission.waypoints]
     returns: dict[str, list[metrics.Vec3]] = {}
     for k, doc in onboard.items():
@@ -320,7 +320,7 @@ def _waypoint_plots(scenario: Scenario, out: Path, pos: Mapping[int, Sequence[me
     moments = [(r["t_s"] - t0, f"drone {k} returns ({r['reason']})") for k, doc in onboard.items()
                for r in doc.get("returns", [])]
     plots.time_plot(out / "charge.png", soc_series, "state of charge", f"{scenario.name}: charge", vlines=moments)
-    _assignment_and_objective_plots(scenario, out, by_drone, obstacles, onboard, t0)
+    _assignment_and_objective_plots(scenario, out, by_drone, obstacles, onboard, t0, drone_events)
     if obstacles:
         dist = {f"drone {k}": ([float(r["t_s"]) - t0 for r in rows],
                                [min(math.dist((float(r["x_m"]), float(r["y_m"]), float(r["z_m"])), c) - rad
@@ -331,13 +331,12 @@ def _waypoint_plots(scenario: Scenario, out: Path, pos: Mapping[int, Sequence[me
 
 def _assignment_and_objective_plots(scenario: Scenario, out: Path, by_drone: dict[int, list[dict[str, str]]],
                                     obstacles: list[tuple[metrics.Vec3, float]], onboard: dict[int, dict[str, Any]],
-                                    t0: float) -> None:
+                                    t0: float, drone_events: list[dict[str, Any]]) -> None:
     wp = {w.waypoint_id: w.pos_enu_m for w in scenario.mission.waypoints}
     first_routes: dict[int, list[int]] = {}
-    for d in scenario.drones:
-        for e in _read_jsonl(out / f"drone{d.drone_id}" / "events.jsonl"):
-            if e.get("event") == "assignment" and d.drone_id not in first_routes:
-                first_routes[d.drone_id] = [int(w) for w in e.get("route", [])]
+    for e in drone_events:  # already read by collect(), in each drone's file order
+        if e.get("event") == "assignment" and e.get("drone") not in first_routes:
+            first_routes[int(e["drone"])] = [int(w) for w in e.get("route", [])]
     alt = scenario.mission.takeoff_alt_m
     starts = {f"drone {d.drone_id}": (d.base_enu_m[0], d.base_enu_m[1], d.base_enu_m[2] + alt) for d in scenario.drones}
     plots.assignment_plot(out / "assignment.png", starts,
