@@ -115,6 +115,77 @@ class MissionSpec:
     time_limit_s: float = 600.0
 
 
+class FailureKind(enum.Enum):
+    KILL = "kill"  # the drone's onboard process is killed (SIGKILL): the vehicle loses its companion
+    MOTORS_OFF = "motors_off"  # the simulated vehicle's motors stop for good (the world enforces it)
+
+
+@dataclass(frozen=True, slots=True)
+class GossipFaults:
+    """Injected on every gossip sample a drone receives (i.i.d. per directed link)."""
+
+    loss_frac: float = 0.0
+    latency_s: float = 0.0
+    jitter_s: float = 0.0
+
+
+@dataclass(frozen=True, slots=True)
+class Partition:
+    """From ``start_s`` until ``heal_s`` (vehicle time) drones of different groups cannot hear each other."""
+
+    groups: tuple[tuple[int, ...], ...]
+    start_s: float
+    heal_s: float
+
+    def group_of(self, drone_id: int) -> int:
+        return next(i for i, g in enumerate(self.groups) if drone_id in g)
+
+    def separates(self, a: int, b: int, t_s: float) -> bool:
+        return self.start_s <= t_s < self.heal_s and self.group_of(a) != self.group_of(b)
+
+
+@dataclass(frozen=True, slots=True)
+class LinkFaults:
+    """Faults on one drone's onboard⇄vehicle MAVLink link (vehicle time)."""
+
+    drone_id: int
+    loss_frac: float = 0.0  # each frame, each way
+    latency_s: float = 0.0  # added to vehicle → onboard frames
+    outages: tuple[tuple[float, float], ...] = ()  # [start, end) windows without any frame either way
+
+    @property
+    def active(self) -> bool:
+        return self.loss_frac > 0 or self.latency_s > 0 or bool(self.outages)
+
+
+@dataclass(frozen=True, slots=True)
+class Failure:
+    drone_id: int
+    at_s: float  # vehicle time
+    kind: FailureKind
+
+
+@dataclass(frozen=True, slots=True)
+class Faults:
+    """The ``[faults]`` section: everything injected into a run, seeded (``seed``) and on vehicle time."""
+
+    seed: int = 0
+    gossip: GossipFaults = field(default_factory=GossipFaults)
+    partitions: tuple[Partition, ...] = ()
+    links: tuple[LinkFaults, ...] = ()
+    failures: tuple[Failure, ...] = ()
+
+    @property
+    def active(self) -> bool:
+        return bool(self.gossip != GossipFaults() or self.partitions or self.links or self.failures)
+
+    def link_of(self, drone_id: int) -> LinkFaults | None:
+        return next((x for x in self.links if x.drone_id == drone_id), None)
+
+    def failure_of(self, drone_id: int) -> Failure | None:
+        return next((x for x in self.failures if x.drone_id == drone_id), None)
+
+
 @dataclass(frozen=True, slots=True)
 class Scenario:
     name: str
@@ -128,6 +199,7 @@ class Scenario:
     source: str = "<memory>"
     bridge: bool = False
     tables: tuple[str, ...] = ()  # other top-level tables present (faults ...), for their owners
+    faults: Faults = field(default_factory=Faults)
 
     def drone(self, drone_id: int) -> DroneSpec:
         for d in self.drones:
@@ -292,6 +364,7 @@ def scenario_from_dict(doc: dict[str, Any], source: str = "<memory>", name: str 
         seed=seed, origin=origin, obstacles=tuple(obstacles), drones=tuple(drones), mission=mission,
         battery_model=battery_model, source=source, bridge=r.boolean(doc, "bridge", "scenario", False),
         tables=tuple(k for k in doc if k == "faults"),
+        faults=_faults(r, doc.get("faults", {}), seed, [d.drone_id for d in drones]),
     )
     _check_batteries(r, scenario)
     return scenario
@@ -357,6 +430,103 @@ def _mission(r: _Reader, t: dict[str, Any], seed: int, obstacles: list[Obstacle]
         separation_m=r.number(t, "separation_m", w, d.separation_m, positive=True),
         time_limit_s=r.number(t, "time_limit_s", w, d.time_limit_s, positive=True),
     )
+
+
+_FAULTS = {"seed", "gossip", "partitions", "links", "failures"}
+MAX_LATENCY_S = 2.0
+
+
+def _latency(r: _Reader, t: dict[str, Any], key: str, where: str) -> float:
+    ms = r.number(t, key, where, 0.0, non_negative=True, upper=MAX_LATENCY_S * 1000)
+    return ms / 1000.0
+
+
+def _drone_ref(r: _Reader, v: Any, key: str, drone_ids: list[int]) -> int:
+    if isinstance(v, bool) or not isinstance(v, int):
+        raise r.fail(key, f"expected a drone id, got {v!r}")
+    if v not in drone_ids:
+        raise r.fail(key, f"no drone {v} in this scenario (drones: {', '.join(map(str, drone_ids))})")
+    return v
+
+
+def _array(r: _Reader, t: dict[str, Any], key: str, where: str) -> list[Any]:
+    v = t.get(key, [])
+    if not isinstance(v, list):
+        raise r.fail(f"{where}.{key}", "expected an array of tables")
+    return v
+
+
+def _faults(r: _Reader, raw: Any, seed: int, drone_ids: list[int]) -> Faults:
+    """The ``[faults]`` table: gossip loss/latency, partitions, MAVLink link faults, drone failures."""
+    t = r.table(raw, "faults", _FAULTS)
+    fseed = r.integer(t, "seed", "faults", seed)
+    g = r.table(t.get("gossip", {}), "faults.gossip", {"loss", "latency_ms", "jitter_ms"})
+    gossip = GossipFaults(r.number(g, "loss", "faults.gossip", 0.0, non_negative=True, upper=0.9),
+                          _latency(r, g, "latency_ms", "faults.gossip"), _latency(r, g, "jitter_ms", "faults.gossip"))
+    if gossip.jitter_s > gossip.latency_s:
+        raise r.fail("faults.gossip.jitter_ms", "must be <= latency_ms (a delay is never negative)")
+    partitions: list[Partition] = []
+    for i, raw_p in enumerate(_array(r, t, "partitions", "faults")):
+        where = f"faults.partitions[{i}]"
+        p = r.table(raw_p, where, {"groups", "start_s", "heal_s"})
+        groups = p.get("groups")
+        if not isinstance(groups, list) or len(groups) < 2 or not all(isinstance(x, list) and x for x in groups):
+            raise r.fail(f"{where}.groups", f"expected two or more non-empty arrays of drone ids, got {groups!r}")
+        ids = [_drone_ref(r, d, f"{where}.groups", drone_ids) for grp in groups for d in grp]
+        dup = sorted({d for d in ids if ids.count(d) > 1})
+        if dup:
+            raise r.fail(f"{where}.groups", f"drone(s) {dup} in more than one group")
+        missing = sorted(set(drone_ids) - set(ids))
+        if missing:
+            raise r.fail(f"{where}.groups", f"drone(s) {missing} in no group (list every drone once)")
+        start = r.number(p, "start_s", where, non_negative=True)
+        heal = r.number(p, "heal_s", where, positive=True)
+        if not heal > start:
+            raise r.fail(f"{where}.heal_s", f"must be after start_s ({start:g} s), got {heal:g}")
+        if partitions and start < partitions[-1].heal_s:
+            raise r.fail(f"{where}.start_s", f"partitions must not overlap: the previous one heals at "
+                         f"{partitions[-1].heal_s:g} s")
+        partitions.append(Partition(tuple(tuple(int(d) for d in grp) for grp in groups), start, heal))
+    links: list[LinkFaults] = []
+    for i, raw_l in enumerate(_array(r, t, "links", "faults")):
+        where = f"faults.links[{i}]"
+        lt = r.table(raw_l, where, {"drones", "loss", "latency_ms", "outages"})
+        targets = lt.get("drones", drone_ids)
+        if not isinstance(targets, list) or not targets:
+            raise r.fail(f"{where}.drones", f"expected a non-empty array of drone ids, got {targets!r}")
+        loss = r.number(lt, "loss", where, 0.0, non_negative=True, upper=0.9)
+        latency = _latency(r, lt, "latency_ms", where)
+        outages: list[tuple[float, float]] = []
+        for j, raw_o in enumerate(_array(r, lt, "outages", where)):
+            ow = f"{where}.outages[{j}]"
+            o = r.table(raw_o, ow, {"start_s", "end_s"})
+            start, end = r.number(o, "start_s", ow, non_negative=True), r.number(o, "end_s", ow, positive=True)
+            if not end > start:
+                raise r.fail(f"{ow}.end_s", f"must be after start_s ({start:g} s), got {end:g}")
+            if outages and start < outages[-1][1]:
+                raise r.fail(f"{ow}.start_s", "outages must be in time order and not overlap")
+            outages.append((start, end))
+        for d in targets:
+            drone = _drone_ref(r, d, f"{where}.drones", drone_ids)
+            if any(x.drone_id == drone for x in links):
+                raise r.fail(f"{where}.drones", f"drone {drone} already has link faults")
+            links.append(LinkFaults(drone, loss, latency, tuple(outages)))
+    failures: list[Failure] = []
+    for i, raw_f in enumerate(_array(r, t, "failures", "faults")):
+        where = f"faults.failures[{i}]"
+        ft = r.table(raw_f, where, {"drone", "at_s", "kind"})
+        if "drone" not in ft:
+            raise r.fail(f"{where}.drone", "missing")
+        drone = _drone_ref(r, ft["drone"], f"{where}.drone", drone_ids)
+        if any(x.drone_id == drone for x in failures):
+            raise r.fail(f"{where}.drone", f"drone {drone} already fails")
+        if "kind" not in ft:
+            raise r.fail(f"{where}.kind", f"missing (one of {', '.join(repr(k.value) for k in FailureKind)})")
+        failures.append(Failure(drone, r.number(ft, "at_s", where, non_negative=True),
+                                r.choice(ft, "kind", where, FailureKind, FailureKind.KILL)))
+    if failures and len(failures) == len(drone_ids):
+        raise r.fail("faults.failures", "every drone fails: nobody would be left to finish the mission")
+    return Faults(fseed, gossip, tuple(partitions), tuple(links), tuple(failures))
 
 
 def _random_waypoints(r: _Reader, t: dict[str, Any], seed: int, obstacles: list[Obstacle],
