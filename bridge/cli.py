@@ -52,6 +52,9 @@ def _add_run_arguments(p: argparse.ArgumentParser) -> None:
                    help="a drone returning for charge keeps its tasks (the paper's comparison)")
     p.add_argument("--flavor", choices=["px4", "ardupilot"], default=None,
                    help="fly every simulated drone with this autopilot flavour (default: the scenario's)")
+    p.add_argument("--no-signing", action="store_true",
+                   help="no MAVLink 2 signing between onboard and simulated vehicles (default: a fresh key per "
+                        "vehicle and run, unsigned frames rejected)")
     if p.prog.endswith("run"):
         p.add_argument("--controller", choices=[c.value for c in ControllerKind], default=None,
                        help="control law (default: the scenario's)")
@@ -66,7 +69,7 @@ def _cmd_run(args: argparse.Namespace) -> int:
 
     req = RunRequest(args.scenario, ControllerKind(args.controller) if args.controller else None, args.speed,
                      args.out, dict(args.vehicle), bypass=not args.no_bypass, quiet=args.quiet, flavor=args.flavor,
-                     rebid=not args.no_rebid)
+                     rebid=not args.no_rebid, signing=not args.no_signing)
     try:
         result = asyncio.run(run(req))
     except ScenarioError as err:
@@ -107,12 +110,12 @@ def _cmd_compare(args: argparse.Namespace) -> int:
             name = "rebid" if rebid else "no-rebid"
             variants.append((name, RunRequest(args.scenario, None, args.speed, out / name, dict(args.vehicle),
                                               bypass=not args.no_bypass, quiet=True, flavor=args.flavor,
-                                              rebid=rebid)))
+                                              rebid=rebid, signing=not args.no_signing)))
     else:
         for kind in ControllerKind:
             variants.append((kind.value, RunRequest(args.scenario, kind, args.speed, out / kind.value,
                                                     dict(args.vehicle), bypass=not args.no_bypass, quiet=True,
-                                                    flavor=args.flavor)))
+                                                    flavor=args.flavor, signing=not args.no_signing)))
     rows = []
     for name, req in variants:
         print(f"running {scenario.name} ({name}) ...", flush=True)

@@ -18,13 +18,14 @@ import os
 import socket
 import sys
 import time
-from collections.abc import Callable, Mapping, Sequence
+from collections.abc import Callable, Collection, Mapping, Sequence
 from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any, ClassVar
 
 from bridge import metrics, plots
 from skybid.scenario import ControllerKind, MissionKind, Scenario, ScenarioError, load_scenario
+from skybid.signing import write_run_keys
 from skybid.testing import stop_process
 
 STARTUP_TIMEOUT_S = 60.0
@@ -41,6 +42,7 @@ class RunRequest:
     quiet: bool = False
     flavor: str | None = None  # override every simulated drone's autopilot flavour
     rebid: bool = True  # False: --no-rebid, a returning drone keeps its tasks
+    signing: bool = True  # MAVLink 2 signing onboard <-> simulated vehicle, a fresh key per vehicle and run
 
 
 class Progress:
@@ -131,6 +133,9 @@ async def run(req: RunRequest) -> dict[str, Any]:
     simulated = [d.drone_id for d in scenario.drones if d.drone_id not in urls]
     onboards: dict[int, asyncio.subprocess.Process] = {}
     pumps: list[asyncio.Task[None]] = []
+    keys = write_run_keys(out / "keys", simulated) if req.signing and simulated else {}
+    sim_signing = [a for s, f in keys.items() for a in ("--signing-key", f"{s}={f}")]
+    fault_args = ["--inject-faults"] if scenario.faults.active else []
     try:
         if simulated:
             ports = out / "ports.json"
@@ -141,6 +146,7 @@ async def run(req: RunRequest) -> dict[str, Any]:
                     "--speed", req.speed, "--tlog-dir", str(out), "--events-file", str(out / "sim_events.jsonl"),
                     "--trace-file", str(out / "trace.csv"), "--log-level", "WARNING", "--wait-for-clients",
                     *(["--flavor", req.flavor] if req.flavor else []),
+                    *sim_signing, *(["--require-signing"] if keys else []), *fault_args,
                     stdin=asyncio.subprocess.DEVNULL, stdout=log, stderr=log, env=env)
             await _wait_file(ports, sim, STARTUP_TIMEOUT_S)
             for v in json.loads(ports.read_text())["vehicles"]:
@@ -161,6 +167,9 @@ async def run(req: RunRequest) -> dict[str, Any]:
                 args.append("--no-bypass")
             if not req.rebid:
                 args.append("--no-rebid")
+            if d.drone_id in keys:
+                args += ["--signing-key", str(keys[d.drone_id])]
+            args += fault_args
             proc = await asyncio.create_subprocess_exec(*args, stdin=asyncio.subprocess.DEVNULL,
                                                         stdout=asyncio.subprocess.PIPE,
                                                         stderr=asyncio.subprocess.STDOUT, env=env)
@@ -232,21 +241,38 @@ def collect(scenario: Scenario, out: Path, controller: ControllerKind, codes: di
         "real_time_factor": round(sim_s / wall_s, 2) if wall_s > 0 else None,
         "out_dir": str(out),
     }
+    mavlink = [e for e in sim_events if e.get("event") == "mavlink"]
+    if mavlink:
+        result["mavlink"] = mavlink[-1].get("vehicles", {})  # the vehicles' codec counters (rejected by cause)
+    # Drones a [faults] failure takes out are not expected to finish; a motors_off vehicle's fall is expected.
+    failed = {f.drone_id: f for f in scenario.faults.failures}
+    if scenario.faults.active:
+        link = [e for e in sim_events if e.get("event") == "link_faults"]
+        result["faults"] = {"failures": [{"drone": f.drone_id, "at_s": f.at_s, "kind": f.kind.value}
+                                         for f in failed.values()],
+                            "link": link[-1].get("vehicles", {}) if link else {}}
+        collisions = [c for c in collisions
+                      if not (c.get("sysid") in failed and float(c.get("t_s", 0.0)) >= failed[c["sysid"]].at_s)]
+        result["collisions"] = len(collisions)
     if scenario.mission.kind is MissionKind.CIRCLE:
         result.update(_circle_result(scenario, out, obstacles))
     else:
-        result.update(_waypoint_result(scenario, out, obstacles, trace, drone_events))
-    result["completed"] = bool(all(c == 0 for c in codes.values()) and result.get("mission_completed", False)
-                               and not collisions and not depleted)
+        result.update(_waypoint_result(scenario, out, obstacles, trace, drone_events, set(failed)))
+    result["completed"] = bool(all(c == 0 for d, c in codes.items() if d not in failed)
+                               and result.get("mission_completed", False) and not collisions and not depleted)
     return result
 
 
 def _waypoint_result(scenario: Scenario, out: Path, obstacles: list[tuple[metrics.Vec3, float]],
-                     trace: list[dict[str, str]], drone_events: list[dict[str, Any]]) -> dict[str, Any]:
+                     trace: list[dict[str, str]], drone_events: list[dict[str, Any]],
+                     failed: Collection[int] = ()) -> dict[str, Any]:
     onboard = {}
     for d in scenario.drones:
         path = out / f"drone{d.drone_id}" / "onboard.json"
         onboard[d.drone_id] = json.loads(path.read_text()) if path.exists() else {}
+        if not onboard[d.drone_id]:  # killed before it could write its summary: its visits are in its events
+            onboard[d.drone_id] = {"visits": [{"id": e["waypoint"], "t_s": e["t_s"]} for e in drone_events
+                                              if e.get("drone") == d.drone_id and e.get("event") == "visited"]}
     starts = [e["t_s"] for e in drone_events if e.get("event") == "takeoff_done" and e.get("t_s") is not None]
     t0 = min(starts) if starts else 0.0
     visits: dict[int, tuple[int, float]] = {}
@@ -256,7 +282,10 @@ def _waypoint_result(scenario: Scenario, out: Path, obstacles: list[tuple[metric
                 visits[v["id"]] = (drone_id, v["t_s"])
     waypoints = [{"id": w.waypoint_id, "position": list(w.pos_enu_m),
                   "visited_by": visits[w.waypoint_id][0] if w.waypoint_id in visits else None,
-                  "visited_at_s": round(visits[w.waypoint_id][1] - t0, 3) if w.waypoint_id in visits else None}
+                  "visited_at_s": round(visits[w.waypoint_id][1] - t0, 3) if w.waypoint_id in visits else None,
+                  # drones that flew through it (more than one: visited twice, e.g. across a partition)
+                  "visitors": sorted(k for k, doc in onboard.items()
+                                     if any(v["id"] == w.waypoint_id for v in doc.get("visits", [])))}
                  for w in scenario.mission.waypoints]
     all_visited = all(w["visited_by"] is not None for w in waypoints)
     landed = [e["t_s"] for e in drone_events if e.get("event") == "landed" and e.get("t_s") is not None]
@@ -292,7 +321,7 @@ def _waypoint_result(scenario: Scenario, out: Path, obstacles: list[tuple[metric
     last_visit = max((v[1] for v in visits.values()), default=None)
     _waypoint_plots(scenario, out, pos, by_drone, obstacles, onboard, t0, drone_events)
     return {
-        "mission_completed": all_visited and finished == {d.drone_id for d in scenario.drones},
+        "mission_completed": all_visited and finished >= {d.drone_id for d in scenario.drones} - set(failed),
         "completion_time_s": round(last_visit - t0, 3) if all_visited and last_visit is not None else None,
         "all_landed_s": round(max(landed) - t0, 3) if landed else None,
         "min_obstacle_clearance_m": _finite(clear), "min_separation_m": _finite(min_sep),

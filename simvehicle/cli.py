@@ -14,6 +14,7 @@ import sys
 import time
 from pathlib import Path
 
+from simvehicle import faults as sim_faults
 from simvehicle.config import ConfigError, load_world
 from simvehicle.mavserver import VehicleServer
 from simvehicle.params import QuadParams
@@ -23,6 +24,7 @@ from simvehicle.world import VehicleSpec, World, WorldConfig
 from skybid.flavors import Flavor
 from skybid.frames import GeoOrigin
 from skybid.mavcodec import SigningConfig, signing_timestamp
+from skybid.scenario import load_scenario
 from skybid.signing import SigningKeyError, load_key
 
 log = logging.getLogger("skybid.sim")
@@ -128,6 +130,8 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
     p.add_argument("--events-file", type=Path, metavar="FILE", help="write collisions/depletions as JSON lines")
     p.add_argument("--trace-file", type=Path, metavar="FILE", help="write a ground-truth trace CSV")
     p.add_argument("--trace-hz", type=float, default=20.0, metavar="HZ", help="trace rate (default 20)")
+    p.add_argument("--inject-faults", action="store_true",
+                   help="apply the scenario's [faults]: MAVLink link loss/latency/outages, motors_off failures")
     p.add_argument("--log-level", default="INFO", choices=["DEBUG", "INFO", "WARNING", "ERROR"])
 
 
@@ -202,6 +206,9 @@ async def _run(args: argparse.Namespace, config: WorldConfig, signing: dict[int,
         recorder = RunRecorder(world, servers, epoch, tlog_dir=args.tlog_dir, events_path=args.events_file,
                                trace_path=args.trace_file, trace_hz=args.trace_hz)
         runner.on_tick = recorder.after_tick
+    if args.inject_faults:
+        runner.on_tick = sim_faults.install(load_scenario(args.scenario).faults, world, servers, recorder,
+                                            runner.on_tick)
     if args.ports_file is not None:
         runner.write_ports_file(args.ports_file)
     for ep in runner.endpoints:
@@ -216,6 +223,9 @@ async def _run(args: argparse.Namespace, config: WorldConfig, signing: dict[int,
     finally:
         await runner.close()
         if recorder is not None:
+            if args.inject_faults:
+                recorder.event("link_faults", vehicles=sim_faults.link_stats(servers))
+            recorder.event("mavlink", vehicles=sim_faults.codec_stats(servers))  # what was rejected, by cause
             recorder.event("stopped", sim_s=round(world.t_s, 3))
             recorder.close()
     dropped = sum(ch.codec.stats.frames_dropped for s in servers for ch in s.channels.values())
@@ -237,6 +247,8 @@ def run_from_args(args: argparse.Namespace) -> int:
     try:
         config = build_world(args)
         signing = _signing(args, [v.sysid for v in config.vehicles])
+        if args.inject_faults and args.scenario is None:
+            raise ConfigError("--inject-faults needs --scenario (the faults are its [faults] section)")
     except (ConfigError, SigningKeyError, ValueError) as err:
         print(f"skybid sim: error: {err}", file=sys.stderr)
         return 2

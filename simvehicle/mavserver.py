@@ -21,6 +21,7 @@ import math
 import struct
 from collections.abc import Callable
 from dataclasses import dataclass, field
+from typing import cast
 
 from simvehicle.autopilot import (
     AttitudeTarget,
@@ -33,6 +34,7 @@ from simvehicle.autopilot import (
     Severity,
     StatusText,
 )
+from simvehicle.faults import LinkFaultInjector
 from simvehicle.mission import Ack, Count, MissionItem, MissionServer, Replaced, RequestItem, SendItem
 from simvehicle.mission import Output as MissionOutput
 from simvehicle.parameters import ParamError
@@ -139,6 +141,9 @@ class VehicleServer:
         self._record_channel: Channel | None = None
         self._now = 0.0
         self.received_by_type: dict[str, int] = {}
+        #: Injected link faults (``skybid sim --inject-faults``): loss, latency and outages on every channel.
+        self.link_fault: LinkFaultInjector | None = None
+        self._position_left_ms = -1
 
     @property
     def autopilot(self) -> Autopilot:
@@ -178,9 +183,15 @@ class VehicleServer:
 
     def _send(self, ch: Channel, msg: MAVLinkMessage) -> None:
         frame = ch.codec.encode(msg)
-        ch.out += frame
         if self.recorder is not None and ch is self._record_channel:
             self.recorder(self._now, frame)
+        if self.link_fault is not None:
+            mid = msg.get_msgId()
+            if self.link_fault.outbound(ch, mid, self._now, frame) is None:
+                return  # lost, or delayed (sent by tick() when due)
+            if mid == LOCAL_POSITION_NED:
+                self._position_left_ms = int(round(self._now * 1000))
+        ch.out += frame
 
     def _broadcast(self, msg: MAVLinkMessage) -> None:
         for ch in self.channels.values():
@@ -194,11 +205,22 @@ class VehicleServer:
         for msg in msgs:
             if self.recorder is not None:
                 self.recorder(now, raw_frame(msg))
+            if self.link_fault is not None and self._lost_in(msg, now):
+                continue
             try:
                 self._handle(ch, msg, now)
             except (ValueError, TypeError, OverflowError, KeyError, IndexError):
                 # A well-framed message with values we cannot use: count it, never crash the world.
                 ch.frames_not_for_us += 1
+
+    def _lost_in(self, msg: MAVLinkMessage, now: float) -> bool:
+        assert self.link_fault is not None
+        stamp = getattr(msg, "time_boot_ms", None)
+        if not self.link_fault.inbound(msg.get_msgId(), stamp if isinstance(stamp, int) else None, now):
+            return False
+        if msg.get_type() in _SETPOINTS and isinstance(stamp, int):
+            self.answered_ms = max(self.answered_ms, stamp)  # answered; the radio lost it: do not stall lockstep
+        return True
 
     def _for_us(self, msg: MAVLinkMessage) -> bool:
         ts = getattr(msg, "target_system", 0)
@@ -629,6 +651,13 @@ class VehicleServer:
                     # Lockstep is keyed on LOCAL_POSITION_NED alone: it is what a controller answers.
                     published = published or mid == LOCAL_POSITION_NED
                 self._send(ch, _BUILDERS[mid](self, ch, now))
+        if self.link_fault is not None:
+            # Lockstep waits only for a position sample that really left: a lost one is never answered.
+            published = published and self._position_left_ms == int(round(now * 1000))
+            for d in self.link_fault.release(now):
+                cast(Channel, d.channel).out += d.frame
+                if d.msgid == LOCAL_POSITION_NED:
+                    self.position_published_ms = max(self.position_published_ms, d.sent_ms)
         if published:
             self.position_published_ms = int(round(now * 1000))
 
@@ -832,3 +861,6 @@ _HANDLERS = {
     "TIMESYNC": VehicleServer._on_timesync,
     "PING": VehicleServer._on_ping,
 }
+
+# Answers to position samples: a lost one still counts as answered for the lockstep clock.
+_SETPOINTS = frozenset({"SET_POSITION_TARGET_LOCAL_NED", "SET_POSITION_TARGET_GLOBAL_INT", "SET_ATTITUDE_TARGET"})

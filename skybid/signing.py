@@ -39,3 +39,20 @@ def write_key(path: Path, key: bytes | None = None) -> bytes:
         f.write(key.hex() + "\n")
     os.chmod(path, stat.S_IRUSR | stat.S_IWUSR)
     return key
+
+
+def write_run_keys(directory: Path, sysids: list[int]) -> dict[int, Path]:
+    """A fresh random key per vehicle for one run, in an owner-only folder: ``{sysid: key file}``.
+
+    The folder is created (or tightened) to mode 0700 and each file written 0600, so no other local user can
+    read a key and command the vehicle.
+    """
+    directory.mkdir(parents=True, exist_ok=True)
+    os.chmod(directory, stat.S_IRWXU)
+    out: dict[int, Path] = {}
+    for sysid in sysids:
+        path = directory / f"vehicle{sysid}.key"
+        path.unlink(missing_ok=True)  # a key file from an earlier run may be read-only
+        write_key(path)
+        out[sysid] = path
+    return out

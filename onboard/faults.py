@@ -1,0 +1,57 @@
+"""A drone's share of a scenario's ``[faults]`` (``python -m onboard --inject-faults``; `skybid run` passes it).
+
+* gossip loss and latency → the bus adapter's seeded `FaultConfig`;
+* a ``kill`` failure → the process kills itself with SIGKILL once its vehicle's time reaches ``at_s`` (a
+  crashed companion computer: no goodbye on the bus, the liveliness token vanishes with the TCP links);
+* partitions → `PartitionView`: which peers this drone can hear at a given vehicle time.
+
+Faults are never read from a scenario unless asked for, so a field drone cannot inject them by accident.
+"""
+
+from __future__ import annotations
+
+import asyncio
+import os
+import signal
+from collections.abc import Callable
+
+from onboard.zenoh_bus import FaultConfig
+from skybid.scenario import FailureKind, Faults, Partition
+
+KILL_POLL_S = 0.002  # wall seconds between looks at the vehicle clock (lockstep waits for our answers anyway)
+
+
+def bus_faults(faults: Faults, drone_id: int) -> FaultConfig:
+    g = faults.gossip
+    return FaultConfig(g.loss_frac, g.latency_s, g.jitter_s, faults.seed)
+
+
+def kill_time_s(faults: Faults, drone_id: int) -> float | None:
+    f = faults.failure_of(drone_id)
+    return f.at_s if f is not None and f.kind is FailureKind.KILL else None
+
+
+async def kill_at(vehicle_time_s: Callable[[], float | None], at_s: float,
+                  announce: Callable[[float], None]) -> None:
+    """SIGKILL this process once ``vehicle_time_s()`` reaches ``at_s``."""
+    while True:
+        t = vehicle_time_s()
+        if t is not None and t >= at_s:
+            announce(t)
+            os.kill(os.getpid(), signal.SIGKILL)
+        await asyncio.sleep(KILL_POLL_S)
+
+
+class PartitionView:
+    """Whom this drone hears under the scenario's partitions (pure: vehicle time in, answers out)."""
+
+    def __init__(self, drone_id: int, partitions: tuple[Partition, ...]) -> None:
+        self.drone_id = drone_id
+        self.partitions = partitions
+
+    def active(self, t_s: float) -> Partition | None:
+        return next((p for p in self.partitions if p.start_s <= t_s < p.heal_s), None)
+
+    def hears(self, sender: int, t_s: float) -> bool:
+        p = self.active(t_s)
+        return p is None or not p.separates(self.drone_id, sender, t_s)
