@@ -1,5 +1,9 @@
 """Mission storage and the server side of the MAVLink mission protocol, with no I/O.
 
+Shared by the simulated vehicle (`simvehicle.mavserver`) and the ground bridge's fleet system
+(`bridge.fleet`): both serve uploads and downloads with this state machine; `encode_output` turns its outputs
+into pymavlink messages and `item_from_message` reads MISSION_ITEM / MISSION_ITEM_INT.
+
 Theory of operation
 -------------------
 Upload: a client sends MISSION_COUNT; we request items one by one (MISSION_REQUEST_INT, or the legacy
@@ -9,13 +13,14 @@ Out-of-order items are ignored and the wanted one re-requested. Download: MISSIO
 then each requested item. CLEAR_ALL empties the store. Missions of type 1 (fence) and 2 (rally) are stored
 separately; only type 0 is flown.
 
-All times are vehicle (simulation) seconds, passed in.
+All times are the caller's seconds, passed in (vehicle time in the simulator, wall time in the bridge).
 """
 
 from __future__ import annotations
 
 import enum
 from dataclasses import dataclass, field
+from typing import Any
 
 RETRY_S = 0.25
 ABORT_S = 5.0
@@ -189,3 +194,43 @@ class MissionServer:
             up.last_request_s = now
             return [RequestItem(len(up.items), up.mission_type, up.legacy, up.partner)]
         return []
+
+
+#: Frames whose x/y are latitude/longitude (1e7 degrees in MISSION_ITEM_INT, degrees in MISSION_ITEM).
+GLOBAL_FRAMES = frozenset({0, 3, 5, 6, 10, 11})
+
+
+def item_from_message(msg: Any) -> MissionItem:
+    """A MISSION_ITEM_INT or legacy MISSION_ITEM (degrees converted to 1e7 in global frames) as an item."""
+    x, y = msg.x, msg.y
+    if msg.get_type() == "MISSION_ITEM":
+        if msg.frame in GLOBAL_FRAMES:
+            x, y = round(x * 1e7), round(y * 1e7)
+        else:
+            x, y = round(x), round(y)
+    return MissionItem(msg.seq, msg.frame, msg.command, msg.current, msg.autocontinue, msg.param1, msg.param2,
+                       msg.param3, msg.param4, int(x), int(y), msg.z, msg.mission_type)
+
+
+def encode_output(mav: Any, out: Output) -> Any | None:
+    """The pymavlink message for a protocol output (``mav``: a pymavlink ``MAVLink``); None for `Replaced`."""
+    if isinstance(out, RequestItem):
+        enc = mav.mission_request_encode if out.legacy else mav.mission_request_int_encode
+        return enc(out.target[0], out.target[1], out.seq, out.mission_type)
+    if isinstance(out, Ack):
+        return mav.mission_ack_encode(out.target[0], out.target[1], int(out.result), out.mission_type)
+    if isinstance(out, Count):
+        return mav.mission_count_encode(out.target[0], out.target[1], out.count, out.mission_type)
+    if isinstance(out, SendItem):
+        it = out.item
+        if out.legacy:
+            global_frame = it.frame in GLOBAL_FRAMES
+            x = it.x * 1e-7 if global_frame else float(it.x)
+            y = it.y * 1e-7 if global_frame else float(it.y)
+            return mav.mission_item_encode(out.target[0], out.target[1], it.seq, it.frame, it.command, it.current,
+                                           it.autocontinue, it.param1, it.param2, it.param3, it.param4, x, y, it.z,
+                                           it.mission_type)
+        return mav.mission_item_int_encode(out.target[0], out.target[1], it.seq, it.frame, it.command, it.current,
+                                           it.autocontinue, it.param1, it.param2, it.param3, it.param4, it.x, it.y,
+                                           it.z, it.mission_type)
+    return None
