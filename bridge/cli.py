@@ -58,6 +58,10 @@ def _add_run_arguments(p: argparse.ArgumentParser) -> None:
     if p.prog.endswith("run"):
         p.add_argument("--controller", choices=[c.value for c in ControllerKind], default=None,
                        help="control law (default: the scenario's)")
+        p.add_argument("--bridge", action="store_true",
+                       help="start the ground bridge (skybid bridge) even if the scenario does not ask for it")
+        p.add_argument("--bridge-arg", action="append", default=[], metavar="ARG",
+                       help="extra argument for skybid bridge (repeatable), e.g. --bridge-arg=--gcs=tcpin://:5790")
     else:
         p.add_argument("--controllers", action="store_true",
                        help="compare the control laws even for a scenario with charging pads")
@@ -69,7 +73,8 @@ def _cmd_run(args: argparse.Namespace) -> int:
 
     req = RunRequest(args.scenario, ControllerKind(args.controller) if args.controller else None, args.speed,
                      args.out, dict(args.vehicle), bypass=not args.no_bypass, quiet=args.quiet, flavor=args.flavor,
-                     rebid=not args.no_rebid, signing=not args.no_signing)
+                     rebid=not args.no_rebid, signing=not args.no_signing, bridge=args.bridge,
+                     bridge_args=tuple(args.bridge_arg))
     try:
         result = asyncio.run(run(req))
     except ScenarioError as err:
@@ -221,6 +226,18 @@ def _build_parser() -> argparse.ArgumentParser:
                      help="connect to the autopilot and the fleet, report readiness and exit without arming")
     onb.add_argument("--no-fleet", action="store_true", help="with --dry-run: do not look for the fleet")
     onb.set_defaults(handler=_cmd_onboard)
+
+    from bridge import bridge_cli
+
+    brg = sub.add_parser("bridge", help="the ground bridge: serve the fleet's mesh to QGC, MAVProxy, MAVSDK",
+                         description=bridge_cli.BRIDGE_DESCRIPTION,
+                         formatter_class=argparse.RawDescriptionHelpFormatter)
+    bridge_cli.add_bridge_arguments(brg)
+    brg.set_defaults(handler=bridge_cli.run_bridge_from_args)
+    stat = sub.add_parser("status", help="live view of a mission's drones from the zenoh mesh",
+                          description=bridge_cli.STATUS_DESCRIPTION)
+    bridge_cli.add_status_arguments(stat)
+    stat.set_defaults(handler=bridge_cli.run_status_from_args)
 
     scen = sub.add_parser("scenarios", help="list the built-in scenarios", description="List built-in scenarios.")
     scen.set_defaults(handler=_cmd_scenarios)

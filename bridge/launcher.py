@@ -24,7 +24,7 @@ from pathlib import Path
 from typing import Any, ClassVar
 
 from bridge import metrics, plots
-from skybid.scenario import ControllerKind, MissionKind, Scenario, ScenarioError, load_scenario
+from skybid.scenario import ControllerKind, MissionKind, Scenario, load_scenario
 from skybid.signing import write_run_keys
 from skybid.testing import stop_process
 
@@ -43,6 +43,8 @@ class RunRequest:
     flavor: str | None = None  # override every simulated drone's autopilot flavour
     rebid: bool = True  # False: --no-rebid, a returning drone keeps its tasks
     signing: bool = True  # MAVLink 2 signing onboard <-> simulated vehicle, a fresh key per vehicle and run
+    bridge: bool = False  # start the ground bridge even if the scenario does not ask for it
+    bridge_args: tuple[str, ...] = ()  # extra `skybid bridge` arguments (e.g. more --gcs links)
 
 
 class Progress:
@@ -118,9 +120,6 @@ async def _pump_lines(stream: asyncio.StreamReader, sink: Path, echo: Callable[[
 
 async def run(req: RunRequest) -> dict[str, Any]:
     scenario = load_scenario(req.scenario_ref)
-    if scenario.bridge:
-        raise ScenarioError(f"{scenario.source}: bridge: the ground bridge (skybid bridge) is not part of this "
-                            "build yet; remove 'bridge = true' to fly without it")
     ref = req.scenario_ref if not Path(req.scenario_ref).exists() else str(Path(req.scenario_ref).resolve())
     out = req.out_dir or default_out_dir(scenario.name)
     out.mkdir(parents=True, exist_ok=True)
@@ -133,6 +132,7 @@ async def run(req: RunRequest) -> dict[str, Any]:
     simulated = [d.drone_id for d in scenario.drones if d.drone_id not in urls]
     onboards: dict[int, asyncio.subprocess.Process] = {}
     pumps: list[asyncio.Task[None]] = []
+    ground: asyncio.subprocess.Process | None = None
     keys = write_run_keys(out / "keys", simulated) if req.signing and simulated else {}
     sim_signing = [a for s, f in keys.items() for a in ("--signing-key", f"{s}={f}")]
     fault_args = ["--inject-faults"] if scenario.faults.active else []
@@ -154,6 +154,10 @@ async def run(req: RunRequest) -> dict[str, Any]:
                     urls[v["sysid"]] = v["mavsdk_url"]
         seed_port = free_tcp_port()
         mission_id = f"{scenario.name}-{os.getpid()}"[:64]
+        # Where the mesh is, for `skybid bridge` / `skybid status` started by hand.
+        (out / "mesh.json").write_text(json.dumps({"mission": mission_id, "zenoh_connect": [seed_port]}))
+        if scenario.bridge or req.bridge:
+            ground = await start_bridge(ref, mission_id, seed_port, out, env, req.bridge_args)
         for k, d in enumerate(scenario.drones):
             ddir = out / f"drone{d.drone_id}"
             ddir.mkdir(exist_ok=True)
@@ -191,12 +195,27 @@ async def run(req: RunRequest) -> dict[str, Any]:
     finally:
         for proc in onboards.values():
             await stop_process(proc)
+        if ground is not None:
+            await stop_process(ground)
         if sim is not None:
             await stop_process(sim)
     wall_s = time.monotonic() - wall0
     result = collect(scenario if req.rebid else scenario.with_mission(rebid=False), out, controller, codes, wall_s)
     (out / "result.json").write_text(json.dumps(result, indent=2))
     return result
+
+
+async def start_bridge(scenario_ref: str, mission_id: str, seed_port: int, out: Path, env: Mapping[str, str],
+                       extra: Sequence[str] = ()) -> asyncio.subprocess.Process:
+    """`skybid bridge` for this run: QGroundControl's udpout 14550 and a udpin on a free port (both written to
+    bridge_ports.json), the fleet-wide recording in fleet.tlog; it dials the mesh like a drone."""
+    gcs = ["--gcs", "udpout://127.0.0.1:14550", "--gcs", "udpin://127.0.0.1:0"] if "--gcs" not in extra else []
+    with open(out / "bridge.log", "wb") as log:
+        return await asyncio.create_subprocess_exec(
+            sys.executable, "-m", "bridge.cli", "bridge", "--mission", mission_id, "--scenario", scenario_ref,
+            "--zenoh-connect", str(seed_port), *gcs, "--ports-file", str(out / "bridge_ports.json"),
+            "--stats-file", str(out / "bridge_stats.json"), "--tlog", str(out / "fleet.tlog"), *extra,
+            stdin=asyncio.subprocess.DEVNULL, stdout=log, stderr=log, env=dict(env))
 
 
 # -- results ----------------------------------------------------------------------------------------------

@@ -30,6 +30,12 @@ Messages (topic → type):
 ``snapshot``   :class:`Snapshot`       queryable reply: everything a late joiner needs
 ``alive``      (no payload)            liveliness token of a drone
 =============  ======================  ==============================================================
+
+**MAVLink through the mesh** (:class:`MavTopic`, keys from :func:`mav_key`): ``skybid/<mission>/<drone>/@mav/up``
+carries the drone's vehicle's MAVLink frames exactly as received (signed frames stay signed), several
+concatenated per sample; ``.../@mav/down`` carries frames a ground station sends to that vehicle. ``@mav`` is a
+zenoh *verbatim* chunk: no wildcard matches it, so the drones' ``skybid/<mission>/**`` gossip subscriber never
+receives MAVLink traffic; only subscribers that name ``@mav`` do (the bridge, ``skybid status``).
 """
 
 from __future__ import annotations
@@ -71,6 +77,7 @@ __all__ = [
     "EpochRecord",
     "GossipState",
     "Kind",
+    "MavTopic",
     "NodeId",
     "Pose",
     "Progress",
@@ -83,8 +90,11 @@ __all__ = [
     "encode",
     "key",
     "key_pattern",
+    "mav_key",
+    "mav_pattern",
     "mission_pattern",
     "parse_key",
+    "parse_mav_key",
     "record_digest",
     "validate_mission_id",
 ]
@@ -364,6 +374,44 @@ def key_pattern(mission: str, topic: Topic) -> str:
 def mission_pattern(mission: str) -> str:
     """Key expression matching everything of a mission: ``skybid/<mission>/**``."""
     return f"{KEY_PREFIX}/{validate_mission_id(mission)}/**"
+
+
+class MavTopic(enum.Enum):
+    """Raw MAVLink between a drone's vehicle and the ground, under ``skybid/<mission>/<drone>/@mav/``."""
+
+    UP = "up"  # vehicle -> ground: frames as received from the autopilot
+    DOWN = "down"  # ground -> vehicle: frames to forward to the autopilot
+
+
+_MAV_CHUNK = "@mav"
+
+
+def mav_key(mission: str, drone_id: int, topic: MavTopic) -> str:
+    """The key ``skybid/<mission>/<drone>/@mav/<up|down>``."""
+    if isinstance(drone_id, bool) or not isinstance(drone_id, int) or drone_id == 0:
+        raise ValueError("MAVLink topics belong to a drone (sysid 1..), not to the broadcast id or the ground")
+    return f"{KEY_PREFIX}/{validate_mission_id(mission)}/{_node_segment(drone_id)}/{_MAV_CHUNK}/{topic.value}"
+
+
+def mav_pattern(mission: str, topic: MavTopic) -> str:
+    """Key expression matching ``topic`` of every drone: ``skybid/<mission>/*/@mav/<topic>``."""
+    return f"{KEY_PREFIX}/{validate_mission_id(mission)}/*/{_MAV_CHUNK}/{topic.value}"
+
+
+def parse_mav_key(key_expr: str, mission: str) -> tuple[int, MavTopic]:
+    """Split a received MAVLink key into ``(drone_id, topic)``; BusProtocolError if it is not one."""
+    parts = key_expr.split("/")
+    if len(parts) != 5 or parts[0] != KEY_PREFIX or parts[3] != _MAV_CHUNK:
+        raise BusProtocolError(f"key {key_expr!r}: expected {KEY_PREFIX}/<mission>/<drone>/{_MAV_CHUNK}/<topic>")
+    if parts[1] != mission:
+        raise BusProtocolError(f"key {key_expr!r}: foreign mission {parts[1]!r} (this is {mission!r})")
+    if not _DRONE_SEGMENT_RE.fullmatch(parts[2]) or not 0 < int(parts[2]) <= _U31_MAX:
+        raise BusProtocolError(f"key {key_expr!r}: node must be a drone id")
+    try:
+        topic = MavTopic(parts[4])
+    except ValueError:
+        raise BusProtocolError(f"key {key_expr!r}: unknown MAVLink topic {parts[4]!r}") from None
+    return int(parts[2]), topic
 
 
 def parse_key(key_expr: str, mission: str) -> tuple[NodeId, Topic]:

@@ -28,6 +28,7 @@ from onboard.events import EventLog
 from onboard.fleet import energy_model, gossip_mission, start_position
 from onboard.geometry import Geofence, Sphere
 from onboard.link import VehicleLink
+from onboard.mavtap import open_tap
 from onboard.mission_logic import Phase, ReturnReason, WaypointMission
 from onboard.reference import RouteParams, WaypointRoute
 from onboard.zenoh_bus import ZenohBus, open_bus
@@ -271,7 +272,8 @@ class FleetRunner:
 async def run_fleet_mission(link: VehicleLink, scenario: Scenario, drone: DroneSpec, options: RunOptions,
                             log: EventLog, zenoh_config: Any, mission_id: str) -> dict[str, Any]:
     mission = gossip_mission(scenario, mission_id)
-    async with open_bus(mission, drone.drone_id, zenoh_config) as bus:
+    async with open_bus(mission, drone.drone_id, zenoh_config) as bus, \
+            open_tap(link, bus.session, mission_id, drone.drone_id):  # the vehicle's MAVLink for the bridge
         runner = FleetRunner(link, bus, scenario, drone, options, log)
         result = await runner.run()
         result["consensus"] = bus.stats.as_dict() | {"epochs": bus.core.epoch + 1}

@@ -37,7 +37,7 @@ import selectors
 import termios
 import time
 from collections import deque
-from collections.abc import AsyncGenerator, AsyncIterator
+from collections.abc import AsyncGenerator, AsyncIterator, Callable
 from pathlib import Path
 from typing import cast
 
@@ -65,7 +65,7 @@ from onboard.telemetry import (
 )
 from skybid.endpoints import Endpoint, EndpointError, Scheme, parse_endpoint
 from skybid.flavors import Flavor, FlightMode
-from skybid.mavcodec import SigningConfig, signing_timestamp
+from skybid.mavcodec import SigningConfig, raw_frame, signing_timestamp
 from skybid.signing import load_key
 
 log = logging.getLogger(__name__)
@@ -309,6 +309,7 @@ class VehicleLink:
         self._subscribers: list[asyncio.Queue[LinkEvent | None]] = []
         self._closed: LinkClosedError | None = None
         self._tasks: list[asyncio.Task[None]] = []
+        self._tap: Callable[[bytes], None] | None = None  # onboard.mavtap: every received frame, raw
 
     # -- state ---------------------------------------------------------------------------------------------
     @property
@@ -444,7 +445,9 @@ class VehicleLink:
         if self._failure is not None:
             return
         try:
-            if datagram:
+            if self._tap is not None:
+                self._feed_tapped(data, datagram)
+            elif datagram:
                 self.core.receive_datagram(data, time.monotonic())
             else:
                 self.core.receive_data(data, time.monotonic())
@@ -452,6 +455,24 @@ class VehicleLink:
         except Exception as err:
             self._failure = err
             self._wake.set()
+
+    def _feed_tapped(self, data: bytes, datagram: bool) -> None:
+        # The core's own receive path, with every valid frame also handed to the tap exactly as received.
+        core, tap, now = self.core, self._tap, time.monotonic()
+        assert tap is not None
+        for msg in core.codec.receive_datagram(data) if datagram else core.codec.receive_data(data):
+            tap(raw_frame(msg))
+            core.handle_message(msg, now)
+        core.tick(now)
+
+    def set_tap(self, tap: Callable[[bytes], None] | None) -> None:
+        """Hand every frame received from the vehicle, unchanged, to ``tap`` (None: stop)."""
+        self._tap = tap
+
+    def send_raw(self, frames: list[bytes]) -> None:
+        """Write frames to the vehicle as they are (e.g. a ground station's, forwarded by the bridge)."""
+        if self._transport is not None and self._closed is None:
+            self._transport.send(frames)
 
     async def _receive_loop(self) -> None:
         await self._wake.wait()

@@ -1,0 +1,157 @@
+"""``skybid bridge`` and ``skybid status``: arguments and entry points (adapters)."""
+
+from __future__ import annotations
+
+import argparse
+import asyncio
+import contextlib
+import json
+import logging
+import signal
+import sys
+from pathlib import Path
+from typing import Any
+
+BRIDGE_DESCRIPTION = """\
+Join a mission's zenoh mesh as a peer and serve it to ground stations over MAVLink 2: every drone appears with
+its own sysid, its real telemetry and modes; what a ground station sends to a drone's sysid reaches that drone
+(unchanged, signatures included). The fleet itself is MAVLink system --sysid (default 251): upload a mission of
+NAV_WAYPOINT items to it and send MAV_CMD_MISSION_START, and the drones bid for the waypoints; RTL and LAND
+addressed to it go to every drone; fleet events arrive as STATUSTEXT. Default ground-station link:
+udpout://127.0.0.1:14550 (QGroundControl); --gcs replaces it (repeatable).
+"""
+
+STATUS_DESCRIPTION = """\
+Show the drones of a mission's zenoh mesh: alive, mode, armed, charge, target, position, MAVLink link health.
+Refreshes once a second; --once prints one snapshot and exits.
+"""
+
+
+def _add_zenoh(p: argparse.ArgumentParser) -> None:
+    p.add_argument("--mission", required=True, metavar="ID", help="mission id on the bus (skybid run prints it)")
+    p.add_argument("--zenoh", type=Path, metavar="FILE", help="zenoh config (json5); default: a loopback peer")
+    p.add_argument("--zenoh-connect", action="append", default=[], metavar="PORT|LOCATOR",
+                   help="peer to dial (repeatable) when no --zenoh file is given")
+    p.add_argument("--zenoh-listen", type=int, default=0, metavar="PORT", help="loopback port to listen on (0: any)")
+    p.add_argument("--log-level", default="WARNING", choices=["DEBUG", "INFO", "WARNING", "ERROR"])
+
+
+def add_bridge_arguments(p: argparse.ArgumentParser) -> None:
+    _add_zenoh(p)
+    p.add_argument("--scenario", metavar="NAME|FILE",
+                   help="the mission's scenario: geodetic origin for mission items, waypoint ids in use")
+    p.add_argument("--gcs", action="append", default=[], metavar="URL",
+                   help="ground-station link: udpout://host:port, udpin://host:port, tcpin://host:port, "
+                        "tcp://host:port (repeatable; replaces the default udpout://127.0.0.1:14550)")
+    p.add_argument("--port-per-drone", type=int, default=None, metavar="BASE",
+                   help="also serve drone N alone on udpin://127.0.0.1:BASE+N-1 (one system per connection)")
+    p.add_argument("--sysid", type=int, default=251, help="the fleet system's MAVLink sysid (default 251)")
+    p.add_argument("--compid", type=int, default=1, help="the fleet system's MAVLink compid (default 1)")
+    p.add_argument("--tlog", type=Path, metavar="FILE",
+                   help="record every vehicle's and ground station's frames (and FILE.events.jsonl)")
+    p.add_argument("--ports-file", type=Path, metavar="FILE", help="write the bound ground-station ports here")
+    p.add_argument("--stats-file", type=Path, metavar="FILE", help="write counters here every second and at exit")
+    p.add_argument("--quiet", action="store_true", help="do not print fleet events")
+
+
+def zenoh_config_of(args: argparse.Namespace) -> Any:
+    from onboard.zenoh_config import load_config, loopback_config
+
+    if args.zenoh:
+        return load_config(args.zenoh)
+    return loopback_config(listen_port=args.zenoh_listen,
+                           connect=[int(c) if c.isdigit() else c for c in args.zenoh_connect])
+
+
+def _run(main: Any, args: argparse.Namespace) -> int:
+    logging.basicConfig(level=args.log_level, stream=sys.stderr,
+                        format="%(asctime)s %(levelname)s %(name)s: %(message)s")
+    loop = asyncio.new_event_loop()
+    stop = asyncio.Event()
+    for sig in (signal.SIGINT, signal.SIGTERM):
+        with contextlib.suppress(NotImplementedError):
+            loop.add_signal_handler(sig, stop.set)
+    try:
+        code: int = loop.run_until_complete(main(args, stop))
+        return code
+    finally:
+        loop.close()
+
+
+def run_bridge_from_args(args: argparse.Namespace) -> int:
+    from onboard.zenoh_config import ZenohConfigError
+    from skybid.endpoints import EndpointError
+    from skybid.scenario import ScenarioError
+
+    try:
+        return _run(_bridge_main, args)
+    except (EndpointError, ScenarioError, ZenohConfigError, ValueError) as err:
+        print(f"skybid bridge: error: {err}", file=sys.stderr)
+        return 2
+    except RuntimeError as err:
+        print(f"skybid bridge: error: {err}", file=sys.stderr)
+        return 1
+
+
+async def _bridge_main(args: argparse.Namespace, stop: asyncio.Event) -> int:
+    from bridge.app import DEFAULT_GCS, Bridge, BridgeOptions
+    from onboard.bus import validate_mission_id
+    from skybid.frames import GeoOrigin
+    from skybid.scenario import load_scenario
+
+    validate_mission_id(args.mission)
+    origin, known = GeoOrigin(), tuple[int, ...]()
+    if args.scenario:
+        scenario = load_scenario(args.scenario)
+        origin, known = scenario.origin, tuple(w.waypoint_id for w in scenario.mission.waypoints)
+    if not 1 <= args.sysid <= 255:
+        raise ValueError(f"--sysid must be 1..255, got {args.sysid}")
+    opts = BridgeOptions(args.mission, zenoh_config_of(args), tuple(args.gcs) or (DEFAULT_GCS,),
+                         args.port_per_drone, args.sysid, args.compid, origin, known, args.tlog, args.ports_file,
+                         print_events=not args.quiet)
+    bridge = Bridge(opts)
+
+    async def write_stats() -> None:
+        while True:
+            _write_stats(args.stats_file, bridge)
+            await asyncio.sleep(1.0)
+
+    stats_task = asyncio.create_task(write_stats()) if args.stats_file else None
+    try:
+        await bridge.run(stop)
+    finally:
+        if stats_task is not None:
+            stats_task.cancel()
+            with contextlib.suppress(asyncio.CancelledError):
+                await stats_task
+            _write_stats(args.stats_file, bridge)
+    return 0
+
+
+def _write_stats(path: Path | None, bridge: Any) -> None:
+    if path is None:
+        return
+    doc = {"bridge": bridge.stats.as_dict(), "gcs": bridge.gcs_stats(),
+           "mesh": {k: getattr(bridge.mesh.stats, k) for k in bridge.mesh.stats.__slots__}}
+    tmp = path.with_suffix(path.suffix + ".tmp")
+    tmp.write_text(json.dumps(doc, indent=2))
+    tmp.replace(path)
+
+
+def add_status_arguments(p: argparse.ArgumentParser) -> None:
+    _add_zenoh(p)
+    p.add_argument("--once", action="store_true", help="print one snapshot and exit")
+    p.add_argument("--wait", type=float, default=2.0, metavar="S",
+                   help="with --once: listen this long before printing (default 2 s)")
+    p.add_argument("--json", action="store_true", help="with --once: print JSON instead of a table")
+
+
+def run_status_from_args(args: argparse.Namespace) -> int:
+    from bridge.status import status_main
+    from onboard.zenoh_config import ZenohConfigError
+
+    try:
+        return _run(status_main, args)
+    except (ZenohConfigError, ValueError, RuntimeError) as err:
+        print(f"skybid status: error: {err}", file=sys.stderr)
+        return 2

@@ -1,0 +1,114 @@
+"""``skybid status``: a live terminal view of a mission's mesh (adapter around `FleetWatch` and `Mesh`).
+
+It joins the mesh as one more peer (it publishes nothing), asks every drone for its snapshot, then follows
+gossip, liveliness and the drones' MAVLink HEARTBEATs (``@mav/up``). `render` is a pure function of the
+watch, so ``--once`` output is testable.
+"""
+
+from __future__ import annotations
+
+import argparse
+import asyncio
+import json
+import time
+from collections import deque
+from typing import Any
+
+from bridge.fleetwatch import FleetWatch
+from bridge.mesh import Mesh
+from onboard.bus import BusMessage
+from skybid.mavcodec import MavCodec
+
+LINK_STALE_S = 3.0  # no HEARTBEAT for this long: the vehicle link is shown as lost (MAVSDK's timeout)
+
+
+def rows(watch: FleetWatch, now_s: float) -> list[dict[str, Any]]:
+    out = []
+    for d in sorted(watch.drones.values(), key=lambda v: v.drone_id):
+        hb_age = None if d.last_heartbeat_s is None else now_s - d.last_heartbeat_s
+        link = "-" if hb_age is None else ("ok" if hb_age < LINK_STALE_S else f"lost {hb_age:.0f}s")
+        out.append({
+            "drone": d.drone_id, "alive": d.alive, "mode": d.mode_text(), "armed": d.armed,
+            "charge_ah": None if d.charge_ah is None else round(d.charge_ah, 3),
+            "target": d.target, "visited": list(d.visited), "leaving": d.leaving,
+            "position_enu_m": None if d.pos_enu_m is None else [round(x, 2) for x in d.pos_enu_m],
+            "link": link, "frames": d.frames,
+        })
+    return out
+
+
+def render(watch: FleetWatch, now_s: float) -> str:
+    record = watch.record
+    ids = watch.waypoint_ids
+    head = (f"epoch {record.epoch if record else '-'}  members {list(record.members) if record else []}  "
+            f"waypoints visited {len(watch.visited & ids)}/{len(ids)}")
+    lines = [head, f"{'drone':>5} {'alive':>5} {'mode':<14} {'armed':>5} {'charge':>8} {'target':>6} "
+                   f"{'visited':>7} {'position (ENU m)':<24} link"]
+    for r in rows(watch, now_s):
+        pos = "-" if r["position_enu_m"] is None else "({:.1f}, {:.1f}, {:.1f})".format(*r["position_enu_m"])
+        charge = "-" if r["charge_ah"] is None else f"{r['charge_ah']:.3f}Ah"
+        mode = r["mode"] + (" (ret)" if r["leaving"] else "")
+        lines.append(f"{r['drone']:>5} {'yes' if r['alive'] else 'no':>5} {mode:<14} "
+                     f"{'yes' if r['armed'] else 'no':>5} {charge:>8} {r['target'] or '-'!s:>6} "
+                     f"{len(r['visited']):>7} {pos:<24} {r['link']}")
+    return "\n".join(lines)
+
+
+async def status_main(args: argparse.Namespace, stop: asyncio.Event) -> int:
+    from bridge.bridge_cli import zenoh_config_of
+
+    watch = FleetWatch()
+    inbox: deque[tuple[int, bytes]] = deque()
+    codecs: dict[int, MavCodec] = {}
+
+    def on_up(drone_id: int, payload: bytes, _unix_s: float) -> None:  # zenoh thread
+        if len(inbox) < 10000:
+            inbox.append((drone_id, payload))
+
+    def on_bus(_node: int | str, msg: BusMessage) -> None:
+        watch.message(msg)
+
+    def on_alive(drone_id: int, up: bool) -> None:
+        watch.alive(drone_id, up)
+
+    mesh = Mesh(args.mission, zenoh_config_of(args), on_up, on_bus, on_alive)
+
+    def drain() -> None:
+        now = time.monotonic()
+        while inbox:
+            drone_id, payload = inbox.popleft()
+            codec = codecs.setdefault(drone_id, MavCodec(255, 0))
+            msgs = codec.receive_datagram(payload)
+            watch.frames(drone_id, len(msgs), now)
+            for m in msgs:
+                if m.get_msgId() == 0 and m.get_srcComponent() == 1 and m.get_srcSystem() == drone_id:
+                    watch.heartbeat(drone_id, m.autopilot, m.base_mode, m.custom_mode, now)
+
+    await mesh.open()
+    try:
+        for snap in await mesh.snapshots():
+            watch.message(snap)
+        if args.once:
+            deadline = time.monotonic() + args.wait
+            while time.monotonic() < deadline and not stop.is_set():
+                drain()
+                await asyncio.sleep(0.05)
+            drain()
+            if args.json:
+                print(json.dumps({"epoch": watch.record.epoch if watch.record else None,
+                                  "waypoints": sorted(watch.waypoint_ids), "visited": sorted(watch.visited),
+                                  "drones": rows(watch, time.monotonic())}))
+            else:
+                print(render(watch, time.monotonic()))
+            return 0
+        while not stop.is_set():
+            drain()
+            print("\x1b[2J\x1b[H" + render(watch, time.monotonic()), flush=True)
+            try:
+                async with asyncio.timeout(1.0):
+                    await stop.wait()
+            except TimeoutError:
+                pass
+        return 0
+    finally:
+        await mesh.close()
