@@ -20,12 +20,22 @@ the design notes (zenoh.md §1, §5), all with **multicast scouting off and expl
   directly, at the price of one more hop (measured RTT 0.3 ms vs 0.2 ms on loopback) and a single point of
   failure.
 
+* **Authenticated fleet** (:func:`fleet_acl`, :func:`secure_router_config` + :func:`secure_client_config`,
+  :func:`with_fleet_auth` for peers): user/password per drone (``drone<ID>``, the ground bridge ``ground``),
+  a dictionary file readable by its owner only (:func:`write_dictionary`), and an access-control list that
+  lets each user publish (put, delete, liveliness token, queryable, replies) only under its own node's keys
+  ``skybid/<mission>/<node>/**``. zenoh checks both on the *accepting* side of a link: a router checks every
+  drone; in a peer mesh a drone cannot check the peers it dialled itself, so use the router, or mTLS with
+  ``cert_common_names`` subjects (docs/zenoh.md §4), where both ends of every link are authenticated.
+
 A json5 file is loaded with :func:`load_config` (zenoh's own parser: unknown fields are errors).
 """
 
 from __future__ import annotations
 
 import json
+import os
+import stat
 from collections.abc import Mapping, Sequence
 from pathlib import Path
 from typing import TYPE_CHECKING, Any
@@ -36,15 +46,22 @@ if TYPE_CHECKING:
 __all__ = [
     "DEFAULT_LEASE_MS",
     "DEFAULT_PORT",
+    "GROUND_USER",
     "ZenohConfigError",
     "client_config",
+    "fleet_acl",
     "lan_peer_config",
     "listening_locators",
     "load_config",
     "loopback_config",
     "router_config",
+    "secure_client_config",
+    "secure_router_config",
     "to_zenoh",
+    "user_of",
+    "with_fleet_auth",
     "with_usrpwd",
+    "write_dictionary",
 ]
 
 DEFAULT_LEASE_MS = 1000
@@ -171,6 +188,88 @@ def with_usrpwd(cfg: Mapping[str, Any], user: str, password: str, dictionary_fil
     if dictionary_file is not None:
         auth["dictionary_file"] = dictionary_file
     out.setdefault("transport", {}).setdefault("auth", {})["usrpwd"] = auth
+    return out
+
+
+# -- authentication and access control ---------------------------------------------------------------------
+
+GROUND_USER = "ground"
+#: What a node may only do under its own keys (checked on ingress: what a remote peer sends us).
+_OWN_MESSAGES = ["put", "delete", "declare_queryable", "reply", "liveliness_token"]
+
+
+def user_of(node: int | str) -> str:
+    """The zenoh user name of a node: ``drone<ID>``, or ``ground`` for the ground bridge."""
+    if node == GROUND_USER:
+        return GROUND_USER
+    if isinstance(node, bool) or not isinstance(node, int) or node < 0:
+        raise ZenohConfigError(f"a node is a drone id >= 0 or {GROUND_USER!r}, got {node!r}")
+    return f"drone{node}"
+
+
+def _node_key(node: int | str) -> str:
+    return GROUND_USER if node == GROUND_USER else str(int(node))
+
+
+def fleet_acl(nodes: Sequence[int | str], mission: str | None = None) -> ConfigDict:
+    """``access_control`` for a fleet: each node's user may publish only under ``skybid/<mission>/<node>/**``.
+
+    Everything else (subscribing, querying, liveliness subscribers, our own outgoing traffic) is allowed;
+    for every node a deny rule covers its keys for every *other* user. ``mission`` None: any mission.
+    """
+    if not nodes:
+        raise ZenohConfigError("fleet_acl needs at least one node")
+    users = {n: user_of(n) for n in nodes}
+    m = "*" if mission is None else mission
+    rules, subjects, policies = [], [], []
+    for node in users:
+        others = [u for n, u in users.items() if n != node]
+        if not others:
+            continue
+        key = _node_key(node)
+        rules.append({"id": f"only-{key}", "permission": "deny", "flows": ["ingress"], "messages": _OWN_MESSAGES,
+                      "key_exprs": [f"skybid/{m}/{key}/**"]})
+        subjects.append({"id": f"not-{key}", "usernames": others})
+        policies.append({"rules": [f"only-{key}"], "subjects": [f"not-{key}"]})
+    return {"enabled": True, "default_permission": "allow", "rules": rules, "subjects": subjects,
+            "policies": policies}
+
+
+def write_dictionary(path: str | Path, passwords: Mapping[str, str]) -> Path:
+    """The accepting side's ``user:password`` file, owner-only (0600)."""
+    for user, pw in passwords.items():
+        if not user or ":" in user or "\n" in user or not pw or "\n" in pw:
+            raise ZenohConfigError(f"user {user!r}: names and passwords must be non-empty, one line, no ':' in names")
+    p = Path(path)
+    p.unlink(missing_ok=True)
+    fd = os.open(p, os.O_WRONLY | os.O_CREAT | os.O_TRUNC, stat.S_IRUSR | stat.S_IWUSR)
+    with os.fdopen(fd, "w") as f:
+        f.writelines(f"{user}:{pw}\n" for user, pw in passwords.items())
+    return p
+
+
+def secure_router_config(dictionary_file: str | Path, nodes: Sequence[int | str], *,
+                         listen: Sequence[str] = (f"tcp/0.0.0.0:{DEFAULT_PORT}",), mission: str | None = None
+                         ) -> ConfigDict:
+    """A router that admits only users of ``dictionary_file`` and enforces :func:`fleet_acl` for ``nodes``."""
+    cfg = router_config(listen=listen)
+    cfg["transport"] = {"auth": {"usrpwd": {"dictionary_file": str(dictionary_file)}}}
+    cfg["access_control"] = fleet_acl(nodes, mission)
+    return cfg
+
+
+def secure_client_config(node: int | str, password: str, *, routers: Sequence[str],
+                         lease_ms: int = DEFAULT_LEASE_MS) -> ConfigDict:
+    """A drone (or the ground) in client mode logging in to the router as :func:`user_of` ``node``."""
+    return with_usrpwd(client_config(routers=routers, lease_ms=lease_ms), user_of(node), password)
+
+
+def with_fleet_auth(cfg: Mapping[str, Any], node: int | str, password: str, dictionary_file: str | Path,
+                    nodes: Sequence[int | str], mission: str | None = None) -> ConfigDict:
+    """A peer config plus its login (:func:`user_of` ``node``), the dictionary its listener checks, and the
+    fleet ACL its ingress enforces (on the links other peers opened to it; see the module notes)."""
+    out = with_usrpwd(cfg, user_of(node), password, str(dictionary_file))
+    out["access_control"] = fleet_acl(nodes, mission)
     return out
 
 
