@@ -1,4 +1,9 @@
-"""``python -m onboard``: the per-drone onboard process (`skybid run` starts one per drone)."""
+"""``python -m onboard`` / ``skybid onboard``: the per-drone onboard process (`skybid run` starts one per drone).
+
+SIGTERM or SIGINT while flying hands the vehicle back to its autopilot (``--on-exit``), gives the remaining
+tasks to the fleet, closes zenoh and exits 0; a second signal exits at once. An operator taking the vehicle
+makes it yield (docs/field.md). It never arms unless the vehicle reports healthy and the fleet is reachable.
+"""
 
 from __future__ import annotations
 
@@ -6,19 +11,32 @@ import argparse
 import asyncio
 import contextlib
 import logging
+import math
 import os
 import signal
 import sys
 import time
+from dataclasses import dataclass, field
 from pathlib import Path
+from typing import Any
 
 from onboard.app import RunOptions, run_circle, write_json
+from onboard.daemon import Outcome, supervise
 from onboard.events import EventLog
-from onboard.link import ActionError, ConnectError, LinkError, open_link, signing_from_key_file, spin_loop
+from onboard.field import ExitAction, FleetOptions, FleetUnreachableError, route_fence
+from onboard.link import (
+    ActionError,
+    ConnectError,
+    LinkError,
+    VehicleLink,
+    open_link,
+    signing_from_key_file,
+    spin_loop,
+)
 from onboard.link_core import LinkConfig
 from skybid.endpoints import EndpointError
 from skybid.flavors import Flavor
-from skybid.scenario import ControllerKind, MissionKind, ScenarioError, load_scenario
+from skybid.scenario import ControllerKind, MissionKind, Scenario, ScenarioError, load_scenario
 from skybid.signing import SigningKeyError
 
 AUTO_SPIN_US = 300.0  # busy-poll of the vehicle link when every process of the run has a core (--spin-us auto)
@@ -48,7 +66,47 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
     p.add_argument("--spin-us", type=_spin, default=None, metavar="US|auto",
                    help=f"busy-poll the vehicle link this long before sleeping (default auto: {AUTO_SPIN_US:g} when "
                         "the world and every drone of the scenario can have a core each, else 0)")
+    p.add_argument("--on-exit", choices=[a.value for a in ExitAction], default=ExitAction.HOLD.value,
+                   help="what the autopilot is asked to do when this process stops or crashes in flight: hold "
+                        "(PX4 Hold, ArduPilot LOITER; default), brake (ArduPilot BRAKE, PX4 Hold), rtl or land")
+    p.add_argument("--require-peers", type=_count, default=None, metavar="N",
+                   help="other drones of the mission that must be alive on zenoh before arming "
+                        "(default: every other drone of the mission)")
+    p.add_argument("--fleet-timeout-s", type=_positive, default=60.0, metavar="S",
+                   help="wall seconds to wait for those peers; then exit 1 without arming (default 60)")
+    p.add_argument("--max-alt-m", type=_positive, default=None, metavar="M",
+                   help="geofence ceiling, metres above the base (a barrier row of the controller)")
+    p.add_argument("--fence-radius-m", type=_positive, default=None, metavar="M",
+                   help="geofence radius, metres horizontally from the base (a barrier row of the controller)")
+    p.add_argument("--inject-faults", action="store_true",
+                   help="apply this drone's share of the scenario's [faults] (gossip loss/latency, partitions, kill); "
+                        "skybid run passes it")
     p.add_argument("--log-level", default="WARNING", choices=["DEBUG", "INFO", "WARNING", "ERROR"])
+
+
+def _count(text: str) -> int:
+    if not text.isdigit():
+        raise argparse.ArgumentTypeError(f"expected a count >= 0, got {text!r}")
+    return int(text)
+
+
+def _positive(text: str) -> float:
+    try:
+        value = float(text)
+    except ValueError:
+        value = math.nan
+    if not (math.isfinite(value) and value > 0):
+        raise argparse.ArgumentTypeError(f"expected a positive number, got {text!r}")
+    return value
+
+
+@dataclass(slots=True)
+class Shutdown:
+    """Signal state shared by the handlers and the mission (`onboard.daemon.supervise` waits on ``stop``)."""
+
+    stop: asyncio.Event = field(default_factory=asyncio.Event)
+    supervised: bool = False  # False: a signal cancels the start-up (nothing is flying yet)
+    signal_name: str = ""
 
 
 def _spin(text: str) -> float | None:
@@ -76,7 +134,33 @@ def spin_seconds(args: argparse.Namespace) -> float:
     return AUTO_SPIN_US * 1e-6 if processes <= (os.cpu_count() or 1) else 0.0
 
 
-async def _main(args: argparse.Namespace) -> int:
+def fault_bus_options(scenario: Scenario, args: argparse.Namespace) -> dict[str, Any]:
+    """Keyword arguments of `onboard.zenoh_bus.open_bus` for the scenario's gossip faults."""
+    from onboard import faults
+
+    return {"faults": faults.bus_faults(scenario.faults, args.drone_id)}
+
+
+def start_kill(scenario: Scenario, args: argparse.Namespace, link: VehicleLink,
+               log: EventLog) -> asyncio.Task[None] | None:
+    """The scenario's ``kill`` failure of this drone: SIGKILL at its vehicle time (the task is kept alive by
+    the caller's reference)."""
+    from onboard import faults
+
+    at_s = faults.kill_time_s(scenario.faults, args.drone_id)
+    if at_s is None:
+        return None
+    return asyncio.get_running_loop().create_task(
+        faults.kill_at(lambda: link.state.vehicle_time_s, at_s, lambda t: log("fault_kill", t, at_s=at_s)))
+
+
+def fleet_options(args: argparse.Namespace) -> FleetOptions:
+    no_fleet = bool(getattr(args, "no_fleet", False))
+    return FleetOptions(require_peers=0 if no_fleet else args.require_peers, fleet_timeout_s=args.fleet_timeout_s,
+                        max_alt_m=args.max_alt_m, fence_radius_m=args.fence_radius_m, on_exit=ExitAction(args.on_exit))
+
+
+async def _main(args: argparse.Namespace, shutdown: Shutdown) -> int:
     scenario = load_scenario(args.scenario)
     if args.no_rebid:
         scenario = scenario.with_mission(rebid=False)
@@ -89,12 +173,19 @@ async def _main(args: argparse.Namespace) -> int:
     signing = signing_from_key_file(args.signing_key) if args.signing_key else None
     config = LinkConfig(vehicle_sysid=args.drone_id, flavor=Flavor(args.flavor) if args.flavor else None,
                         signing=signing)
+    fleet = fleet_options(args)
+    route_fence(drone.base_enu_m, scenario.mission.takeoff_alt_m, fleet.max_alt_m, fleet.fence_radius_m)  # check
     wall0 = time.monotonic()
     try:
         async with open_link(args.vehicle, config) as link:
             log("connected", link.state.vehicle_time_s, flavor=link.flavor.value if link.flavor else "?")
+            kill_task = start_kill(scenario, args, link, log) if args.inject_faults else None  # noqa: F841
+            shutdown.supervised = True
             if scenario.mission.kind is MissionKind.CIRCLE:
-                summary = await run_circle(link, scenario, drone, options, log)
+                done = await supervise(run_circle(link, scenario, drone, options, log), link, None, shutdown.stop,
+                                       fleet.on_exit, log)
+                summary = done.result if isinstance(done.result, dict) else {}
+                outcome = done.outcome
             else:
                 from onboard.fleet_app import run_fleet_mission
                 from onboard.zenoh_config import load_config, loopback_config
@@ -102,8 +193,14 @@ async def _main(args: argparse.Namespace) -> int:
                 zcfg = (load_config(args.zenoh) if args.zenoh else
                         loopback_config(listen_port=args.zenoh_listen,
                                         connect=[int(c) if c.isdigit() else c for c in args.zenoh_connect]))
-                summary = await run_fleet_mission(link, scenario, drone, options, log, zcfg,
-                                                  args.mission or scenario.name)
+                bus_options = fault_bus_options(scenario, args) if args.inject_faults else {}
+                summary, done = await run_fleet_mission(link, scenario, drone, options, log, zcfg,
+                                                        args.mission or scenario.name, fleet, shutdown.stop,
+                                                        bus_options=bus_options)
+                outcome = done.outcome
+            if outcome is not Outcome.COMPLETED:
+                log("stopped", link.state.vehicle_time_s, reason=outcome.value,
+                    **({"signal": shutdown.signal_name} if shutdown.signal_name else {}))
     finally:
         log.close()
     if args.out is not None:
@@ -123,20 +220,36 @@ def run_from_args(args: argparse.Namespace) -> int:
     logging.basicConfig(level=args.log_level, stream=sys.stderr,
                         format="%(asctime)s %(levelname)s %(name)s: %(message)s")
     loop = spin_loop(spin_seconds(args))
-    task = loop.create_task(_main(args))
+    shutdown = Shutdown()
+    task = loop.create_task(_main(args, shutdown))
+
+    def on_signal(sig: signal.Signals) -> None:
+        if shutdown.stop.is_set():  # a second signal while shutting down: go now
+            print(f"drone={args.drone_id} event=stopped reason=second_signal signal={sig.name}", flush=True)
+            os._exit(128 + sig.value)
+        print(f"drone={args.drone_id} event=signal signal={sig.name}", flush=True)
+        shutdown.signal_name = sig.name
+        shutdown.stop.set()
+        if not shutdown.supervised:
+            task.cancel()  # still starting: nothing to hand back
+
     for sig in (signal.SIGINT, signal.SIGTERM):
         with contextlib.suppress(NotImplementedError):
-            loop.add_signal_handler(sig, task.cancel)
+            loop.add_signal_handler(sig, on_signal, sig)
     try:
         return loop.run_until_complete(task)
     except asyncio.CancelledError:
         print(f"drone={args.drone_id} event=stopped reason=signal", flush=True)
-        return 130
-    except (ScenarioError, EndpointError, SigningKeyError, KeyError) as err:
+        return 0
+    except (ScenarioError, EndpointError, SigningKeyError, KeyError, ValueError) as err:
         print(f"python -m onboard: error: {err}", file=sys.stderr)
         return 2
-    except (ConnectError, ActionError, LinkError) as err:
+    except (ConnectError, ActionError, LinkError, FleetUnreachableError) as err:
         print(f"drone={args.drone_id} event=failed reason=\"{err}\"", flush=True)
+        return 1
+    except Exception as err:  # a crash of the mission logic: the vehicle was handed back first (daemon)
+        logging.getLogger("onboard").exception("mission crashed")
+        print(f"drone={args.drone_id} event=failed reason=\"{type(err).__name__}: {err}\"", flush=True)
         return 1
     finally:
         loop.close()

@@ -13,10 +13,12 @@ held until the epoch agrees (bounded by ``AGREE_HOLD_S`` of wall time), so alloc
 
 from __future__ import annotations
 
+import asyncio
 import contextlib
 import dataclasses
 import math
 import time
+from collections.abc import Mapping
 from dataclasses import dataclass
 from typing import Any
 
@@ -24,9 +26,11 @@ from onboard.app import RunOptions, gains_for, state_of
 from onboard.baselines import make_controller
 from onboard.certlog import CertificateLog
 from onboard.clbf import Controller, Neighbour
+from onboard.daemon import Supervised, supervise
 from onboard.events import EventLog
+from onboard.field import FleetOptions, FleetUnreachableError, inside_fence, route_fence
 from onboard.fleet import energy_model, gossip_mission, start_position
-from onboard.geometry import Geofence, Sphere
+from onboard.geometry import Sphere
 from onboard.link import VehicleLink
 from onboard.mavtap import open_tap
 from onboard.mission_logic import Phase, ReturnReason, WaypointMission
@@ -35,10 +39,10 @@ from onboard.zenoh_bus import ZenohBus, open_bus
 from skybid.scenario import DroneSpec, Scenario
 
 AGREE_HOLD_S = 2.0  # wall seconds a tick answer may be held for an epoch to agree
-FLEET_WAIT_S = 60.0  # wall seconds to wait for every drone of the mission to appear on the bus
 PROGRESS_PERIOD_S = 0.05  # vehicle seconds between pose/progress reports (20 Hz)
 NEIGHBOUR_STALE_S = 0.5  # wall seconds after which a neighbour pose is not used
-FLOOR_ALT_M = 3.0  # the route is flown above this height over the base (or half the take-off altitude)
+FLEET_POLL_S = 0.05  # wall seconds between looks at the liveliness view while waiting for the fleet
+
 
 
 @dataclass(slots=True)
@@ -57,8 +61,9 @@ def _charge_ah(link: VehicleLink, drone: DroneSpec) -> float:
 
 class FleetRunner:
     def __init__(self, link: VehicleLink, bus: ZenohBus, scenario: Scenario, drone: DroneSpec, options: RunOptions,
-                 log: EventLog) -> None:
+                 log: EventLog, fleet: FleetOptions = FleetOptions()) -> None:
         self.link = link
+        self.fleet = fleet
         self.bus = bus
         self.scenario = scenario
         self.drone = drone
@@ -76,11 +81,11 @@ class FleetRunner:
         # 20 Hz poses made the reference jump and the command chatter between its limits (a drone fell in
         # fleet-10x100); the agent barrier rows still keep the separation.
         self.gains = dataclasses.replace(gains, bypass=dataclasses.replace(gains.bypass, agents=False))
-        # A floor barrier while flying the route: other drones' barriers (and obstacles) can push a drone down,
-        # and without a floor row nothing would stop it before the ground (seen in fleet-10x100).
-        floor_m = drone.base_enu_m[2] + min(FLOOR_ALT_M, 0.5 * m.takeoff_alt_m)
-        self.controller: Controller = make_controller(options.controller.value, self.gains,
-                                                      fence=Geofence(drone.base_enu_m, alt_min_m=floor_m))
+        self.fence = route_fence(drone.base_enu_m, m.takeoff_alt_m, fleet.max_alt_m, fleet.fence_radius_m)
+        self.controller: Controller = make_controller(options.controller.value, self.gains, fence=self.fence)
+        self.outside_fence_logged: set[int] = set()
+        self.sorties = 0
+        self.left = False
         self.route_params = RouteParams(cruise_m_s=m.cruise_speed_m_s)
         self.epoch_seen = -1
         self.route_flown: tuple[tuple[float, float, float], ...] = ()
@@ -134,19 +139,74 @@ class FleetRunner:
             route = agreement.result.assignment.route_of(self.drone.drone_id)
         except KeyError:
             route = ()
+        for w in agreement.record.inputs.instance.waypoints:
+            if w.waypoint_id not in self.waypoints:  # announced by the ground bridge or a peer (TaskAnnounce)
+                self.waypoints[w.waypoint_id] = w.pos_enu_m
+                self.logic.add_waypoints({w.waypoint_id: w.pos_enu_m})
+                self.all_ids.add(w.waypoint_id)
         self.logic.assign(tuple(route))
-        self.log("assignment", self.link.state.vehicle_time_s, epoch=agreement.epoch,
-                 route=list(route), fallback=agreement.fallback)
+        t = self.link.state.vehicle_time_s
+        self.log("assignment", t, epoch=agreement.epoch, route=list(route), fallback=agreement.fallback)
+        outside = [w for w in route if w not in self.outside_fence_logged
+                   and not inside_fence(self.fence, self.waypoints[w])]
+        if outside:
+            # The barrier keeps the drone inside; it flies up to the fence and stays there.
+            self.outside_fence_logged.update(outside)
+            self.log("outside_fence", t, waypoints=outside)
         return True
+
+    # -- the fleet ---------------------------------------------------------------------------------------
+    def peers_needed(self) -> int:
+        others = len([d for d in self.scenario.drones if d.drone_id != self.drone.drone_id])
+        return others if self.fleet.require_peers is None else self.fleet.require_peers
+
+    def peers_alive(self) -> list[int]:
+        return sorted(self.bus.core.alive - {self.drone.drone_id})
+
+    async def wait_fleet(self) -> None:
+        """Until enough of the fleet is alive on zenoh; `FleetUnreachable` after ``fleet_timeout_s``."""
+        need = self.peers_needed()
+        deadline = time.monotonic() + self.fleet.fleet_timeout_s
+        while len(self.peers_alive()) < need:
+            if time.monotonic() > deadline:
+                self.log("not_armed", self.link.state.vehicle_time_s, reason="fleet unreachable",
+                         peers=self.peers_alive(), needed=need)
+                raise FleetUnreachableError(f"{len(self.peers_alive())} of the {need} peers needed are reachable")
+            await asyncio.sleep(FLEET_POLL_S)  # the liveliness view changes on zenoh's threads
+
+    def remaining_tasks(self) -> tuple[int, ...]:
+        done = self.fleet_visited()
+        return tuple(w for w in (*self.logic.route, *self.logic.kept) if w not in done)
+
+    async def leave_fleet(self, reason: str) -> None:
+        """Release the remaining tasks and leave the allocation: the others re-bid them at once."""
+        if self.left:
+            return
+        self.left = True
+        s = self.link.state.sample
+        t = self.link.state.vehicle_time_s
+        if s is not None:
+            self.last_report_t = -math.inf  # our visits first, so that nobody flies to them again
+            self.report(s.time_boot_ms / 1000.0, s.pos_enu_m, s.vel_enu_m_s)
+        remaining = self.remaining_tasks()
+        if remaining:
+            self.bus.release(remaining)
+        self.bus.leave()
+        self.log("left_fleet", t, reason=reason, released=list(remaining))
+
+    def report_yielded(self) -> None:
+        s = self.link.state.sample
+        if s is not None:
+            self.report(s.time_boot_ms / 1000.0, s.pos_enu_m, s.vel_enu_m_s)
 
     # -- the mission ------------------------------------------------------------------------------------
     async def run(self) -> dict[str, Any]:
         link, bus, log = self.link, self.bus, self.log
         await link.wait_ready()
         log("ready", link.state.vehicle_time_s)
-        if not await bus.wait_alive({d.drone_id for d in self.scenario.drones}, FLEET_WAIT_S):
-            log("fleet_incomplete", link.state.vehicle_time_s, alive=sorted(bus.core.alive))
-        agreement = await bus.wait_agreed(FLEET_WAIT_S)
+        await self.wait_fleet()
+        log("fleet", link.state.vehicle_time_s, peers=self.peers_alive(), needed=self.peers_needed())
+        agreement = await bus.wait_agreed(self.fleet.fleet_timeout_s)
         if agreement is None:
             raise RuntimeError("no agreed assignment")
         self.take_agreement()
@@ -164,6 +224,9 @@ class FleetRunner:
             if self.certs is not None:
                 self.certs.close()
         log("finished", link.state.vehicle_time_s, visited=self.logic.visited)
+        return self.summary()
+
+    def summary(self) -> dict[str, Any]:
         return {"visited": self.logic.visited, "returns": [
             {"t_s": t, "charge_ah": q, "reason": r.value} for t, q, r in self.logic.returns],
             "visits": self.visit_log, "soc": self.soc_log, "return_positions": self.return_positions}
@@ -196,6 +259,13 @@ class FleetRunner:
 
     async def sortie(self) -> None:
         link, log = self.link, self.log
+        # Never arm unless the vehicle reports healthy and (before the first take-off) the fleet is reachable;
+        # later sorties go ahead without peers, which may have finished their part and left.
+        if not link.state.ready:
+            await link.wait_ready()
+        if self.sorties == 0:
+            await self.wait_fleet()
+        self.sorties += 1
         await link.arm()
         await link.takeoff(self.scenario.mission.takeoff_alt_m)
         log("takeoff_done", link.state.vehicle_time_s)
@@ -270,11 +340,21 @@ class FleetRunner:
 
 
 async def run_fleet_mission(link: VehicleLink, scenario: Scenario, drone: DroneSpec, options: RunOptions,
-                            log: EventLog, zenoh_config: Any, mission_id: str) -> dict[str, Any]:
+                            log: EventLog, zenoh_config: Any, mission_id: str, fleet: FleetOptions = FleetOptions(),
+                            stop: asyncio.Event | None = None,
+                            bus_options: Mapping[str, Any] | None = None) -> tuple[dict[str, Any], Supervised]:
+    """Fly the mission under `onboard.daemon.supervise` (stop, crash and takeover handling). ``bus_options``:
+    extra keyword arguments of `open_bus` (injected faults, `skybid run --inject-faults`)."""
     mission = gossip_mission(scenario, mission_id)
-    async with open_bus(mission, drone.drone_id, zenoh_config) as bus, \
+    async with open_bus(mission, drone.drone_id, zenoh_config, **(bus_options or {})) as bus, \
             open_tap(link, bus.session, mission_id, drone.drone_id):  # the vehicle's MAVLink for the bridge
-        runner = FleetRunner(link, bus, scenario, drone, options, log)
-        result = await runner.run()
+        runner = FleetRunner(link, bus, scenario, drone, options, log, fleet)
+        try:
+            outcome = await supervise(runner.run(), link, runner, stop or asyncio.Event(), fleet.on_exit, log)
+        finally:
+            if runner.certs is not None:
+                runner.certs.close()
+        result = runner.summary()
         result["consensus"] = bus.stats.as_dict() | {"epochs": bus.core.epoch + 1}
-        return result
+        result["outcome"] = outcome.outcome.value
+        return result, outcome
