@@ -24,6 +24,7 @@ import asyncio
 import contextlib
 import json
 import logging
+import os
 import time
 from collections import deque
 from collections.abc import Mapping, Sequence
@@ -137,7 +138,7 @@ class Bridge:
                        for link in self.links],
                "per_drone": {str(d): list(b) if (b := getattr(link, "bound", None)) else None
                              for d, link in self._per_drone.items()},
-               "sysid": self.fleet.sysid, "compid": self.fleet.compid}
+               "sysid": self.fleet.sysid, "compid": self.fleet.compid, "pid": os.getpid()}
         tmp = path.with_suffix(path.suffix + ".tmp")
         tmp.write_text(json.dumps(doc, indent=2))
         tmp.replace(path)

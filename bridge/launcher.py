@@ -381,6 +381,9 @@ def _assignment_and_objective_plots(scenario: Scenario, out: Path, by_drone: dic
                                     obstacles: list[tuple[metrics.Vec3, float]], onboard: dict[int, dict[str, Any]],
                                     t0: float, drone_events: list[dict[str, Any]]) -> None:
     wp = {w.waypoint_id: w.pos_enu_m for w in scenario.mission.waypoints}
+    for doc in onboard.values():  # waypoints a ground station added through the bridge: where they were visited
+        for v in doc.get("visits", []):
+            wp.setdefault(int(v["id"]), tuple(v["position"]))
     first_routes: dict[int, list[int]] = {}
     for e in drone_events:  # already read by collect(), in each drone's file order
         if e.get("event") == "assignment" and e.get("drone") not in first_routes:

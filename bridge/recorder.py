@@ -4,7 +4,8 @@ base, plus a JSON-lines log of the fleet's events.
 The ``.tlog`` is pymavlink's format (what MAVProxy and QGroundControl write and ``mavlogdump.py`` reads): for
 each frame an 8-byte big-endian timestamp in microseconds since the Unix epoch, then the frame exactly as
 it travelled (signatures included). Frames are stamped when the bridge received them, so traffic of all
-vehicles, targeted and broadcast, and of every ground station interleaves on the bridge's clock. Fleet
+vehicles, targeted and broadcast, and of every ground station interleaves on the bridge's clock (stamps
+never decrease). Fleet
 events are in the log twice: as the fleet system's STATUSTEXT frames, and in ``<tlog>.events.jsonl``
 (``{"t": unix_s, "kind": ..., "text": ..., "drone": ..., ...}``) for tools that do not read MAVLink.
 """
@@ -32,9 +33,14 @@ class Recorder:
         self._events: IO[str] = open(self.events_path, "a")  # noqa: SIM115
         self._last_flush = time.monotonic()
         self.frames = 0
+        self._last_us = 0
 
     def frame(self, unix_s: float, frame: bytes) -> None:
-        self._tlog.write(_STAMP.pack(int(unix_s * 1e6)) + frame)
+        # Stamps come from two threads (zenoh's for vehicles, the loop's for ground stations): never let the
+        # file go back in time by the few microseconds between them.
+        stamp_us = max(int(unix_s * 1e6), self._last_us)
+        self._last_us = stamp_us
+        self._tlog.write(_STAMP.pack(stamp_us) + frame)
         self.frames += 1
         self._maybe_flush()
 

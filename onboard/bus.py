@@ -33,9 +33,10 @@ Messages (topic → type):
 
 **MAVLink through the mesh** (:class:`MavTopic`, keys from :func:`mav_key`): ``skybid/<mission>/<drone>/@mav/up``
 carries the drone's vehicle's MAVLink frames exactly as received (signed frames stay signed), several
-concatenated per sample; ``.../@mav/down`` carries frames a ground station sends to that vehicle. ``@mav`` is a
-zenoh *verbatim* chunk: no wildcard matches it, so the drones' ``skybid/<mission>/**`` gossip subscriber never
-receives MAVLink traffic; only subscribers that name ``@mav`` do (the bridge, ``skybid status``).
+concatenated per sample; ``skybid/<mission>/ground/@mav/down/<drone>`` carries frames a ground station sends to
+that vehicle. Each key lies under the node that publishes it, as for gossip. ``@mav`` is a zenoh *verbatim*
+chunk: no wildcard matches it, so the drones' ``skybid/<mission>/**`` gossip subscriber never receives MAVLink
+traffic; only subscribers that name ``@mav`` do (the bridge, ``skybid status``, a drone's own ``down`` key).
 """
 
 from __future__ import annotations
@@ -377,41 +378,49 @@ def mission_pattern(mission: str) -> str:
 
 
 class MavTopic(enum.Enum):
-    """Raw MAVLink between a drone's vehicle and the ground, under ``skybid/<mission>/<drone>/@mav/``."""
+    """Raw MAVLink between a drone's vehicle and the ground (see the module docstring for the keys)."""
 
-    UP = "up"  # vehicle -> ground: frames as received from the autopilot
-    DOWN = "down"  # ground -> vehicle: frames to forward to the autopilot
+    UP = "up"  # vehicle -> ground: frames as received from the autopilot, under the drone's node
+    DOWN = "down"  # ground -> vehicle: frames to forward to the autopilot, under the ground node
 
 
 _MAV_CHUNK = "@mav"
 
 
 def mav_key(mission: str, drone_id: int, topic: MavTopic) -> str:
-    """The key ``skybid/<mission>/<drone>/@mav/<up|down>``."""
+    """``skybid/<mission>/<drone>/@mav/up`` or ``skybid/<mission>/ground/@mav/down/<drone>``."""
     if isinstance(drone_id, bool) or not isinstance(drone_id, int) or drone_id == 0:
         raise ValueError("MAVLink topics belong to a drone (sysid 1..), not to the broadcast id or the ground")
-    return f"{KEY_PREFIX}/{validate_mission_id(mission)}/{_node_segment(drone_id)}/{_MAV_CHUNK}/{topic.value}"
+    m, node = validate_mission_id(mission), _node_segment(drone_id)
+    if topic is MavTopic.UP:
+        return f"{KEY_PREFIX}/{m}/{node}/{_MAV_CHUNK}/{topic.value}"
+    return f"{KEY_PREFIX}/{m}/{GROUND}/{_MAV_CHUNK}/{topic.value}/{node}"
 
 
 def mav_pattern(mission: str, topic: MavTopic) -> str:
-    """Key expression matching ``topic`` of every drone: ``skybid/<mission>/*/@mav/<topic>``."""
-    return f"{KEY_PREFIX}/{validate_mission_id(mission)}/*/{_MAV_CHUNK}/{topic.value}"
+    """Key expression matching ``topic`` of every drone."""
+    m = validate_mission_id(mission)
+    if topic is MavTopic.UP:
+        return f"{KEY_PREFIX}/{m}/*/{_MAV_CHUNK}/{topic.value}"
+    return f"{KEY_PREFIX}/{m}/{GROUND}/{_MAV_CHUNK}/{topic.value}/*"
 
 
 def parse_mav_key(key_expr: str, mission: str) -> tuple[int, MavTopic]:
     """Split a received MAVLink key into ``(drone_id, topic)``; BusProtocolError if it is not one."""
     parts = key_expr.split("/")
-    if len(parts) != 5 or parts[0] != KEY_PREFIX or parts[3] != _MAV_CHUNK:
-        raise BusProtocolError(f"key {key_expr!r}: expected {KEY_PREFIX}/<mission>/<drone>/{_MAV_CHUNK}/<topic>")
+    if len(parts) == 5 and parts[0] == KEY_PREFIX and parts[3] == _MAV_CHUNK and parts[4] == MavTopic.UP.value:
+        topic, segment = MavTopic.UP, parts[2]
+    elif (len(parts) == 6 and parts[0] == KEY_PREFIX and parts[2] == GROUND and parts[3] == _MAV_CHUNK
+          and parts[4] == MavTopic.DOWN.value):
+        topic, segment = MavTopic.DOWN, parts[5]
+    else:
+        raise BusProtocolError(f"key {key_expr!r}: expected {KEY_PREFIX}/<mission>/<drone>/{_MAV_CHUNK}/up or "
+                               f"{KEY_PREFIX}/<mission>/{GROUND}/{_MAV_CHUNK}/down/<drone>")
     if parts[1] != mission:
         raise BusProtocolError(f"key {key_expr!r}: foreign mission {parts[1]!r} (this is {mission!r})")
-    if not _DRONE_SEGMENT_RE.fullmatch(parts[2]) or not 0 < int(parts[2]) <= _U31_MAX:
+    if not _DRONE_SEGMENT_RE.fullmatch(segment) or not 0 < int(segment) <= _U31_MAX:
         raise BusProtocolError(f"key {key_expr!r}: node must be a drone id")
-    try:
-        topic = MavTopic(parts[4])
-    except ValueError:
-        raise BusProtocolError(f"key {key_expr!r}: unknown MAVLink topic {parts[4]!r}") from None
-    return int(parts[2]), topic
+    return int(segment), topic
 
 
 def parse_key(key_expr: str, mission: str) -> tuple[NodeId, Topic]:
