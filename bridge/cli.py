@@ -8,9 +8,13 @@ from __future__ import annotations
 import argparse
 import asyncio
 import json
+import signal
 import sys
+from collections.abc import Coroutine
 from pathlib import Path
-from typing import Any
+from typing import Any, TypeVar
+
+T = TypeVar("T")
 
 
 def _vehicle(text: str) -> tuple[int, str]:
@@ -76,12 +80,24 @@ def _cmd_run(args: argparse.Namespace) -> int:
                      rebid=not args.no_rebid, signing=not args.no_signing, bridge=args.bridge,
                      bridge_args=tuple(args.bridge_arg))
     try:
-        result = asyncio.run(run(req))
+        result = asyncio.run(_cancel_on_sigterm(run(req)))
     except ScenarioError as err:
         print(f"skybid run: error: {err}", file=sys.stderr)
         return 2
+    except asyncio.CancelledError:
+        print("skybid run: stopped", file=sys.stderr)
+        return 130
     _print_summary(result)
     return 0 if result["completed"] else 1
+
+
+async def _cancel_on_sigterm(coro: Coroutine[Any, Any, T]) -> T:
+    """SIGTERM cancels ``coro``, whose cleanup then stops its child processes (the default action would end us
+    at once and leave them running)."""
+    task = asyncio.current_task()
+    assert task is not None
+    asyncio.get_running_loop().add_signal_handler(signal.SIGTERM, task.cancel)
+    return await coro
 
 
 _SUMMARY_KEYS = ("scenario", "controller", "completed", "convergence_time_s", "tracking_rmse_m",
