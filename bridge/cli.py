@@ -178,11 +178,7 @@ def _cmd_onboard(args: argparse.Namespace) -> int:
         except (ConnectError, EndpointError, LinkError) as err:
             print(f"skybid onboard: error: {err}", file=sys.stderr)
             return 1 if isinstance(err, LinkError) else 2
-    if args.scenario is None:
-        print("skybid onboard: error: flying needs --scenario (the mission file); use --dry-run to check readiness",
-              file=sys.stderr)
-        return 2
-    from onboard import cli as onboard_cli
+    from onboard import cli as onboard_cli  # without --scenario: the roster and tasks come from the fleet
 
     return onboard_cli.run_from_args(args)
 

@@ -36,14 +36,16 @@ from onboard.link import (
 from onboard.link_core import LinkConfig
 from skybid.endpoints import EndpointError
 from skybid.flavors import Flavor
-from skybid.scenario import ControllerKind, MissionKind, Scenario, ScenarioError, load_scenario
+from skybid.scenario import ControllerKind, MissionKind, MissionSpec, Scenario, ScenarioError, load_scenario
 from skybid.signing import SigningKeyError
 
 AUTO_SPIN_US = 300.0  # busy-poll of the vehicle link when every process of the run has a core (--spin-us auto)
 
 
 def add_arguments(p: argparse.ArgumentParser) -> None:
-    p.add_argument("--scenario", required=True, metavar="NAME|FILE", help="built-in scenario or TOML file")
+    p.add_argument("--scenario", metavar="NAME|FILE",
+                   help="built-in scenario or TOML file (default: none; the fleet roster is exchanged over zenoh and "
+                        "the waypoints come from the fleet, see docs/field.md)")
     p.add_argument("--id", type=int, required=True, dest="drone_id", help="this drone's id (= MAVLink sysid)")
     p.add_argument("--vehicle", required=True, metavar="URL",
                    help="autopilot: udpout://host:port, udpin://host:port, tcp://host:port, serial:///dev/X:baud")
@@ -81,7 +83,26 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
     p.add_argument("--inject-faults", action="store_true",
                    help="apply this drone's share of the scenario's [faults] (gossip loss/latency, partitions, kill); "
                         "skybid run passes it")
+    p.add_argument("--base", type=_vec3, default=None, metavar="X,Y,Z",
+                   help="without --scenario: this drone's base in the fleet frame (ENU m; default: the vehicle's "
+                        "HOME_POSITION in its local frame)")
+    p.add_argument("--battery-capacity-ah", type=_positive, default=2.0, metavar="AH",
+                   help="without --scenario: battery capacity (default 2.0; the charge comes from BATTERY_STATUS)")
+    p.add_argument("--battery-reserve-frac", type=float, default=0.1, metavar="F",
+                   help="without --scenario: charge kept in reserve, fraction of capacity (default 0.1)")
+    p.add_argument("--takeoff-alt-m", type=_positive, default=10.0, metavar="M",
+                   help="without --scenario: take-off and cruise altitude above the base (default 10)")
     p.add_argument("--log-level", default="WARNING", choices=["DEBUG", "INFO", "WARNING", "ERROR"])
+
+
+def _vec3(text: str) -> tuple[float, float, float]:
+    try:
+        x, y, z = (float(v) for v in text.split(","))
+    except ValueError:
+        raise argparse.ArgumentTypeError(f"expected X,Y,Z in metres, got {text!r}") from None
+    if not all(math.isfinite(v) for v in (x, y, z)):
+        raise argparse.ArgumentTypeError(f"expected finite numbers, got {text!r}")
+    return (x, y, z)
 
 
 def _count(text: str) -> int:
@@ -127,6 +148,8 @@ def spin_seconds(args: argparse.Namespace) -> float:
     the process that would do the work."""
     if args.spin_us is not None:
         return float(args.spin_us) * 1e-6
+    if args.scenario is None:
+        return 0.0
     try:
         processes = len(load_scenario(args.scenario).drones) + 1
     except (ScenarioError, OSError):
@@ -160,7 +183,73 @@ def fleet_options(args: argparse.Namespace) -> FleetOptions:
                         max_alt_m=args.max_alt_m, fence_radius_m=args.fence_radius_m, on_exit=ExitAction(args.on_exit))
 
 
+def _zenoh_config(args: argparse.Namespace) -> Any:
+    from onboard.zenoh_config import load_config, loopback_config
+
+    return (load_config(args.zenoh) if args.zenoh else
+            loopback_config(listen_port=args.zenoh_listen,
+                            connect=[int(c) if c.isdigit() else c for c in args.zenoh_connect]))
+
+
+async def _main_roster(args: argparse.Namespace, shutdown: Shutdown) -> int:
+    """Fly without a scenario file: base from HOME_POSITION (or --base), the fleet from the roster exchanged
+    over zenoh, the waypoints from the fleet (TaskAnnounce)."""
+    from onboard.fleet_app import run_fleet_mission
+    from onboard.roster import RosterEntry, exchange, roster_scenario
+
+    if not 0 <= args.battery_reserve_frac < 1:
+        raise ValueError(f"--battery-reserve-frac must be in [0, 1), got {args.battery_reserve_frac}")
+    if args.out is not None:
+        args.out.mkdir(parents=True, exist_ok=True)
+    log = EventLog(args.drone_id, args.out / "events.jsonl" if args.out else None)
+    controller = ControllerKind(args.controller) if args.controller else ControllerKind.CLBF
+    options = RunOptions(controller, args.out, bypass=not args.no_bypass)
+    signing = signing_from_key_file(args.signing_key) if args.signing_key else None
+    config = LinkConfig(vehicle_sysid=args.drone_id, flavor=Flavor(args.flavor) if args.flavor else None,
+                        signing=signing)
+    fleet = fleet_options(args)
+    mission_id = args.mission or "skybid"
+    mission_spec = MissionSpec(takeoff_alt_m=args.takeoff_alt_m, rebid=not args.no_rebid, controller=controller)
+    try:
+        async with open_link(args.vehicle, config) as link:
+            log("connected", link.state.vehicle_time_s, flavor=link.flavor.value if link.flavor else "?")
+            await link.wait_ready()  # HOME_POSITION, battery and a healthy vehicle before anything else
+            state = link.state
+            assert state.home is not None
+            base = args.base if args.base is not None else state.home.pos_enu_m
+            soc = state.battery.soc_frac if state.battery is not None and state.battery.soc_frac is not None else 1.0
+            route_fence(base, args.takeoff_alt_m, fleet.max_alt_m, fleet.fence_radius_m)  # check the options
+            me = RosterEntry(args.drone_id, base, args.battery_capacity_ah, args.battery_reserve_frac, soc)
+            log("base", state.vehicle_time_s, base_enu_m=list(base), source="option" if args.base else "home",
+                soc=round(soc, 3))
+            need = 1 if fleet.require_peers is None else fleet.require_peers
+            zcfg = _zenoh_config(args)
+            shutdown.supervised = True
+            # The roster session closes before the bus opens (a loopback seed drone listens on one port).
+            async with exchange(zcfg, mission_id, me, need, fleet.fleet_timeout_s) as roster:
+                entries = list(roster.entries.values())
+            peers = roster.peers(args.drone_id)
+            log("roster", link.state.vehicle_time_s, drones=sorted(roster.entries), malformed=roster.malformed)
+            if len(peers) < need:
+                log("not_armed", link.state.vehicle_time_s, reason="fleet unreachable", peers=peers, needed=need)
+                raise FleetUnreachableError(f"{len(peers)} of the {need} peers needed are reachable")
+            scenario = roster_scenario(mission_id, entries, mission_spec)
+            drone = scenario.drone(args.drone_id)
+            summary, done = await run_fleet_mission(link, scenario, drone, options, log, zcfg, mission_id,
+                                                    fleet, shutdown.stop)
+            if done.outcome is not Outcome.COMPLETED:
+                log("stopped", link.state.vehicle_time_s, reason=done.outcome.value,
+                    **({"signal": shutdown.signal_name} if shutdown.signal_name else {}))
+    finally:
+        log.close()
+    if args.out is not None:
+        write_json(args.out / "onboard.json", {**summary, "controller": controller.value})
+    return 0
+
+
 async def _main(args: argparse.Namespace, shutdown: Shutdown) -> int:
+    if args.scenario is None:
+        return await _main_roster(args, shutdown)
     scenario = load_scenario(args.scenario)
     if args.no_rebid:
         scenario = scenario.with_mission(rebid=False)
@@ -188,11 +277,8 @@ async def _main(args: argparse.Namespace, shutdown: Shutdown) -> int:
                 outcome = done.outcome
             else:
                 from onboard.fleet_app import run_fleet_mission
-                from onboard.zenoh_config import load_config, loopback_config
 
-                zcfg = (load_config(args.zenoh) if args.zenoh else
-                        loopback_config(listen_port=args.zenoh_listen,
-                                        connect=[int(c) if c.isdigit() else c for c in args.zenoh_connect]))
+                zcfg = _zenoh_config(args)
                 bus_options = fault_bus_options(scenario, args) if args.inject_faults else {}
                 summary, done = await run_fleet_mission(link, scenario, drone, options, log, zcfg,
                                                         args.mission or scenario.name, fleet, shutdown.stop,

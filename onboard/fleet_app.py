@@ -239,7 +239,7 @@ class FleetRunner:
                 self.link.send_position(sample, sample.pos_enu_m)
                 self.report(sample.time_boot_ms / 1000.0, sample.pos_enu_m, sample.vel_enu_m_s)
                 self.take_agreement()
-                if self.all_ids <= self.fleet_visited():
+                if self.all_ids and self.all_ids <= self.fleet_visited():  # (no tasks yet: wait for some)
                     self.logic.phase = Phase.FINISHED
                     return False
                 remaining = [w for w in self.logic.route if w not in self.fleet_visited()]

@@ -10,6 +10,7 @@ from __future__ import annotations
 
 import asyncio
 import contextlib
+import json
 import math
 import os
 import shlex
@@ -22,7 +23,11 @@ from dataclasses import dataclass, field
 from typing import Any
 
 import pytest
+import zenoh
 
+from onboard import bus
+from onboard.instance import Waypoint
+from onboard.zenoh_config import loopback_config, to_zenoh
 from skybid.flavors import Flavor, FlightMode, decode_mode
 from skybid.testing import WorldHandle, launch_world, stop_process
 from tests.integration.mavclient import UdpClient
@@ -101,19 +106,19 @@ def ids(text: str) -> list[int]:
 
 
 @contextlib.asynccontextmanager
-async def onboards(world: WorldHandle, scenario: str, drone_ids: list[int], *extra: str,
-                   per_drone: dict[int, list[str]] | None = None) -> AsyncIterator[dict[int, Onboard]]:
+async def onboards(world: WorldHandle, scenario: str | None, drone_ids: list[int], *extra: str,
+                   port: int | None = None, mission: str | None = None) -> AsyncIterator[dict[int, Onboard]]:
     """Start ``skybid onboard`` for each drone (zenoh: the first listens, the others dial it); stop them all."""
-    port = free_port()
-    mission = f"daemon-{os.getpid()}-{port}"
+    port = port or free_port()
+    mission = mission or f"daemon-{os.getpid()}-{port}"
     urls = {v.sysid: v.mavsdk_url for v in world.vehicles}
     out: dict[int, Onboard] = {}
     pumps = []
     try:
         for k, d in enumerate(drone_ids):
             zenoh = ["--zenoh-listen", str(port)] if k == 0 else ["--zenoh-connect", str(port)]
-            args = [sys.executable, "-m", "bridge.cli", "onboard", "--scenario", scenario, "--id", str(d),
-                    "--vehicle", urls[d], "--mission", mission, *zenoh, *extra, *(per_drone or {}).get(d, [])]
+            args = [sys.executable, "-m", "bridge.cli", "onboard", *(["--scenario", scenario] if scenario else []),
+                    "--id", str(d), "--vehicle", urls[d], "--mission", mission, *zenoh, *extra]
             proc = await asyncio.create_subprocess_exec(*args, stdin=asyncio.subprocess.DEVNULL,
                                                         stdout=subprocess.PIPE, stderr=subprocess.STDOUT,
                                                         env={**os.environ, "PYTHONUNBUFFERED": "1"})
@@ -257,3 +262,39 @@ async def test_geofence_holds_the_route_inside_and_sigterm_lands_on_request() ->
         gcs.drain()
         hb = await vehicle_heartbeat(gcs, lambda m: True)
         assert mode_of(hb) is FlightMode.LAND
+
+
+async def test_without_a_scenario_bases_from_home_and_tasks_from_the_fleet() -> None:
+    """No scenario file: each drone's base is its vehicle's HOME_POSITION, the fleet is the roster exchanged over
+    zenoh, and the waypoints arrive as a TaskAnnounce on the bus (here published the way the ground bridge does)."""
+    port = free_port()
+    mission = f"roster-{os.getpid()}-{port}"
+    tasks = bus.TaskAnnounce(1, (Waypoint(11, (8.0, -6.0, 10.0)), Waypoint(12, (8.0, 6.0, 10.0)),
+                                 Waypoint(13, (-6.0, 0.0, 10.0))))
+    async with world() as w, onboards(w, None, [1, 2], port=port, mission=mission) as drones:
+        for d, base in ((1, (0.0, -2.0, 0.0)), (2, (0.0, 2.0, 0.0))):
+            ev = await drones[d].wait("base")
+            assert ev["source"] == "home"
+            assert all(abs(a - b) < 0.05 for a, b in zip(json.loads(ev["base_enu_m"]), base, strict=True)), ev
+            roster = await drones[d].wait("roster")
+            assert json.loads(roster["drones"]) == [1, 2]
+        session = zenoh.open(to_zenoh(loopback_config(connect=[port])))
+        try:
+            key = bus.key(mission, bus.GROUND, bus.Topic.TASKS)
+            async with asyncio.timeout(30.0):
+                # Re-published until taken, as the ground bridge does (a put before a subscriber exists is lost).
+                while not all(d.find("assignment", lambda e: e["route"] != "[]") for d in drones.values()):
+                    session.put(key, bus.encode(tasks))
+                    with contextlib.suppress(TimeoutError):
+                        async with asyncio.timeout(0.5):
+                            await drones[1].changed.wait()
+                    drones[1].changed.clear()
+        except TimeoutError:
+            raise AssertionError("no route from the announced tasks:\n" + drones[1].log() + "\n" + drones[2].log()
+                                 ) from None
+        finally:
+            session.close()  # type: ignore[no-untyped-call]
+        for d in drones.values():
+            assert await d.exit_code(120.0) == 0, d.log()
+        visited = [int(e["waypoint"]) for d in drones.values() for e in d.events if e["event"] == "visited"]
+        assert sorted(visited) == [11, 12, 13]
