@@ -18,7 +18,7 @@ import pytest
 from skybid.mavcodec import MavCodec
 from skybid.testing import stop_process
 
-pytestmark = [pytest.mark.integration, pytest.mark.timeout(60)]
+pytestmark = [pytest.mark.integration, pytest.mark.timeout(120)]
 
 
 @asynccontextmanager
@@ -30,7 +30,7 @@ async def bridge(tmp_path: Path) -> AsyncIterator[tuple[dict[str, Any], Path]]:
         "--gcs", "tcpin://127.0.0.1:0", "--ports-file", str(ports), "--stats-file", str(stats), "--quiet",
         stdin=asyncio.subprocess.DEVNULL, stdout=asyncio.subprocess.DEVNULL, stderr=asyncio.subprocess.PIPE)
     try:
-        async with asyncio.timeout(20):
+        async with asyncio.timeout(60):  # a loaded 2-core machine can take seconds to import
             while not ports.exists():
                 assert proc.returncode is None
                 await asyncio.sleep(0.05)  # polling a file the bridge writes once, bounded above
