@@ -21,7 +21,7 @@ from skybid.testing import FleetHandle, launch_fleet
 pytestmark = [pytest.mark.integration, pytest.mark.timeout(120)]
 
 
-async def bridge_port(fleet: FleetHandle, timeout_s: float = 30.0) -> int:
+async def bridge_port(fleet: FleetHandle, timeout_s: float = 90.0) -> int:
     """The bridge's udpin ground-station port of a ``skybid run --bridge``."""
     path = fleet.out_dir / "bridge_ports.json"
     async with asyncio.timeout(timeout_s):

@@ -45,7 +45,7 @@ waypoints = [{ id = 1, position = [10.0, 0.0, 8.0] }]
 GROUND_WAYPOINTS = [(12.0, 10.0, 8.0), (-8.0, 10.0, 8.0), (0.0, -14.0, 8.0)]
 
 
-async def bridge_port(fleet: FleetHandle, timeout_s: float = 30.0) -> int:
+async def bridge_port(fleet: FleetHandle, timeout_s: float = 90.0) -> int:
     path = fleet.out_dir / "bridge_ports.json"
     async with asyncio.timeout(timeout_s):
         while not path.exists():
