@@ -306,11 +306,22 @@ class StateMessage:
     hashes: tuple[tuple[int, str], ...] = ()
 
 
-@dataclass(frozen=True, slots=True)
+@dataclass(frozen=True, slots=True, eq=False)
 class Publish:
-    """Output: publish this message to the neighbours (and keep re-publishing the latest periodically)."""
+    """Output: the node learnt or decided something; publish its state to the neighbours (and keep
+    re-publishing the latest periodically).
 
-    message: StateMessage
+    :attr:`message` is built when read (the node's :meth:`~AllocationNode.state_message` at that moment,
+    never older than this output): adapters that coalesce publishes and send the latest state once per
+    batch do not pay for a full state per output. Facts only accumulate (a closed round's award stands
+    for its bids), so a later state tells a peer everything an earlier one did.
+    """
+
+    node: AllocationNode = field(repr=False)
+
+    @property
+    def message(self) -> StateMessage:
+        return self.node.state_message()
 
 
 @dataclass(frozen=True, slots=True)
@@ -1403,7 +1414,7 @@ class AllocationNode:
             changed = True
             outputs.append(AllocationDone(self._result))
         if changed:
-            outputs.insert(0, Publish(self.state_message()))
+            outputs.insert(0, Publish(self))
         if self._result is not None and not self._verdict_sent and set(self._hashes) >= set(problem.drone_ids):
             self._verdict_sent = True
             if len(set(self._hashes.values())) == 1:

@@ -15,6 +15,9 @@ wall-clock affair even when the vehicle runs lockstep).
   :func:`~onboard.bus.record_digest`. Records are gossiped on the ``epoch`` topic when adopted, when a
   peer is seen on a worse record, and every ``record_resend_s``; a drone adopts any better record it sees
   (and its buffered gossip for it). All drones therefore end on the same record, whatever the order.
+  Records with the same inputs (concurrent proposals of one view differ only in the proposer) share one
+  auction replica: the hashes can agree before the records do, so an agreement is re-announced
+  (:class:`Agreed` again) on every better record adopted later.
 * **When a new epoch starts** (allocation.md §5.4). A drone proposes epoch ``e + 1`` when its view of the
   current epoch ``e`` is out of date:
 
@@ -314,7 +317,11 @@ class Agreement:
 
 @dataclass(frozen=True, slots=True)
 class Agreed:
-    """Output: fly ``agreement`` (emitted once per epoch, or again to confirm a fallback)."""
+    """Output: fly ``agreement``.
+
+    Emitted once per epoch; again to confirm a fallback, and again when a better record with the same
+    inputs (same assignment) replaces the one agreed on: the latest ``Agreed`` names the adopted record.
+    """
 
     agreement: Agreement
 
@@ -755,7 +762,14 @@ class GossipNode:
         if not self._started:
             return []
         if node is not None and node is self._node:
-            return self._publish_record(now, force=True)  # same inputs: keep the replica, only metadata changed
+            # Same inputs (e.g. concurrent proposals of one view, differing only in the proposer): keep the
+            # replica. An agreement reached on the superseded record is re-announced on the adopted one, so
+            # that every member ends flying the same record, not merely the same hash (issue #4).
+            out = self._publish_record(now, force=True)
+            if self._agreement is not None:
+                self._agreement = replace(self._agreement, record=record)
+                out.append(Agreed(self._agreement))
+            return out
         self._node, self._node_digest = None, None
         out = self._enter(now, node)
         return out + self._maybe_propose(now)

@@ -161,11 +161,10 @@ async def test_killing_a_drone_reauctions_its_waypoints(tmp_path: Path) -> None:
 
 
 @integration
-@pytest.mark.slow
 @pytest.mark.timeout(180)
 async def test_killing_a_drone_reauctions_its_waypoints_under_loss(tmp_path: Path) -> None:
-    # Known issue (session 1): at 20 % injected loss the survivors' membership epoch sometimes never agrees
-    # (about 1 run in 3 on a loaded 2-core VM); kept out of the default suite until it is fixed.
+    # Issue #4: both survivors propose epoch 1 (records differing only in the proposer); under loss their
+    # hashes agreed before the records crossed, and the agreement kept naming the superseded record.
     await _kill_and_reauction(tmp_path, loss=0.2)
 
 

@@ -76,6 +76,7 @@ class Net:
         self.outputs: dict[int, list[GossipOutput]] = {}
         self.published = 0
         self.blocked: set[tuple[int, int]] = set()  # (src, dst) links that drop everything
+        self.link_loss: dict[tuple[int | str, int], float] = {}  # (src, dst) loss overriding p_drop
         self.drop_if: Callable[[int | str, bus.BusMessage], bool] = lambda src, msg: False
         self.log: list[tuple[float, int | str, Topic]] = []  # every publish
         self.incarnation = 0
@@ -149,7 +150,7 @@ class Net:
             if (src, dst) in self.blocked:
                 continue
             for _ in range(2 if self.rnd.random() < self.p_dup else 1):
-                if self.rnd.random() < self.p_drop:
+                if self.rnd.random() < self.link_loss.get((src, dst), self.p_drop):
                     continue
                 self.seq += 1
                 heapq.heappush(self.queue, (self.now + self.rnd.uniform(*self.latency), self.seq, dst, k, payload))
@@ -210,7 +211,10 @@ class Net:
                 return False
             if members is not None and any(a is not None and a.record.members != tuple(members) for a in agreements):
                 return False
-            return len({bus.record_digest(self.nodes[i].record) for i in chosen}) == 1
+            # One record everywhere: the one each drone holds and the one its agreement names (issue #4).
+            records = {bus.record_digest(self.nodes[i].record) for i in chosen}
+            records.update(bus.record_digest(a.record) for a in agreements if a is not None)
+            return len(records) == 1
 
         return check
 
@@ -238,10 +242,11 @@ def check_agreement(net: Net, ids: Sequence[int] | None = None) -> Agreement:
     agreements = [net.nodes[i].agreement for i in chosen]
     first = agreements[0]
     assert first is not None
-    for a in agreements:
+    for i, a in zip(chosen, agreements, strict=True):
         assert a is not None and not a.fallback
         assert a.result.assignment == first.result.assignment
         assert a.result.assignment_hash == first.result.assignment_hash
+        assert bus.record_digest(a.record) == bus.record_digest(first.record) == bus.record_digest(net.nodes[i].record)
     reference = centralised_replay(first.record.inputs)
     assert first.result.assignment_hash == reference.assignment_hash
     assert first.result.assignment == reference.assignment
@@ -426,6 +431,127 @@ def test_concurrent_proposals_converge_on_the_lowest_digest() -> None:
     net.run_until(net.agreed(members=(1, 3, 4)))
     a = check_agreement(net)
     assert a.epoch == 1 and bus.record_digest(a.record) == bus.record_digest(winner)
+
+
+def test_survivors_that_agree_before_their_concurrent_records_meet_end_on_one_record() -> None:
+    # Issue #4. When drone 2 dies, drones 1 and 3 both propose epoch 1 from the same view: the two records
+    # differ only in the proposer (same inputs, one shared replica). Under loss the assignment hashes can
+    # agree before either record crosses; each drone then flew its own record, and adopting the winning
+    # record later did not re-announce the agreement: their Agreed named different records for ever.
+    inst = inst_of(3, 10, 21)
+    net = make_net(inst, seed=21)
+    net.start_all()
+    net.run_until(net.agreed())
+    net.drop_if = lambda src, msg: src in (1, 3) and isinstance(msg, EpochRecord)  # only the records get lost
+    net.kill(2)
+    proposals = {d: net.nodes[d].record for d in (1, 3)}
+    assert {r.proposer for r in proposals.values()} == {1, 3}
+    assert len({inputs_digest(r.inputs) for r in proposals.values()}) == 1
+    net.run_until(lambda: all((a := net.nodes[d].agreement) is not None and a.epoch == 1 for d in (1, 3)))
+    agreed = {d: net.nodes[d].agreement for d in (1, 3)}
+    assert len({a.result.assignment_hash for a in agreed.values() if a is not None}) == 1
+    assert len({bus.record_digest(a.record) for a in agreed.values() if a is not None}) == 2
+    net.drop_if = lambda src, msg: False  # the records cross (adoption or periodic re-publish)
+    net.run_until(net.agreed(members=(1, 3)))
+    a = check_agreement(net)
+    winner = min(proposals.values(), key=bus.record_digest)
+    assert bus.record_digest(a.record) == bus.record_digest(winner)
+    for d in (1, 3):  # the latest Agreed each drone emitted names the winner (what the app and tests read)
+        last = net.of(d, Agreed)[-1].agreement
+        assert bus.record_digest(last.record) == bus.record_digest(winner) and not last.fallback
+        assert last.result.assignment_hash == a.result.assignment_hash
+
+
+@pytest.mark.parametrize(("seed", "p_drop"), [(15, 0.2), (1, 0.5), (6, 0.5)])
+def test_a_killed_members_epoch_agrees_on_one_record_under_seeded_loss(seed: int, p_drop: float) -> None:
+    # The same bug from i.i.d. loss alone (these seeds hit it before the fix), like the zenoh test.
+    inst = inst_of(3, 10, 21)
+    net = make_net(inst, seed=seed, p_drop=p_drop)
+    net.start_all()
+    net.run_until(net.agreed())
+    net.kill(2)
+    net.run_until(net.agreed(members=(1, 3)), max_time=30.0)
+    a = check_agreement(net)
+    assert a.epoch == 1 and a.record.reason is EpochReason.MEMBERSHIP
+    for d in (1, 3):
+        assert bus.record_digest(net.of(d, Agreed)[-1].agreement.record) == bus.record_digest(a.record)
+
+
+def _loss_pattern(net: Net, n: int, pattern: str, rnd: random.Random) -> None:
+    """Uniform loss, or a per directed link loss drawn from 0 to 70 % (asymmetric links)."""
+    if pattern == "mixed":
+        ids = range(1, n + 1)
+        net.link_loss = {(a, b): rnd.choice([0.0, 0.2, 0.5, 0.7]) for a in ids for b in ids if a != b}
+    else:
+        net.p_drop = {"20%": 0.2, "50%": 0.5}[pattern]
+
+
+@settings(max_examples=40, deadline=None, suppress_health_check=[HealthCheck.too_slow])
+@given(
+    seed=st.integers(0, 10_000),
+    n=st.integers(2, 4),
+    m=st.integers(2, 7),
+    scenario=st.sampled_from(["kill", "late-join", "release-leave-rejoin"]),
+    pattern=st.sampled_from(["20%", "50%", "mixed"]),
+    p_dup=st.sampled_from([0.0, 0.3]),
+    spread=st.sampled_from([(0.0005, 0.003), (0.0001, 0.02)]),
+    wait=st.booleans(),
+)
+def test_membership_changes_under_random_loss_end_on_one_record_and_the_centralised_replay(
+    seed: int,
+    n: int,
+    m: int,
+    scenario: str,
+    pattern: str,
+    p_dup: float,
+    spread: tuple[float, float],
+    wait: bool,
+) -> None:
+    """Every live member ends agreed (no fallback) on the same record, with the hash of its centralised replay.
+
+    ``wait``: let the fleet agree between the membership events (else they overlap running epochs).
+    """
+    rnd = random.Random(seed)
+    inst = random_instance(np.random.default_rng(seed), n, m)
+    net = make_net(inst, seed=seed, p_dup=p_dup)
+    net.latency = spread
+    _loss_pattern(net, n, pattern, rnd)
+    everyone = tuple(range(1, n + 1))
+    j = rnd.choice(everyone)
+    others = tuple(d for d in everyone if d != j)
+    if scenario == "late-join":
+        for d in everyone:
+            net.spawn(d)
+        for d in others:
+            net.up(d)
+        if wait:  # drone j misses the join timeout: the others go on alone first
+            net.run_until(net.agreed(ids=others, members=others), max_time=120.0)
+        else:
+            net.run_for(rnd.uniform(0.0, net.cfg.join_timeout_s))
+        net.up(j)
+        final = everyone
+    else:
+        net.start_all()
+        net.run_until(net.agreed(), max_time=120.0)
+        if scenario == "kill":
+            net.kill(j)
+            final = others
+        else:
+            route = net.nodes[j].agreement.result.assignment.route_of(j)  # type: ignore[union-attr]
+            net.emit(j, net.nodes[j].handle(ReleaseTasks(route[:1]), net.now))
+            if wait:
+                net.run_until(lambda: net.agreed()() and net.nodes[j].epoch >= 1, max_time=120.0)
+            net.emit(j, net.nodes[j].handle(Leave(), net.now))
+            if wait:
+                net.run_until(net.agreed(ids=others, members=others), max_time=120.0)
+            net.emit(j, net.nodes[j].handle(Rejoin(inst.drone(j).base_enu_m), net.now))
+            final = everyone
+    net.run_until(net.agreed(ids=final, members=final), max_time=120.0)
+    a = check_agreement(net, final)
+    assert a.result.assignment_hash == centralised_replay(a.record.inputs).assignment_hash
+    for d in final:
+        assert net.of(d, Disagreed) == []
+        assert bus.record_digest(net.of(d, Agreed)[-1].agreement.record) == bus.record_digest(a.record)
 
 
 def test_better_record_is_a_strict_total_order() -> None:
