@@ -10,6 +10,7 @@ from __future__ import annotations
 import argparse
 import asyncio
 import contextlib
+import dataclasses
 import logging
 import math
 import os
@@ -23,7 +24,7 @@ from typing import Any
 from onboard.app import RunOptions, run_circle, write_json
 from onboard.daemon import Outcome, supervise
 from onboard.events import EventLog
-from onboard.field import ExitAction, FleetOptions, FleetUnreachableError, route_fence
+from onboard.field import ExitAction, FleetOptions, FleetUnreachableError, frame_offset, route_fence
 from onboard.link import (
     ActionError,
     ConnectError,
@@ -36,6 +37,7 @@ from onboard.link import (
 from onboard.link_core import LinkConfig
 from skybid.endpoints import EndpointError
 from skybid.flavors import Flavor
+from skybid.frames import GeoOrigin
 from skybid.scenario import ControllerKind, MissionKind, MissionSpec, Scenario, ScenarioError, load_scenario
 from skybid.signing import SigningKeyError
 
@@ -83,6 +85,10 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
     p.add_argument("--inject-faults", action="store_true",
                    help="apply this drone's share of the scenario's [faults] (gossip loss/latency, partitions, kill); "
                         "skybid run passes it")
+    p.add_argument("--origin", type=_origin, default=None, metavar="LAT,LON,ALT|scenario",
+                   help="geodetic origin of the fleet's ENU frame (scenario: the scenario's world.origin); each "
+                        "vehicle's local frame is translated into it through its HOME_POSITION (default: fly in "
+                        "the vehicle's local frame, which every vehicle of the fleet must then share)")
     p.add_argument("--base", type=_vec3, default=None, metavar="X,Y,Z",
                    help="without --scenario: this drone's base in the fleet frame (ENU m; default: the vehicle's "
                         "HOME_POSITION in its local frame)")
@@ -93,6 +99,33 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
     p.add_argument("--takeoff-alt-m", type=_positive, default=10.0, metavar="M",
                    help="without --scenario: take-off and cruise altitude above the base (default 10)")
     p.add_argument("--log-level", default="WARNING", choices=["DEBUG", "INFO", "WARNING", "ERROR"])
+
+
+def _origin(text: str) -> GeoOrigin | str:
+    if text == "scenario":
+        return text
+    try:
+        lat, lon, alt = (float(v) for v in text.split(","))
+    except ValueError:
+        raise argparse.ArgumentTypeError(f"expected LAT,LON,ALT (degrees, degrees, m AMSL) or 'scenario', "
+                                         f"got {text!r}") from None
+    if not (abs(lat) <= 90 and abs(lon) <= 180 and math.isfinite(alt)):
+        raise argparse.ArgumentTypeError(f"origin out of range: {text!r}")
+    return GeoOrigin(lat, lon, alt)
+
+
+async def with_frame(link: VehicleLink, fleet: FleetOptions, origin: GeoOrigin | None, log: EventLog
+                     ) -> FleetOptions:
+    """``fleet`` with the vehicle-to-fleet frame offset for ``origin`` (none: the vehicle's own frame)."""
+    if origin is None:
+        return fleet
+    await link.wait_ready()  # HOME_POSITION
+    home = link.state.home
+    assert home is not None
+    offset = frame_offset(origin, home.lat_deg, home.lon_deg, home.alt_amsl_m, home.pos_enu_m)
+    log("frame", link.state.vehicle_time_s, origin=f"{origin.lat_deg:.7f},{origin.lon_deg:.7f},{origin.alt_amsl_m:g}",
+        offset_m=[round(v, 3) for v in offset])
+    return dataclasses.replace(fleet, frame_offset_m=offset)
 
 
 def _vec3(text: str) -> tuple[float, float, float]:
@@ -214,9 +247,14 @@ async def _main_roster(args: argparse.Namespace, shutdown: Shutdown) -> int:
         async with open_link(args.vehicle, config) as link:
             log("connected", link.state.vehicle_time_s, flavor=link.flavor.value if link.flavor else "?")
             await link.wait_ready()  # HOME_POSITION, battery and a healthy vehicle before anything else
+            if args.origin == "scenario":
+                raise ValueError("--origin scenario needs --scenario")
+            fleet = await with_frame(link, fleet, args.origin, log)
             state = link.state
             assert state.home is not None
-            base = args.base if args.base is not None else state.home.pos_enu_m
+            off = fleet.frame_offset_m
+            home = state.home.pos_enu_m
+            base = args.base if args.base is not None else (home[0] + off[0], home[1] + off[1], home[2] + off[2])
             soc = state.battery.soc_frac if state.battery is not None and state.battery.soc_frac is not None else 1.0
             route_fence(base, args.takeoff_alt_m, fleet.max_alt_m, fleet.fence_radius_m)  # check the options
             me = RosterEntry(args.drone_id, base, args.battery_capacity_ah, args.battery_reserve_frac, soc)
@@ -270,6 +308,7 @@ async def _main(args: argparse.Namespace, shutdown: Shutdown) -> int:
             log("connected", link.state.vehicle_time_s, flavor=link.flavor.value if link.flavor else "?")
             kill_task = start_kill(scenario, args, link, log) if args.inject_faults else None  # noqa: F841
             shutdown.supervised = True
+            fleet = await with_frame(link, fleet, scenario.origin if args.origin == "scenario" else args.origin, log)
             if scenario.mission.kind is MissionKind.CIRCLE:
                 done = await supervise(run_circle(link, scenario, drone, options, log), link, None, shutdown.stop,
                                        fleet.on_exit, log)

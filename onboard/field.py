@@ -11,6 +11,7 @@ from dataclasses import dataclass
 
 from onboard.geometry import Geofence, Vec3
 from skybid.flavors import Flavor, FlightMode
+from skybid.frames import GeoOrigin
 
 FLEET_WAIT_S = 60.0  # wall seconds to wait for the fleet to appear on the bus before giving up (never arming)
 FLOOR_ALT_M = 3.0  # the route is flown above this height over the base (or half the take-off altitude)
@@ -40,7 +41,8 @@ class FleetOptions:
     (None: every other drone of the mission; 0: fly alone, ``--no-fleet``), within ``fleet_timeout_s`` wall
     seconds. ``max_alt_m`` (above the base) and ``fence_radius_m`` (horizontal, from the base) become
     barrier rows of the controller's geofence while the route is flown. ``on_exit``: what the autopilot is
-    asked to do when the daemon stops or crashes in flight.
+    asked to do when the daemon stops or crashes in flight. ``frame_offset_m``: the vehicle's local frame
+    (LOCAL_POSITION_NED, its EKF origin) translated into the fleet's (`frame_offset`).
     """
 
     require_peers: int | None = None
@@ -48,6 +50,7 @@ class FleetOptions:
     max_alt_m: float | None = None
     fence_radius_m: float | None = None
     on_exit: ExitAction = ExitAction.HOLD
+    frame_offset_m: Vec3 = (0.0, 0.0, 0.0)  # fleet frame = vehicle frame + this (`frame_offset`)
 
 
 class FleetUnreachableError(RuntimeError):
@@ -78,3 +81,12 @@ def inside_fence(fence: Geofence, p: Vec3) -> bool:
         return False
     r = fence.radius_m
     return r is None or math.hypot(p[0] - fence.base_enu_m[0], p[1] - fence.base_enu_m[1]) <= r
+
+
+def frame_offset(origin: GeoOrigin, home_lat_deg: float, home_lon_deg: float, home_alt_amsl_m: float,
+                 home_local_enu_m: Vec3) -> Vec3:
+    """Fleet frame minus vehicle frame, from one point known in both: the vehicle's HOME_POSITION, geodetic
+    (-> the fleet's ENU frame around ``origin``) and local (its EKF frame). A translation: the two tangent
+    planes' rotation is negligible over a mission's few km (< 1e-3 rad at 5 km)."""
+    fleet = origin.to_enu(home_lat_deg, home_lon_deg, home_alt_amsl_m)
+    return (fleet[0] - home_local_enu_m[0], fleet[1] - home_local_enu_m[1], fleet[2] - home_local_enu_m[2])

@@ -20,7 +20,7 @@ import math
 import time
 from collections.abc import Mapping
 from dataclasses import dataclass
-from typing import Any
+from typing import Any, overload
 
 from onboard.app import RunOptions, gains_for, state_of
 from onboard.baselines import make_controller
@@ -35,6 +35,7 @@ from onboard.link import VehicleLink
 from onboard.mavtap import open_tap
 from onboard.mission_logic import Phase, ReturnReason, WaypointMission
 from onboard.reference import RouteParams, WaypointRoute
+from onboard.telemetry import Sample
 from onboard.zenoh_bus import ZenohBus, open_bus
 from skybid.scenario import DroneSpec, Scenario
 
@@ -96,6 +97,21 @@ class FleetRunner:
         self.awaiting_epoch_after: int | None = None  # set by our own release/leave/rejoin requests
         self.certs = (CertificateLog(options.out_dir / "certificates.csv", len(self.obstacles))
                       if options.out_dir else None)
+
+    # -- frames -----------------------------------------------------------------------------------------
+    @overload
+    def in_fleet_frame(self, sample: Sample) -> Sample: ...
+
+    @overload
+    def in_fleet_frame(self, sample: None) -> None: ...
+
+    def in_fleet_frame(self, sample: Sample | None) -> Sample | None:
+        """A vehicle-frame sample in the fleet's frame (``--origin``: a translation; identity by default)."""
+        off = self.fleet.frame_offset_m
+        if sample is None or off == (0.0, 0.0, 0.0):
+            return sample
+        p = sample.pos_enu_m
+        return dataclasses.replace(sample, pos_enu_m=(p[0] + off[0], p[1] + off[1], p[2] + off[2]))
 
     # -- fleet state ------------------------------------------------------------------------------------
     def fleet_visited(self) -> set[int]:
@@ -183,7 +199,7 @@ class FleetRunner:
         if self.left:
             return
         self.left = True
-        s = self.link.state.sample
+        s = self.in_fleet_frame(self.link.state.sample)
         t = self.link.state.vehicle_time_s
         if s is not None:
             self.last_report_t = -math.inf  # our visits first, so that nobody flies to them again
@@ -195,7 +211,7 @@ class FleetRunner:
         self.log("left_fleet", t, reason=reason, released=list(remaining))
 
     def report_yielded(self) -> None:
-        s = self.link.state.sample
+        s = self.in_fleet_frame(self.link.state.sample)
         if s is not None:
             self.report(s.time_boot_ms / 1000.0, s.pos_enu_m, s.vel_enu_m_s)
 
@@ -234,9 +250,10 @@ class FleetRunner:
     async def wait_for_tasks(self) -> bool:
         """On the ground until an agreed route gives this drone waypoints; False when the mission is over."""
         async with contextlib.aclosing(self.link.samples()) as samples:
-            async for sample in samples:
+            async for raw in samples:
                 await self.hold_for_decisions()
-                self.link.send_position(sample, sample.pos_enu_m)
+                self.link.send_position(raw, raw.pos_enu_m)  # stay here (the vehicle's frame)
+                sample = self.in_fleet_frame(raw)
                 self.report(sample.time_boot_ms / 1000.0, sample.pos_enu_m, sample.vel_enu_m_s)
                 self.take_agreement()
                 if self.all_ids and self.all_ids <= self.fleet_visited():  # (no tasks yet: wait for some)
@@ -273,7 +290,8 @@ class FleetRunner:
         self.logic.took_off()
         self.route_flown = ()
         async with contextlib.aclosing(link.samples()) as samples:
-            async for sample in samples:
+            async for raw in samples:
+                sample = self.in_fleet_frame(raw)  # accelerations are the same in both frames
                 t = sample.time_boot_ms / 1000.0
                 await self.hold_for_decisions()
                 self.take_agreement()
@@ -319,10 +337,11 @@ class FleetRunner:
         log("charging", link.state.vehicle_time_s, soc=round(_charge_ah(link, self.drone)
                                                            / self.drone.battery_capacity_ah, 4))
         async with contextlib.aclosing(link.samples()) as samples:
-            async for sample in samples:
-                t = sample.time_boot_ms / 1000.0
+            async for raw in samples:
+                t = raw.time_boot_ms / 1000.0
                 await self.hold_for_decisions()
-                link.send_position(sample, sample.pos_enu_m)
+                link.send_position(raw, raw.pos_enu_m)  # stay here (the vehicle's frame)
+                sample = self.in_fleet_frame(raw)
                 self.report(t, sample.pos_enu_m, sample.vel_enu_m_s)
                 self.take_agreement()
                 step = self.logic.step(t, sample.pos_enu_m, _charge_ah(link, self.drone), self.fleet_visited(),

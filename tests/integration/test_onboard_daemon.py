@@ -29,6 +29,7 @@ from onboard import bus
 from onboard.instance import Waypoint
 from onboard.zenoh_config import loopback_config, to_zenoh
 from skybid.flavors import Flavor, FlightMode, decode_mode
+from skybid.frames import GeoOrigin
 from skybid.testing import WorldHandle, launch_world, stop_process
 from tests.integration.mavclient import UdpClient
 
@@ -264,18 +265,38 @@ async def test_geofence_holds_the_route_inside_and_sigterm_lands_on_request() ->
         assert mode_of(hb) is FlightMode.LAND
 
 
-async def test_without_a_scenario_bases_from_home_and_tasks_from_the_fleet() -> None:
+@pytest.mark.parametrize("shift_north_m", [0.0, 100.0])
+async def test_without_a_scenario_bases_from_home_and_tasks_from_the_fleet(shift_north_m: float) -> None:
     """No scenario file: each drone's base is its vehicle's HOME_POSITION, the fleet is the roster exchanged over
-    zenoh, and the waypoints arrive as a TaskAnnounce on the bus (here published the way the ground bridge does)."""
+    zenoh, and the waypoints arrive as a TaskAnnounce on the bus (here published the way the ground bridge does).
+    With ``--origin`` 100 m north of the vehicles' EKF origin the fleet frame is shifted: bases and waypoints are
+    given in it, and the vehicle itself must still fly to the right places (checked on its own telemetry)."""
     port = free_port()
     mission = f"roster-{os.getpid()}-{port}"
-    tasks = bus.TaskAnnounce(1, (Waypoint(11, (8.0, -6.0, 10.0)), Waypoint(12, (8.0, 6.0, 10.0)),
-                                 Waypoint(13, (-6.0, 0.0, 10.0))))
-    async with world() as w, onboards(w, None, [1, 2], port=port, mission=mission) as drones:
+    shift = (0.0, shift_north_m, 0.0)
+    sim_points = {11: (8.0, -6.0, 10.0), 12: (8.0, 6.0, 10.0), 13: (-6.0, 0.0, 10.0)}  # the vehicles' frame
+    tasks = bus.TaskAnnounce(1, tuple(Waypoint(w, (p[0] - shift[0], p[1] - shift[1], p[2])) for w, p in
+                                      sim_points.items()))
+    extra = []
+    if shift_north_m:
+        lat, lon, alt = GeoOrigin().to_geodetic(shift)  # the simulator's world origin, shifted north
+        extra = ["--origin", f"{lat:.9f},{lon:.9f},{alt}"]
+    closest = dict.fromkeys(sim_points, math.inf)
+
+    async def watch(gcs: UdpClient) -> None:
+        async for m in gcs.messages():
+            if m.get_type() == "LOCAL_POSITION_NED":
+                for w, p in sim_points.items():
+                    closest[w] = min(closest[w], math.dist((m.y, m.x, -m.z), p))
+
+    async with world() as w, onboards(w, None, [1, 2], *extra, port=port, mission=mission) as drones, \
+            UdpClient(w.vehicles[0].host_port) as gcs1:
+        watcher = asyncio.create_task(watch(gcs1))
         for d, base in ((1, (0.0, -2.0, 0.0)), (2, (0.0, 2.0, 0.0))):
             ev = await drones[d].wait("base")
             assert ev["source"] == "home"
-            assert all(abs(a - b) < 0.05 for a, b in zip(json.loads(ev["base_enu_m"]), base, strict=True)), ev
+            fleet_base = [b - s for b, s in zip(base, shift, strict=True)]
+            assert all(abs(a - b) < 0.05 for a, b in zip(json.loads(ev["base_enu_m"]), fleet_base, strict=True)), ev
             roster = await drones[d].wait("roster")
             assert json.loads(roster["drones"]) == [1, 2]
         session = zenoh.open(to_zenoh(loopback_config(connect=[port])))
@@ -296,5 +317,9 @@ async def test_without_a_scenario_bases_from_home_and_tasks_from_the_fleet() -> 
             session.close()  # type: ignore[no-untyped-call]
         for d in drones.values():
             assert await d.exit_code(120.0) == 0, d.log()
-        visited = [int(e["waypoint"]) for d in drones.values() for e in d.events if e["event"] == "visited"]
+        watcher.cancel()
+        visited = {int(e["waypoint"]): d.drone_id for d in drones.values() for e in d.events if e["event"] == "visited"}
         assert sorted(visited) == [11, 12, 13]
+        for wp, by in visited.items():
+            if by == 1:  # vehicle 1 really was there, in its own frame
+                assert closest[wp] <= 0.5 + 0.3, (wp, closest)
