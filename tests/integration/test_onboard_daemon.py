@@ -148,10 +148,11 @@ def armed(hb: Any) -> bool:
     return bool(int(hb.base_mode) & 128)
 
 
-def world(scenario: str = "paper-multi", *, every_vehicle_flown: bool = True
+def world(scenario: str = "paper-multi", *, every_vehicle_flown: bool = True, flavor: str = "px4"
           ) -> contextlib.AbstractAsyncContextManager[WorldHandle]:
     """A lockstep world of ``scenario``; its clock waits for a client on every vehicle when all are flown."""
-    return launch_world(extra_args=["--scenario", scenario, *(["--wait-for-clients"] if every_vehicle_flown else [])],
+    return launch_world(flavor=flavor, extra_args=["--scenario", scenario, "--prearm-delay", "2",
+                                                   *(["--wait-for-clients"] if every_vehicle_flown else [])],
                         speed="max")
 
 
@@ -159,21 +160,23 @@ def released(ev: dict[str, str]) -> list[int]:
     return ids(ev.get("released", "[]"))
 
 
-async def test_sigterm_hands_back_to_hold_and_the_fleet_rebids() -> None:
-    async with world() as w, onboards(w, "paper-multi", [1, 2]) as drones, UdpClient(w.vehicles[0].host_port) as gcs:
+@pytest.mark.parametrize(("flavor", "hold_name"), [("px4", "AUTO.LOITER"), ("ardupilot", "LOITER")])
+async def test_sigterm_hands_back_to_hold_and_the_fleet_rebids(flavor: str, hold_name: str) -> None:
+    async with world(flavor=flavor) as w, onboards(w, "paper-multi", [1, 2]) as drones, \
+            UdpClient(w.vehicles[0].host_port) as gcs:
         d1, d2 = drones[1], drones[2]
         await d1.wait("visited")
         d1.proc.send_signal(signal.SIGTERM)
         assert await d1.exit_code() == 0, d1.log()
         back = d1.find("hand_back")
-        assert back is not None and back["action"] == "hold" and back["mode"] == "AUTO.LOITER", d1.log()
+        assert back is not None and back["action"] == "hold" and back["mode"] == hold_name, d1.log()
         left = d1.find("left_fleet")
         assert left is not None and left["reason"] == "stop" and released(left), d1.log()
         assert d1.find("stopped", lambda e: e.get("reason") == "stopped") is not None
         # The vehicle holds in the air (PX4 Hold), nobody flying it.
         gcs.drain()
         hb = await vehicle_heartbeat(gcs, lambda m: True)
-        assert mode_of(hb) is FlightMode.HOLD and armed(hb)
+        assert mode_of(hb, Flavor(flavor)) is FlightMode.HOLD and armed(hb)
         # The other drone re-bids the released waypoints and visits them.
         for wp in released(left):
             await d2.wait("visited", lambda e, wp=wp: e.get("waypoint") == str(wp))
@@ -323,3 +326,26 @@ async def test_without_a_scenario_bases_from_home_and_tasks_from_the_fleet(shift
         for wp, by in visited.items():
             if by == 1:  # vehicle 1 really was there, in its own frame
                 assert closest[wp] <= 0.5 + 0.3, (wp, closest)
+
+
+async def test_ardupilot_gcs_loiter_makes_the_drone_yield_until_stopped() -> None:
+    """ArduPilot: a GCS switches vehicle 1 to LOITER mid-mission. Drone 1 yields, its tasks go to drone 2, and it
+    stays yielded while the vehicle loiters; a SIGTERM then ends it without touching the vehicle."""
+    async with world(flavor="ardupilot") as w, onboards(w, "paper-multi", [1, 2]) as drones, \
+            UdpClient(w.vehicles[0].host_port) as gcs:
+        d1, d2 = drones[1], drones[2]
+        await d1.wait("visited")
+        assert await gcs.command(1, CMD_DO_SET_MODE, 1.0, 5.0) == 0  # custom mode 5: LOITER
+        took = await d1.wait("takeover")
+        assert took["mode"] == "LOITER", took
+        left = await d1.wait("left_fleet")
+        for wp in released(left):
+            await d2.wait("visited", lambda e, wp=wp: e.get("waypoint") == str(wp))
+        assert await d2.exit_code(120.0) == 0, d2.log()
+        gcs.drain()
+        hb = await vehicle_heartbeat(gcs, lambda m: True)
+        assert mode_of(hb, Flavor.ARDUPILOT) is FlightMode.HOLD and armed(hb)  # still loitering, as the GCS asked
+        d1.proc.send_signal(signal.SIGTERM)
+        assert await d1.exit_code() == 0, d1.log()
+        assert d1.find("yielded", lambda e: e.get("until") == "stop requested") is not None, d1.log()
+        assert d1.find("hand_back") is None  # the operator has it: nothing is commanded on the way out
