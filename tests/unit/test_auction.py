@@ -424,6 +424,18 @@ def test_hash_mismatch_is_reported() -> None:
     assert any(isinstance(o, HashMismatch) for o in out)
 
 
+def test_publish_outputs_build_the_state_only_when_read() -> None:
+    # The gossip layer uses Publish only as a marker and sends its own latest state once per batch: no
+    # full state per output (it was ~10 % of a 10x100 epoch's CPU). Read, it is the node's state then.
+    inputs = EpochInputs(0, random_instance(np.random.default_rng(11), 2, 4), AUCTION)
+    a, b = AllocationNode(inputs, 1), AllocationNode(inputs, 2)
+    (pub,) = [o for o in a.start() if isinstance(o, Publish)]
+    assert pub.node is a and pub.message == a.state_message()
+    outs = a.handle(next(o.message for o in b.start() if isinstance(o, Publish)))
+    assert any(isinstance(o, Publish) for o in outs)
+    assert pub.message == a.state_message() and pub.message.closed  # the latest state, never an older one
+
+
 def test_a_drone_that_passed_is_not_waited_for() -> None:
     # Drone 2 has no usable battery: it passes in round 0 and the others finish without it.
     inst = random_instance(np.random.default_rng(9), 3, 5)
