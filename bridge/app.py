@@ -40,7 +40,7 @@ from bridge.recorder import Recorder
 from onboard.bus import BusMessage, EpochRecord, TaskAnnounce
 from skybid.endpoints import Endpoint, Scheme
 from skybid.frames import GeoOrigin
-from skybid.mavcodec import MavCodec, MAVLinkMessage, raw_frame
+from skybid.mavcodec import MavCodec, MAVLinkMessage, SigningConfig, raw_frame, signing_timestamp
 from skybid.mavenums import Severity
 
 log = logging.getLogger(__name__)
@@ -66,6 +66,7 @@ class BridgeOptions:
     tlog: Path | None = None
     ports_file: Path | None = None
     print_events: bool = True
+    signing_keys: Mapping[int, bytes] = field(default_factory=dict)  # drone id -> key for the fleet's commands
 
 
 @dataclass(slots=True)
@@ -88,6 +89,10 @@ class Bridge:
         self.opts = opts
         self.fleet = FleetSystem(opts.origin, opts.sysid, opts.compid)
         self.fleet.note_waypoint_ids(opts.known_waypoint_ids)
+        for drone_id, key in opts.signing_keys.items():
+            # Our own signing stream: link id = our sysid, timestamps from the wall clock (replay protection).
+            self.fleet.sign_for(drone_id, SigningConfig(key, link_id=opts.sysid & 0xFF,
+                                                        initial_timestamp=signing_timestamp(time.time())))
         self.watch = FleetWatch()
         self.stats = BridgeStats()
         self.links: list[GcsLink] = [make_link(url) for url in opts.gcs]

@@ -51,6 +51,9 @@ def add_bridge_arguments(p: argparse.ArgumentParser) -> None:
                    help="record every vehicle's and ground station's frames (and FILE.events.jsonl)")
     p.add_argument("--ports-file", type=Path, metavar="FILE", help="write the bound ground-station ports here")
     p.add_argument("--stats-file", type=Path, metavar="FILE", help="write counters here every second and at exit")
+    p.add_argument("--signing-key", action="append", default=[], metavar="ID=FILE",
+                   help="sign the fleet system's own commands to drone ID with this key (repeatable); frames "
+                        "from ground stations are always forwarded as they are")
     p.add_argument("--quiet", action="store_true", help="do not print fleet events")
 
 
@@ -98,6 +101,7 @@ async def _bridge_main(args: argparse.Namespace, stop: asyncio.Event) -> int:
     from onboard.bus import validate_mission_id
     from skybid.frames import GeoOrigin
     from skybid.scenario import load_scenario
+    from skybid.signing import load_key
 
     validate_mission_id(args.mission)
     origin, known = GeoOrigin(), tuple[int, ...]()
@@ -106,9 +110,15 @@ async def _bridge_main(args: argparse.Namespace, stop: asyncio.Event) -> int:
         origin, known = scenario.origin, tuple(w.waypoint_id for w in scenario.mission.waypoints)
     if not 1 <= args.sysid <= 255:
         raise ValueError(f"--sysid must be 1..255, got {args.sysid}")
+    keys: dict[int, bytes] = {}
+    for spec in args.signing_key:
+        head, sep, path = spec.partition("=")
+        if not sep or not head.isdigit():
+            raise ValueError(f"--signing-key: expected ID=FILE, got {spec!r}")
+        keys[int(head)] = load_key(Path(path))
     opts = BridgeOptions(args.mission, zenoh_config_of(args), tuple(args.gcs) or (DEFAULT_GCS,),
                          args.port_per_drone, args.sysid, args.compid, origin, known, args.tlog, args.ports_file,
-                         print_events=not args.quiet)
+                         print_events=not args.quiet, signing_keys=keys)
     bridge = Bridge(opts)
 
     async def write_stats() -> None:

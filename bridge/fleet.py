@@ -15,7 +15,8 @@ Theory of operation
   waypoint ids start at ``first_task_id`` and never repeat, even across bridge restarts (`adopt_tasks`).
   Uploads add waypoints; an announced waypoint cannot be withdrawn (the drones' records are immutable).
 * **Fleet commands** addressed to this system (RTL 20, LAND 21) are re-issued by the bridge to every drone
-  (`CommandAll`) with its own ids; the ground station's frame is never rewritten or re-signed.
+  (`CommandAll`) with its own ids, signed with that vehicle's key when the bridge holds one (`sign_for`): these
+  are the fleet system's own commands. A ground station's frame is never rewritten or re-signed.
 * Anything else addressed to us gets a COMMAND_ACK UNSUPPORTED at once (MAVSDK/QGC then stop asking).
 
 All times are the adapter's monotonic seconds, passed in.
@@ -30,7 +31,7 @@ from typing import Any
 from onboard.bus import TaskAnnounce
 from onboard.instance import Waypoint
 from skybid.frames import GeoOrigin
-from skybid.mavcodec import MavCodec, MAVLinkMessage
+from skybid.mavcodec import MavCodec, MAVLinkMessage, SigningConfig
 from skybid.mavenums import MavResult, Severity
 from skybid.missionproto import GLOBAL_FRAMES, MissionItem, MissionServer, Replaced, encode_output, item_from_message
 
@@ -124,6 +125,7 @@ class FleetSystem:
         self.announced: TaskAnnounce | None = None
         self.next_task_id = first_task_id
         self._next_heartbeat_s = -math.inf
+        self._signed: dict[int, MavCodec] = {}  # drone id -> a codec signing with that vehicle's key
 
     # -- state from the fleet ----------------------------------------------------------------------------
     def adopt_tasks(self, tasks: TaskAnnounce) -> None:
@@ -147,9 +149,14 @@ class FleetSystem:
         data = text.encode("utf-8", "replace")[:STATUSTEXT_LEN]
         return self._frame(self.codec.mav.statustext_encode(int(severity), data, 0, 0))
 
+    def sign_for(self, drone_id: int, signing: SigningConfig) -> None:
+        """Sign the fleet's own commands to ``drone_id`` (a vehicle that requires signed commands)."""
+        self._signed[drone_id] = MavCodec(self.sysid, self.compid, signing)
+
     def command_for(self, drone_id: int, command: int, params: tuple[float, ...]) -> bytes:
-        """A COMMAND_LONG from the fleet system to a drone's autopilot."""
-        return self.codec.encode(self.codec.mav.command_long_encode(drone_id, 1, command, 0, *params))
+        """A COMMAND_LONG from the fleet system to a drone's autopilot (signed if `sign_for` gave a key)."""
+        codec = self._signed.get(drone_id, self.codec)
+        return codec.encode(codec.mav.command_long_encode(drone_id, 1, command, 0, *params))
 
     def tick(self, now: float) -> list[FleetOutput]:
         out: list[FleetOutput] = []

@@ -157,7 +157,9 @@ async def run(req: RunRequest) -> dict[str, Any]:
         # Where the mesh is, for `skybid bridge` / `skybid status` started by hand.
         (out / "mesh.json").write_text(json.dumps({"mission": mission_id, "zenoh_connect": [seed_port]}))
         if scenario.bridge or req.bridge:
-            ground = await start_bridge(ref, mission_id, seed_port, out, env, req.bridge_args)
+            ground = await start_bridge(ref, mission_id, seed_port, out, env,
+                                        [*(a for s, f in keys.items() for a in ("--signing-key", f"{s}={f}")),
+                                         *req.bridge_args])
         for k, d in enumerate(scenario.drones):
             ddir = out / f"drone{d.drone_id}"
             ddir.mkdir(exist_ok=True)

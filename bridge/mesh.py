@@ -80,7 +80,9 @@ class Mesh:
         s = self.session
         _close_before_exit(s)
         self._entities = [
-            s.declare_subscriber(bus.mav_pattern(self.mission, MavTopic.UP), self._up),
+            # On zenoh's own receive thread (no hand-off to a Python thread): the callback only writes to sockets.
+            s.declare_subscriber(bus.mav_pattern(self.mission, MavTopic.UP),
+                                 zenoh.handlers.Callback(self._up, indirect=False)),
             s.declare_subscriber(bus.mission_pattern(self.mission), self._gossip),
             s.liveliness().declare_subscriber(bus.key_pattern(self.mission, Topic.ALIVE), self._alive, history=True),
         ]
@@ -144,7 +146,8 @@ class Mesh:
             return
         pub = self._down.get(drone_id)
         if pub is None:
-            pub = self._down[drone_id] = s.declare_publisher(bus.mav_key(self.mission, drone_id, MavTopic.DOWN))
+            pub = self._down[drone_id] = s.declare_publisher(bus.mav_key(self.mission, drone_id, MavTopic.DOWN),
+                                                             express=True)
         try:
             pub.put(payload)
         except zenoh.ZError as exc:

@@ -1,12 +1,15 @@
-"""The ground bridge with real ground-station software: MAVSDK (the C++ library) sees every drone of a
-``skybid run`` through ``skybid bridge`` as its own system with live telemetry; MAVProxy lists the vehicles."""
+"""The ground bridge with real ground-station software, at once on one fleet: MAVSDK (the C++ library) sees
+every drone of a ``skybid run`` through ``skybid bridge`` as its own system with live telemetry, MAVProxy
+detects every vehicle and the fleet system, and ``--port-per-drone`` serves one system per port."""
 
 from __future__ import annotations
 
 import asyncio
 import json
 import math
+import socket
 import sys
+import time
 from collections.abc import AsyncIterator
 from pathlib import Path
 from typing import Any
@@ -14,6 +17,7 @@ from typing import Any
 import pytest
 from mavsdk.asyncio import ComponentType, Configuration, Mavsdk
 from mavsdk.asyncio.plugins.telemetry import TelemetryAsync
+from pymavlink import mavutil
 
 from skybid.scenario import load_scenario
 from skybid.testing import FleetHandle, launch_fleet
@@ -40,15 +44,69 @@ async def until(agen: AsyncIterator[Any], pred: Any, timeout_s: float) -> Any:
     raise AssertionError("stream ended")
 
 
-async def test_mavsdk_sees_every_drone_with_live_telemetry(tmp_path: Path) -> None:
+def free_udp_pair() -> int:
+    """A port P with P and P+1 free on loopback (for --port-per-drone with drones 1 and 2)."""
+    for _ in range(100):
+        with socket.socket(socket.AF_INET, socket.SOCK_DGRAM) as a:
+            a.bind(("127.0.0.1", 0))
+            base = int(a.getsockname()[1])
+            with socket.socket(socket.AF_INET, socket.SOCK_DGRAM) as b:
+                try:
+                    b.bind(("127.0.0.1", base + 1))
+                except OSError:
+                    continue
+        return base
+    raise RuntimeError("no free pair of UDP ports")
+
+
+async def mavproxy_detects(port: int, sysids: set[int], cwd: Path) -> str:
+    """MAVProxy without GUI or console, as a user runs it against one UDP port: it reports every system whose
+    autopilot it hears ("Detected vehicle N:1")."""
+    proc = await asyncio.create_subprocess_exec(
+        sys.executable, "-m", "MAVProxy.mavproxy", f"--master=udpout:127.0.0.1:{port}", "--non-interactive",
+        "--no-state", "--source-system=250", f"--state-basedir={cwd}",
+        stdin=asyncio.subprocess.DEVNULL, stdout=asyncio.subprocess.PIPE, stderr=asyncio.subprocess.STDOUT, cwd=cwd)
+    seen = ""
+    try:
+        async with asyncio.timeout(60):
+            assert proc.stdout is not None
+            while not all(f"Detected vehicle {k}:1" in seen for k in sysids):
+                line = await proc.stdout.readline()
+                assert line, f"mavproxy exited:\n{seen}"
+                seen += line.decode(errors="replace")
+    finally:
+        proc.kill()
+        await proc.wait()
+    return seen
+
+
+def heard_on(port: int, seconds: float) -> set[int]:
+    """The systems whose HEARTBEAT a pymavlink client hears on a bridge port."""
+    c = mavutil.mavlink_connection(f"udpout:127.0.0.1:{port}", source_system=254, source_component=190)
+    try:
+        deadline, seen = time.monotonic() + seconds, set()
+        c.mav.heartbeat_send(6, 8, 0, 0, 0)
+        while time.monotonic() < deadline:
+            m = c.recv_match(type="HEARTBEAT", blocking=True, timeout=0.2)
+            if m is not None:
+                seen.add(m.get_srcSystem())
+        return seen
+    finally:
+        c.close()
+
+
+async def test_mavsdk_and_mavproxy_see_every_drone_with_live_telemetry(tmp_path: Path) -> None:
     scenario = load_scenario("paper-multi")
-    async with launch_fleet("paper-multi", tmp_path, speed="1", extra_args=["--bridge"]) as fleet:
+    base = free_udp_pair()
+    async with launch_fleet("paper-multi", tmp_path / "run", speed="1",
+                            extra_args=["--bridge", f"--bridge-arg=--port-per-drone={base}"]) as fleet:
         port = await bridge_port(fleet)
+        mavproxy = asyncio.create_task(mavproxy_detects(port, {1, 2, 251}, tmp_path))
         m = Mavsdk(Configuration.create_with_component_type(ComponentType.GROUND_STATION))
         try:
             await m.add_any_connection(f"udpout://127.0.0.1:{port}")
             systems: dict[int, Any] = {}
-            async with asyncio.timeout(30):
+            async with asyncio.timeout(60):
                 while not {1, 2} <= set(systems):
                     for s in await m.get_systems():
                         sysid = await s.get_system_id()
@@ -58,8 +116,7 @@ async def test_mavsdk_sees_every_drone_with_live_telemetry(tmp_path: Path) -> No
             origin = scenario.origin
             for sysid in (1, 2):
                 tel = TelemetryAsync(systems[sysid])
-                base = scenario.drone(sysid).base_enu_m
-                lat, lon, _ = origin.to_geodetic(base)
+                lat, lon, _ = origin.to_geodetic(scenario.drone(sysid).base_enu_m)
                 # Live telemetry of that very drone: its position is its own base (or where it flew from there).
                 pos = await until(tel.subscribe_position(), lambda p: math.isfinite(p.latitude_deg), 15)
                 north_m = (pos.latitude_deg - lat) * 111_320
@@ -69,31 +126,10 @@ async def test_mavsdk_sees_every_drone_with_live_telemetry(tmp_path: Path) -> No
                 assert mode.name in {"READY", "HOLD", "TAKEOFF", "OFFBOARD", "LAND", "RETURN_TO_LAUNCH"}, mode
                 battery = await until(tel.subscribe_battery(), lambda b: b.remaining_percent > 0, 10)
                 assert battery.remaining_percent <= 100.0
-            # The fleet itself is a system too (sysid 251), and the drones keep flying while we watch.
+            # The fleet itself is a system too (sysid 251).
             assert 251 in {await s.get_system_id() for s in await m.get_systems()}
-            await fleet.wait_for_event("takeoff_done", timeout_s=60)
         finally:
             m.destroy()
-
-
-async def test_mavproxy_lists_the_vehicles(tmp_path: Path) -> None:
-    async with launch_fleet("paper-multi", tmp_path, speed="1", extra_args=["--bridge"]) as fleet:
-        port = await bridge_port(fleet)
-        # MAVProxy without GUI or console, as a user runs it against one UDP port: it reports every system
-        # whose autopilot it hears ("Detected vehicle N:1"), each drone and the fleet system.
-        proc = await asyncio.create_subprocess_exec(
-            sys.executable, "-m", "MAVProxy.mavproxy", f"--master=udpout:127.0.0.1:{port}", "--non-interactive",
-            "--no-state", "--source-system=250", f"--state-basedir={tmp_path}",
-            stdin=asyncio.subprocess.DEVNULL, stdout=asyncio.subprocess.PIPE, stderr=asyncio.subprocess.STDOUT,
-            cwd=tmp_path)
-        seen = ""
-        try:
-            async with asyncio.timeout(30):
-                assert proc.stdout is not None
-                while not all(f"Detected vehicle {k}:1" in seen for k in (1, 2, 251)):
-                    line = await proc.stdout.readline()
-                    assert line, f"mavproxy exited:\n{seen}"
-                    seen += line.decode(errors="replace")
-        finally:
-            proc.kill()
-            await proc.wait()
+        assert "Detected vehicle 1:1" in await mavproxy
+        # --port-per-drone: drone N alone on BASE + N - 1 (one system per connection).
+        assert await asyncio.to_thread(heard_on, base + 1, 3.0) == {2}

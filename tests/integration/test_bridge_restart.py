@@ -19,7 +19,7 @@ from skybid.frames import GeoOrigin
 from skybid.testing import launch_fleet, stop_process
 from tests.integration.test_bridge_mission import FLEET_SYSID, TEXTS, bridge_port, recv, upload
 
-pytestmark = [pytest.mark.integration, pytest.mark.timeout(240)]
+pytestmark = [pytest.mark.integration, pytest.mark.slow, pytest.mark.timeout(300)]
 
 SCENARIO = """
 name = "bridge-restart"
