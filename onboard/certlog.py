@@ -28,6 +28,19 @@ def columns(n_obstacles: int) -> list[str]:
     return [*cols, "min_h_drone_m"]
 
 
+_INT_COLUMNS = {"time_boot_ms", "n_active", "qp_used", "saturated", "bypass"}
+
+
+def row_format(n_obstacles: int) -> str:
+    """A %-format for one CSV line of `row`: integers as such, time to 0.1 ms, the rest to 7 significant
+    digits (csv.writer's shortest-repr floats cost 6x more, a noticeable part of a lockstep tick)."""
+    def fmt(col: str) -> str:
+        if col == "t_s":
+            return "%.4f"
+        return "%d" if col in _INT_COLUMNS or col.startswith("active_") else "%.7g"
+    return ",".join(fmt(c) for c in columns(n_obstacles)) + "\n"
+
+
 def row(t_s: float, time_boot_ms: int, state: VehicleState, ref: Reference, out: ControlOutput,
         n_obstacles: int) -> list[Any]:
     """One log row (pure)."""
@@ -54,11 +67,11 @@ class CertificateLog:
     def __init__(self, path: Path, n_obstacles: int) -> None:
         self.n_obstacles = n_obstacles
         self._file: IO[str] = open(path, "w", newline="")  # noqa: SIM115 - closed in close()
-        self._writer = csv.writer(self._file)
-        self._writer.writerow(columns(n_obstacles))
+        csv.writer(self._file).writerow(columns(n_obstacles))
+        self._format = row_format(n_obstacles)
 
     def write(self, t_s: float, time_boot_ms: int, state: VehicleState, ref: Reference, out: ControlOutput) -> None:
-        self._writer.writerow(row(t_s, time_boot_ms, state, ref, out, self.n_obstacles))
+        self._file.write(self._format % tuple(row(t_s, time_boot_ms, state, ref, out, self.n_obstacles)))
 
     def close(self) -> None:
         self._file.close()

@@ -347,11 +347,12 @@ class FleetRunner:
                 step = self.logic.step(t, sample.pos_enu_m, _charge_ah(link, self.drone), self.fleet_visited(),
                                        landed=True, all_waypoint_ids=self.all_ids)
                 if step.rejoin:
-                    if self.scenario.mission.rebid:
-                        # Back with a full battery: ask for a new epoch, so waypoints nobody could take (or that
-                        # others released meanwhile) are bid again with this drone's fresh charge.
-                        self.request_epoch()
-                        self.bus.rejoin(start_position(self.scenario, self.drone), _charge_ah(link, self.drone))
+                    # Back with a full battery: ask for a new epoch, so waypoints nobody could take (or that
+                    # others released meanwhile) are bid again with this drone's fresh charge. Without rebidding
+                    # the epoch still runs: the drone keeps its own tasks (a locked prefix) and only waypoints
+                    # nobody holds are auctioned; skipping it left those unassigned until a timeout.
+                    self.request_epoch()
+                    self.bus.rejoin(start_position(self.scenario, self.drone), _charge_ah(link, self.drone))
                     log("rejoin", t, soc=round(_charge_ah(link, self.drone) / self.drone.battery_capacity_ah, 4))
                     return
                 if self.logic.phase is Phase.FINISHED:

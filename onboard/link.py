@@ -559,6 +559,10 @@ class VehicleLink:
         for task in self._tasks:
             task.cancel()
         if self._transport is not None:
+            if self._closed is None:
+                with contextlib.suppress(Exception):  # best effort: the link may already be broken
+                    self.core.goodbye()
+                    self._pump()
             self._transport.close()
         self._transport_closed("the link was closed", expected=True)
         for task in self._tasks:

@@ -89,7 +89,7 @@ CMD_SET_MESSAGE_INTERVAL, CMD_REQUEST_MESSAGE = 511, 512
 
 MAV_TYPE_GCS, MAV_TYPE_ONBOARD_CONTROLLER = 6, 18
 MAV_AUTOPILOT_INVALID = 8
-MAV_STATE_ACTIVE = 4
+MAV_STATE_ACTIVE, MAV_STATE_POWEROFF = 4, 7
 MAV_FRAME_LOCAL_NED = 1
 MAV_COMP_ID_AUTOPILOT1 = 1
 MAV_COMP_ID_ONBOARD_COMPUTER = 191
@@ -791,6 +791,12 @@ class LinkCore:
                                                    MAV_STATE_ACTIVE, 3))
         # 1 Hz of vehicle time, and at least 1 Hz of wall time (a lockstep world may be waiting for us).
         self._next_hb = _Deadline(None if self._vehicle_s is None else self._vehicle_s + 1.0, self._wall_s + 1.0)
+
+    def goodbye(self) -> None:
+        """Queue a last HEARTBEAT with MAV_STATE_POWEROFF: this companion stops now. A lockstep simulator
+        stops waiting for our answers at once instead of after its grace period; an autopilot ignores it."""
+        self._send(self.codec.mav.heartbeat_encode(MAV_TYPE_ONBOARD_CONTROLLER, MAV_AUTOPILOT_INVALID, 0, 0,
+                                                   MAV_STATE_POWEROFF, 3))
 
     def _check_link(self) -> None:
         if not self._connected:

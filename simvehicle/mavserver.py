@@ -55,7 +55,7 @@ EKF_STATUS_REPORT = 193  # ArduPilot dialect
 POSITION_MSGS = frozenset({LOCAL_POSITION_NED, GLOBAL_POSITION_INT})
 
 MAV_TYPE_QUADROTOR, MAV_TYPE_GCS, MAV_TYPE_ONBOARD_CONTROLLER = 2, 6, 18
-MAV_STATE_STANDBY, MAV_STATE_ACTIVE, MAV_STATE_CRITICAL, MAV_STATE_EMERGENCY = 3, 4, 5, 6
+MAV_STATE_STANDBY, MAV_STATE_ACTIVE, MAV_STATE_CRITICAL, MAV_STATE_EMERGENCY, MAV_STATE_POWEROFF = 3, 4, 5, 6, 7
 
 # SYS_STATUS sensor bits.
 _SENSORS = 0x1 | 0x2 | 0x4 | 0x8 | 0x20 | 0x200000 | 0x2000000  # gyro accel mag baro gps ahrs battery
@@ -131,6 +131,7 @@ class VehicleServer:
         self.channels: dict[int, Channel] = {}
         self._next_channel = 0
         self.answered_ms = -1
+        self.client_said_goodbye = False  # set by a companion's POWEROFF heartbeat, cleared by its next setpoint
         self.position_published_ms = -1
         self._statustext_id = 0
         self._home_announced = False
@@ -235,6 +236,8 @@ class VehicleServer:
         if mid == HEARTBEAT:
             if msg.type == MAV_TYPE_GCS:
                 self.autopilot.gcs_heartbeat(now)
+            elif msg.type == MAV_TYPE_ONBOARD_CONTROLLER and msg.system_status == MAV_STATE_POWEROFF:
+                self.client_said_goodbye = True  # a companion shutting down: lockstep stops waiting for it
             return
         if not self._for_us(msg):
             ch.frames_not_for_us += 1

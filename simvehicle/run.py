@@ -33,11 +33,13 @@ from typing import cast
 
 from simvehicle.mavserver import VehicleServer
 from simvehicle.world import Collision, World
+from skybid.flavors import FlightMode
 
 log = logging.getLogger(__name__)
 
 MAX_UDP_PEERS = 16
 FAST_POLL_S = 0.05  # lockstep: wall time to poll UDP answers directly before yielding to the event loop
+RELEASED_GRACE_S = 0.01  # lockstep: wall grace for a partner whose vehicle left companion control (see below)
 
 
 @dataclass(slots=True)
@@ -75,11 +77,13 @@ class _UdpEndpoint(asyncio.DatagramProtocol):
             greeting = self.server.greeting(self.runner.world.t_s)
             if greeting and self.transport is not None:
                 self.transport.sendto(greeting, addr)
-        before = self.server.answered_ms
+        before, bye = self.server.answered_ms, self.server.client_said_goodbye
         self.server.receive(self.channel, data, self.runner.world.t_s, datagram=True)
         self.flush()
         if self.server.answered_ms != before:
             self.runner.on_answer(self.server)
+        elif self.server.client_said_goodbye and not bye:
+            self.runner.on_goodbye(self.server)
 
     def error_received(self, exc: Exception) -> None:  # ICMP port unreachable from a vanished client
         log.debug("udp error on vehicle %d: %s", self.server.sysid, exc)
@@ -126,7 +130,7 @@ class SimRunner:
 
     def __init__(self, world: World, servers: list[VehicleServer], speed: float | None, *,
                  host: str = "127.0.0.1", udp_base_port: int = 14540, tcp_base_port: int | None = None,
-                 grace_s: float = 0.5, spin_s: float = 0.0) -> None:
+                 grace_s: float = 0.5, spin_s: float = 0.0, released_grace_s: float = RELEASED_GRACE_S) -> None:
         if speed is not None and not speed > 0:
             raise ValueError(f"speed must be positive or None (lockstep), got {speed}")
         self.world = world
@@ -136,6 +140,7 @@ class SimRunner:
         self.udp_base_port = udp_base_port
         self.tcp_base_port = tcp_base_port
         self.grace_s = grace_s
+        self.released_grace_s = released_grace_s
         self.spin_s = spin_s
         self.stats = RunStats()
         self.on_tick: Callable[[list[Collision]], None] | None = None  # e.g. a RunRecorder
@@ -145,6 +150,11 @@ class SimRunner:
         self.endpoints: list[dict[str, object]] = []
         self._answer = asyncio.Event()
         self._partner: dict[int, bool] = {s.sysid: False for s in servers}
+        # A partner whose vehicle was armed under companion control (OFFBOARD/GUIDED) and then left it (it
+        # landed, disarmed, or was switched to LAND/RTL/HOLD) usually stops answering: waiting the full grace
+        # for it would stall the clock once per landing. It gets the short grace until it is in control again.
+        self._controlled: dict[int, bool] = {s.sysid: False for s in servers}
+        self._released: dict[int, bool] = {s.sysid: False for s in servers}
         self._stop = asyncio.Event()
         self._selector = selectors.DefaultSelector()
         self._all_connected = asyncio.Event()
@@ -224,16 +234,34 @@ class SimRunner:
 
     def on_answer(self, server: VehicleServer) -> None:
         self._partner[server.sysid] = True
+        self._released[server.sysid] = False
+        server.client_said_goodbye = False
+        self._answer.set()
+
+    def on_goodbye(self, server: VehicleServer) -> None:
+        """The companion announced it is shutting down (POWEROFF heartbeat): stop waiting for it now."""
+        self._partner[server.sysid] = False
         self._answer.set()
 
     def stop(self) -> None:
         self._stop.set()
+        self._answer.set()  # a lockstep wait ends too
 
     def _flush_all(self) -> None:
         for ep in self.udp:
             ep.flush()
         for link in self.tcp_links:
             link.flush()
+
+    def _track_control(self) -> None:
+        for s in self.servers:
+            ap = s.autopilot
+            now_controlled = ap.armed and ap.mode is FlightMode.OFFBOARD
+            if now_controlled:
+                self._released[s.sysid] = False
+            elif self._controlled[s.sysid]:
+                self._released[s.sysid] = True
+            self._controlled[s.sysid] = now_controlled
 
     def _waiting_on(self) -> list[VehicleServer]:
         return [s for s in self.servers
@@ -264,20 +292,29 @@ class SimRunner:
         if not pending:
             return
         self.stats.lockstep_waits += 1
-        deadline = time.monotonic() + self.grace_s
-        pending = self._poll_udp(deadline)
-        while pending:
-            self._answer.clear()
-            remaining = deadline - time.monotonic()
-            if remaining <= 0:
-                for s in pending:
+        start = time.monotonic()
+        deadline: dict[int, float] = {}
+
+        def deadline_of(s: VehicleServer) -> float:
+            if s.sysid not in deadline:
+                deadline[s.sysid] = start + (self.released_grace_s if self._released[s.sysid] else self.grace_s)
+            return deadline[s.sysid]
+
+        while pending and not self._stop.is_set():
+            pending = self._poll_udp(min(deadline_of(s) for s in pending))
+            now = time.monotonic()
+            for s in pending:
+                if deadline_of(s) <= now:
                     self._partner[s.sysid] = False
                     log.info("vehicle %d: no setpoint answer within %.2f s; not waiting for it until it answers",
-                             s.sysid, self.grace_s)
-                self.stats.lockstep_timeouts += 1
+                             s.sysid, deadline_of(s) - start)
+                    self.stats.lockstep_timeouts += 1
+            self._answer.clear()
+            pending = self._waiting_on()
+            if not pending or self._stop.is_set():
                 return
             with contextlib.suppress(TimeoutError):
-                async with asyncio.timeout(remaining):
+                async with asyncio.timeout(max(0.0, min(deadline_of(s) for s in pending) - time.monotonic())):
                     await self._answer.wait()
             pending = self._waiting_on()
 
@@ -321,6 +358,7 @@ class SimRunner:
                 s.tick(now)
             self._flush_all()
             if self.speed is None:
+                self._track_control()
                 await self._await_answers()
                 if self.stats.ticks % 20 == 0:
                     await asyncio.sleep(0)  # let sockets and other tasks in even when nothing blocks

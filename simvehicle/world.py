@@ -19,7 +19,7 @@ from dataclasses import dataclass, field
 
 import numpy as np
 
-from simvehicle import physics
+from simvehicle import contacts, physics
 from simvehicle.autopilot import Autopilot, InnerCommand, SensedState, Severity, StatusText, VehicleOptions
 from simvehicle.parameters import ParamTable
 from simvehicle.params import QuadParams, pack_params
@@ -101,6 +101,10 @@ class CollisionKind(enum.Enum):
     VEHICLE = "vehicle"
     GROUND = "ground"
 
+
+# contacts.find_contacts' row kinds, in its code order.
+_CONTACT_KINDS = {int(contacts.KIND_OBSTACLE): CollisionKind.OBSTACLE, int(contacts.KIND_GROUND): CollisionKind.GROUND,
+                  int(contacts.KIND_VEHICLE): CollisionKind.VEHICLE}
 
 @dataclass(frozen=True, slots=True)
 class Collision:
@@ -192,8 +196,9 @@ class World:
         self.depletions: list[tuple[float, int]] = []  # (t_s, sysid) when a battery ran empty
         self._in_contact: set[tuple[CollisionKind, int, int]] = set()
         self._radii = np.array([v.spec.radius_m for v in self.vehicles])
-        self._obstacle_centers = np.array([ob.center_enu_m for ob in config.obstacles]).reshape(-1, 3)
-        self._obstacle_radii = np.array([ob.radius_m for ob in config.obstacles])
+        self._obstacle_centers = np.array([ob.center_enu_m for ob in config.obstacles], dtype=np.float64).reshape(-1, 3)
+        self._obstacle_radii = np.array([ob.radius_m for ob in config.obstacles], dtype=np.float64)
+        self._contacts = np.zeros((contacts.capacity(len(self.vehicles), len(config.obstacles)), 4))
         physics.read_attitudes(self._state, self._att)
         self._publish_telemetry()
 
@@ -288,7 +293,6 @@ class World:
         now = self.t_s
         new: list[Collision] = []
         contact: set[tuple[CollisionKind, int, int]] = set()
-        pos = self._state[:, physics.POS]
 
         def hit(kind: CollisionKind, sysid: int, other: int, value: float) -> None:
             key = (kind, sysid, other)
@@ -297,20 +301,14 @@ class World:
                 new.append(Collision(now, kind, sysid, other, value))
 
         vehicles = self.vehicles
-        if self.config.obstacles:
-            centers = self._obstacle_centers
-            depth = self._radii[:, None] + self._obstacle_radii[None, :] - np.sqrt(
-                ((pos[:, None, :] - centers[None, :, :]) ** 2).sum(axis=2))
-            for i, j in zip(*np.nonzero(depth > 0), strict=True):
-                hit(CollisionKind.OBSTACLE, vehicles[i].sysid, int(j), float(depth[i, j]))
-        impacts = self._out[:, physics.OUT_IMPACT_SPEED_M_S]
-        for i in np.nonzero(impacts > self.config.ground_impact_m_s)[0]:
-            hit(CollisionKind.GROUND, vehicles[i].sysid, -1, float(impacts[i]))
-        if len(vehicles) > 1:
-            gap = self._radii[:, None] + self._radii[None, :] - np.sqrt(
-                ((pos[:, None, :] - pos[None, :, :]) ** 2).sum(axis=2))
-            for i, j in zip(*np.nonzero(np.triu(gap, 1) > 0), strict=True):
-                hit(CollisionKind.VEHICLE, vehicles[i].sysid, vehicles[j].sysid, float(gap[i, j]))
+        rows = self._contacts
+        count = contacts.find_contacts(self._state[:, physics.POS], self._radii, self._obstacle_centers,
+                                       self._obstacle_radii, self._out[:, physics.OUT_IMPACT_SPEED_M_S],
+                                       self.config.ground_impact_m_s, rows)
+        for kind_code, i, other, value in rows[:count].tolist():
+            kind = _CONTACT_KINDS[int(kind_code)]
+            j = int(other)
+            hit(kind, vehicles[int(i)].sysid, vehicles[j].sysid if kind is CollisionKind.VEHICLE else j, value)
         # A ground impact is an instant, not a contact; keep only lasting contacts for edge detection.
         self._in_contact = {k for k in contact if k[0] is not CollisionKind.GROUND}
         for c in new:
