@@ -43,7 +43,7 @@ def _free_tcp_port() -> int:
 
 # -- the onboard process ---------------------------------------------------------------------------------
 
-async def _onboard(ports: list[int], zenoh_port: int, tap: bool, duration_s: float) -> dict[str, Any]:
+async def _onboard(ports: list[int], zenoh_port: int, tap: bool) -> dict[str, Any]:
     import zenoh
 
     from onboard.link import open_link
@@ -61,10 +61,12 @@ async def _onboard(ports: list[int], zenoh_port: int, tap: bool, duration_s: flo
                 if tap:
                     taps.append(await stack.enter_async_context(open_tap(link, session, MISSION, k)))
             print("ready", flush=True)
-            t0 = time.process_time()
-            await asyncio.sleep(duration_s)
-            cpu_s = time.process_time() - t0
-            return {"cpu_s": cpu_s, "frames_up": sum(t.stats.frames_up for t in taps),
+            # The driver says "go" when the measured phase starts and closes stdin when it ends.
+            assert (await asyncio.to_thread(sys.stdin.readline)).strip() == "go"
+            t0, w0 = time.process_time(), time.monotonic()
+            await asyncio.to_thread(sys.stdin.readline)
+            return {"cpu_s": time.process_time() - t0, "wall_s": time.monotonic() - w0,
+                    "frames_up": sum(t.stats.frames_up for t in taps),
                     "samples_up": sum(t.stats.samples_up for t in taps)}
     finally:
         session.close()  # type: ignore[no-untyped-call]
@@ -72,7 +74,7 @@ async def _onboard(ports: list[int], zenoh_port: int, tap: bool, duration_s: flo
 
 def onboard_main(args: argparse.Namespace) -> None:
     ports = [int(p) for p in args.vehicle_ports.split(",")]
-    result = asyncio.run(_onboard(ports, args.zenoh_port, not args.no_tap, args.duration))
+    result = asyncio.run(_onboard(ports, args.zenoh_port, not args.no_tap))
     print(json.dumps(result), flush=True)
 
 
@@ -97,6 +99,7 @@ class Ground:
         self.sent: dict[tuple[int, int], float] = {}
         self.latency_s: list[float] = []
         self.received: dict[int, set[int]] = {}
+        self.heartbeats: set[int] = set()  # vehicles heard through the bridge (warm-up)
 
     @property
     def port(self) -> int:
@@ -110,6 +113,8 @@ class Ground:
                 return
             now = time.perf_counter()
             for m in self.codec.receive_datagram(data):
+                if m.get_msgId() == 0:
+                    self.heartbeats.add(m.get_srcSystem())
                 if m.get_msgId() == 30:  # ATTITUDE
                     key = (m.get_srcSystem(), m.time_boot_ms)
                     sent = self.sent.pop(key, None)
@@ -148,7 +153,7 @@ async def _drive(vehicles: list[Vehicle], ground: Ground, rate_hz: float, durati
             await asyncio.sleep(0)
         next_t += period
         await asyncio.sleep(max(0.0, next_t - time.perf_counter()))
-    await asyncio.sleep(0.5)  # stragglers
+    await asyncio.sleep(2.0)  # stragglers: a frame not received by then is lost
     lat = sorted(ground.latency_s)
     lost = sum(len(set(range(first_seq[v.sysid], v.seq + 1)) - ground.received.get(v.sysid, set()))
                for v in vehicles)
@@ -186,8 +191,7 @@ async def _run_case(n: int, rate_hz: float, duration_s: float, tap: bool, bridge
     onboard = subprocess.Popen(
         [sys.executable, __file__, "--role", "onboard", "--vehicle-ports",
          ",".join(str(v.sock.getsockname()[1]) for v in vehicles), "--zenoh-port", str(zport),
-         "--duration", str(duration_s + 6.0), *([] if tap else ["--no-tap"])],
-        stdout=subprocess.PIPE, text=True, env=env)
+         *([] if tap else ["--no-tap"])], stdin=subprocess.PIPE, stdout=subprocess.PIPE, text=True, env=env)
     bridge_proc = None
     tmp = tempfile.mkdtemp(prefix="bench-bridge-")
     try:
@@ -210,17 +214,34 @@ async def _run_case(n: int, rate_hz: float, duration_s: float, tap: bool, bridge
         if bridge:
             bridge_proc = subprocess.Popen(
                 [sys.executable, "-m", "bridge.cli", "bridge", "--mission", MISSION, "--zenoh-connect", str(zport),
-                 "--gcs", f"udpout://127.0.0.1:{ground.port}", "--quiet", "--ports-file", f"{tmp}/ports.json"],
+                 "--gcs", f"udpout://127.0.0.1:{ground.port}", "--quiet", "--ports-file", f"{tmp}/ports.json",
+                 "--stats-file", f"{tmp}/stats.json"],
                 env=env, stdout=subprocess.DEVNULL)
             while not Path(f"{tmp}/ports.json").exists():
                 await asyncio.sleep(0.05)
-        await asyncio.sleep(2.0)  # the taps see the bridge's subscriber (matching), mesh settles
+        # Warm-up: until every vehicle's HEARTBEAT reached the ground through the bridge (the taps saw its
+        # subscriber), or 2 s without a bridge.
+        beat = asyncio.create_task(heartbeats())
+        try:
+            deadline = time.monotonic() + (60.0 if bridge else 2.0)
+            while time.monotonic() < deadline and not (bridge and {v.sysid for v in vehicles} <= ground.heartbeats):
+                await asyncio.sleep(0.1)
+        finally:
+            beat.cancel()
+        warmup_s = round(time.monotonic() - deadline + (60.0 if bridge else 2.0), 2)
+        assert onboard.stdin is not None
+        onboard.stdin.write("go\n")
+        onboard.stdin.flush()
         result = await _drive(vehicles, ground, rate_hz, duration_s)
+        onboard.stdin.close()
         if not bridge:
             result = {"sent": result["sent"]}
-        onboard_out = json.loads(onboard.communicate(timeout=60)[0].strip().splitlines()[-1])
-        return {"vehicles": n, "rate_hz": rate_hz, "tap": tap, "bridge": bridge, **result,
-                "onboard_cpu_s": round(onboard_out["cpu_s"], 3), "onboard_wall_s": duration_s + 6.0}
+        assert onboard.stdout is not None
+        onboard_out = json.loads((await loop.run_in_executor(None, onboard.stdout.read)).strip().splitlines()[-1])
+        return {"vehicles": n, "rate_hz": rate_hz, "tap": tap, "bridge": bridge, "warmup_s": warmup_s, **result,
+                "onboard_cpu_s": round(onboard_out["cpu_s"], 3), "onboard_wall_s": round(onboard_out["wall_s"], 2),
+                "onboard_frames_up": onboard_out["frames_up"], "onboard_samples_up": onboard_out["samples_up"],
+                **_bridge_counts(Path(tmp) / "stats.json", bridge_proc)}
     finally:
         for v in vehicles:
             loop.remove_reader(v.sock.fileno())
@@ -232,6 +253,21 @@ async def _run_case(n: int, rate_hz: float, duration_s: float, tap: bool, bridge
                 p.terminate()
                 with contextlib.suppress(subprocess.TimeoutExpired):
                     p.wait(10)
+
+
+def _bridge_counts(path: Path, proc: subprocess.Popen[bytes] | None) -> dict[str, Any]:
+    """The bridge's own counters (it rewrites them at exit)."""
+    if proc is None:
+        return {}
+    proc.terminate()
+    with contextlib.suppress(subprocess.TimeoutExpired):
+        proc.wait(10)
+    if not path.exists():
+        return {}
+    doc = json.loads(path.read_text())
+    link: dict[str, Any] = next(iter(doc["gcs"].values()), {})
+    return {"bridge_up_samples": doc["mesh"]["up_samples"], "bridge_frames_up": doc["bridge"]["frames_up"],
+            "bridge_sends": link.get("out"), "bridge_send_errors": link.get("send_errors")}
 
 
 async def _baseline(rate_hz: float, duration_s: float) -> dict[str, Any]:

@@ -330,7 +330,8 @@ class Bridge:
         out: dict[str, Any] = {}
         for link in [*self.links, *self._per_drone.values()]:
             codec = link.codec.stats.as_dict() if link.codec is not None else {}
-            out[link.name] = {"in": link.stats.datagrams_in, "out": link.stats.sends, **codec}
+            out[link.name] = {"in": link.stats.datagrams_in, "out": link.stats.sends,
+                              "send_errors": link.stats.send_errors, **codec}
         return out
 
 
