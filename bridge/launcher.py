@@ -84,6 +84,9 @@ class Progress:
             print(f"[t={self.t_s:7.2f} s] {waypoints}{drones}   <- {line.split('event=', 1)[-1]}", flush=True)
 
 
+LOCKSTEP_GRACE_S = 3.0  # > onboard.fleet_app.AGREE_HOLD_S (2 s)
+
+
 def free_tcp_port() -> int:
     with socket.socket(socket.AF_INET, socket.SOCK_STREAM) as s:
         s.bind(("127.0.0.1", 0))
@@ -145,6 +148,9 @@ async def run(req: RunRequest) -> dict[str, Any]:
                     sys.executable, "-m", "simvehicle", "--scenario", ref, "--port", "0", "--ports-file", str(ports),
                     "--speed", req.speed, "--tlog-dir", str(out), "--events-file", str(out / "sim_events.jsonl"),
                     "--trace-file", str(out / "trace.csv"), "--log-level", "WARNING", "--wait-for-clients",
+                    # A drone holds a tick's answer up to AGREE_HOLD_S while the fleet agrees an epoch: the
+                    # world must wait longer than that, or allocation would take vehicle time.
+                    "--grace", str(LOCKSTEP_GRACE_S),
                     *(["--flavor", req.flavor] if req.flavor else []),
                     *sim_signing, *(["--require-signing"] if keys else []), *fault_args,
                     stdin=asyncio.subprocess.DEVNULL, stdout=log, stderr=log, env=env)

@@ -18,7 +18,7 @@ import contextlib
 import dataclasses
 import math
 import time
-from collections.abc import Mapping
+from collections.abc import AsyncIterator, Mapping
 from dataclasses import dataclass
 from typing import Any, overload
 
@@ -41,6 +41,7 @@ from skybid.scenario import DroneSpec, Scenario
 
 AGREE_HOLD_S = 2.0  # wall seconds a tick answer may be held for an epoch to agree
 PROGRESS_PERIOD_S = 0.05  # vehicle seconds between pose/progress reports (20 Hz)
+REPORT_POLL_S = 0.005  # wall seconds between looks at the latest sample during take-off and landing
 NEIGHBOUR_STALE_S = 0.5  # wall seconds after which a neighbour pose is not used
 FLEET_POLL_S = 0.05  # wall seconds between looks at the liveliness view while waiting for the fleet
 
@@ -274,6 +275,27 @@ class FleetRunner:
                                  else None)
         self.soc_log.append((round(t_s, 2), round(charge / self.drone.battery_capacity_ah, 5)))
 
+    @contextlib.asynccontextmanager
+    async def _reporting(self) -> AsyncIterator[None]:
+        """Keep gossiping pose and progress while a link action (take-off, landing) runs: the other drones
+        avoid us from these poses, and an epoch decided meanwhile must see our position and target (a drone
+        silent during its take-off was taken for one still on its pad, and lost its target to a rejoiner)."""
+        async def loop() -> None:
+            self.last_report_t = -math.inf
+            while True:
+                sample = self.link.state.sample
+                if sample is not None:
+                    self.report(sample.time_boot_ms / 1000.0, sample.pos_enu_m, sample.vel_enu_m_s)
+                await asyncio.sleep(REPORT_POLL_S)
+
+        task = asyncio.create_task(loop())
+        try:
+            yield
+        finally:
+            task.cancel()
+            with contextlib.suppress(asyncio.CancelledError):
+                await task
+
     async def sortie(self) -> None:
         link, log = self.link, self.log
         # Never arm unless the vehicle reports healthy and (before the first take-off) the fleet is reachable;
@@ -283,8 +305,9 @@ class FleetRunner:
         if self.sorties == 0:
             await self.wait_fleet()
         self.sorties += 1
-        await link.arm()
-        await link.takeoff(self.scenario.mission.takeoff_alt_m)
+        async with self._reporting():
+            await link.arm()
+            await link.takeoff(self.scenario.mission.takeoff_alt_m)
         log("takeoff_done", link.state.vehicle_time_s)
         await link.start_offboard()
         self.logic.took_off()
@@ -323,7 +346,8 @@ class FleetRunner:
                     self.certs.write(t, sample.time_boot_ms, state, ref, out)
                 if step.land:
                     break
-        await link.land(wait_disarmed=True)
+        async with self._reporting():
+            await link.land(wait_disarmed=True)
         log("landed", link.state.vehicle_time_s)
         self.logic.step(link.state.vehicle_time_s or 0.0, self.drone.base_enu_m, _charge_ah(link, self.drone),
                         self.fleet_visited(), landed=True, all_waypoint_ids=self.all_ids)
@@ -332,7 +356,8 @@ class FleetRunner:
         link, log = self.link, self.log
         battery_return = bool(self.logic.returns) and self.logic.returns[-1][2] is ReturnReason.BATTERY
         if battery_return and self.scenario.mission.rebid:
-            self.request_epoch()
+            # No hold for this epoch: it leaves us out, so we never see it agreed as a member, and waiting
+            # for it cost the full AGREE_HOLD_S while a lockstep world ran on (22 s of charging skipped).
             self.bus.leave()
         log("charging", link.state.vehicle_time_s, soc=round(_charge_ah(link, self.drone)
                                                            / self.drone.battery_capacity_ah, 4))

@@ -892,19 +892,25 @@ class GossipNode:
                     waypoints.append(w)
                     ids.add(w.waypoint_id)
         released: set[int] = set()
+        released_by: dict[int, set[int]] = {}
         for p in self._all_progress():
             released.update(p.released)
+            released_by.setdefault(p.drone_id, set()).update(p.released)
         node = self._node
         previous = node.result.assignment if node is not None and node.done else Assignment(())
         prev_routes = previous.as_dict()
         targets: dict[int, int] = {}
         for d in desired:
+            # A release binds the drone that made it only: a waypoint drone 1 gave up and drone 2 has since
+            # taken (and is flying to) stays drone 2's locked target, or a rejoining drone could take it over.
+            own_released = released_by.get(d, set())
             p = self._latest(d)
             if p is not None and p.seq > 0:  # the app reports progress: trust its current target
-                if p.target is not None:
+                if p.target is not None and p.target not in own_released:
                     targets[d] = p.target
                 continue
-            first = next((w for w in prev_routes.get(d, ()) if w not in self._visited and w not in released), None)
+            first = next((w for w in prev_routes.get(d, ()) if w not in self._visited and w not in own_released),
+                         None)
             if first is not None:
                 targets[d] = first
         instance = Instance(
@@ -919,7 +925,7 @@ class GossipNode:
             previous,
             epoch=record.epoch + 1,
             visited=self._visited & ids,
-            released=released,
+            released=released - set(targets.values()),  # targets are already filtered by their own releases
             current_targets=targets,
             rebid=self.mission.rebid,
             config=self.mission.config,

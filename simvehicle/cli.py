@@ -206,6 +206,7 @@ async def _run(args: argparse.Namespace, config: WorldConfig, signing: dict[int,
         recorder = RunRecorder(world, servers, epoch, tlog_dir=args.tlog_dir, events_path=args.events_file,
                                trace_path=args.trace_file, trace_hz=args.trace_hz)
         runner.on_tick = recorder.after_tick
+        runner.on_event = recorder.event
     if args.inject_faults:
         runner.on_tick = sim_faults.install(load_scenario(args.scenario).faults, world, servers, recorder,
                                             runner.on_tick)

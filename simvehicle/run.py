@@ -144,6 +144,7 @@ class SimRunner:
         self.spin_s = spin_s
         self.stats = RunStats()
         self.on_tick: Callable[[list[Collision]], None] | None = None  # e.g. a RunRecorder
+        self.on_event: Callable[..., None] | None = None  # (name, **fields), e.g. RunRecorder.event
         self.udp: list[_UdpEndpoint] = []
         self.tcp_links: list[_TcpLink] = []
         self.tcp_servers: list[asyncio.Server] = []
@@ -241,6 +242,8 @@ class SimRunner:
     def on_goodbye(self, server: VehicleServer) -> None:
         """The companion announced it is shutting down (POWEROFF heartbeat): stop waiting for it now."""
         self._partner[server.sysid] = False
+        if self.on_event is not None:
+            self.on_event("companion_goodbye", sysid=server.sysid)
         self._answer.set()
 
     def stop(self) -> None:
@@ -309,6 +312,8 @@ class SimRunner:
                     log.info("vehicle %d: no setpoint answer within %.2f s; not waiting for it until it answers",
                              s.sysid, deadline_of(s) - start)
                     self.stats.lockstep_timeouts += 1
+                    if self.on_event is not None:
+                        self.on_event("lockstep_timeout", sysid=s.sysid, grace_s=round(deadline_of(s) - start, 3))
             self._answer.clear()
             pending = self._waiting_on()
             if not pending or self._stop.is_set():

@@ -3,6 +3,7 @@ loopback, no central controller. Results must be complete, safe and agreed."""
 
 from __future__ import annotations
 
+import json
 from pathlib import Path
 
 import pytest
@@ -47,6 +48,13 @@ async def test_paper_battery_returns_rebids_and_recharges(tmp_path: Path) -> Non
     reserve = load_scenario("paper-battery").drone(1).battery_reserve_frac
     assert drones[1]["min_soc"] >= reserve * 0.9  # returned with (about) the reserve left, never empty
     assert result["consensus"]["epochs"] >= 3
+    # Deciding epochs takes no vehicle time: the recharge lasts what the pad and the recharge time need
+    # (it once skipped 13 s while the leaving drone waited for an epoch it was not part of).
+    events = [json.loads(line) for line in (tmp_path / "drone1" / "events.jsonl").read_text().splitlines()]
+    charging = next(e["t_s"] for e in events if e["event"] == "charging")
+    rejoin = next(e["t_s"] for e in events if e["event"] == "rejoin")
+    mission = load_scenario("paper-battery").mission
+    assert rejoin - charging <= mission.recharge_time_s + 1.5, (charging, rejoin)
 
 
 async def test_paper_battery_without_rebid_keeps_tasks(tmp_path: Path) -> None:
