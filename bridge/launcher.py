@@ -278,9 +278,11 @@ def collect(scenario: Scenario, out: Path, controller: ControllerKind, codes: di
         result["faults"] = {"failures": [{"drone": f.drone_id, "at_s": f.at_s, "kind": f.kind.value}
                                          for f in failed.values()],
                             "link": link[-1].get("vehicles", {}) if link else {}}
-        collisions = [c for c in collisions
-                      if not (c.get("sysid") in failed and float(c.get("t_s", 0.0)) >= failed[c["sysid"]].at_s)]
-        result["collisions"] = len(collisions)
+        expected = [c for c in collisions if c.get("sysid") in failed
+                    and float(c.get("t_s", 0.0)) >= failed[c["sysid"]].at_s]  # e.g. a motors_off vehicle's fall
+        collisions = [c for c in collisions if c not in expected]
+        result["faults"]["expected_collisions"] = expected
+        result["collisions"], result["collision_events"] = len(collisions), collisions
     if scenario.mission.kind is MissionKind.CIRCLE:
         result.update(_circle_result(scenario, out, obstacles))
     else:
@@ -298,8 +300,10 @@ def _waypoint_result(scenario: Scenario, out: Path, obstacles: list[tuple[metric
         path = out / f"drone{d.drone_id}" / "onboard.json"
         onboard[d.drone_id] = json.loads(path.read_text()) if path.exists() else {}
         if not onboard[d.drone_id]:  # killed before it could write its summary: its visits are in its events
-            onboard[d.drone_id] = {"visits": [{"id": e["waypoint"], "t_s": e["t_s"]} for e in drone_events
-                                              if e.get("drone") == d.drone_id and e.get("event") == "visited"]}
+            where = {w.waypoint_id: list(w.pos_enu_m) for w in scenario.mission.waypoints}
+            onboard[d.drone_id] = {"visits": [
+                {"id": e["waypoint"], "t_s": e["t_s"], "position": where.get(e["waypoint"], [0.0, 0.0, 0.0])}
+                for e in drone_events if e.get("drone") == d.drone_id and e.get("event") == "visited"]}
     starts = [e["t_s"] for e in drone_events if e.get("event") == "takeoff_done" and e.get("t_s") is not None]
     t0 = min(starts) if starts else 0.0
     visits: dict[int, tuple[int, float]] = {}

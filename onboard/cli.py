@@ -24,6 +24,7 @@ from typing import Any
 from onboard.app import RunOptions, run_circle, write_json
 from onboard.daemon import Outcome, supervise
 from onboard.events import EventLog
+from onboard.faults import log_link_events
 from onboard.field import ExitAction, FleetOptions, FleetUnreachableError, frame_offset, route_fence
 from onboard.link import (
     ActionError,
@@ -307,6 +308,7 @@ async def _main(args: argparse.Namespace, shutdown: Shutdown) -> int:
         async with open_link(args.vehicle, config) as link:
             log("connected", link.state.vehicle_time_s, flavor=link.flavor.value if link.flavor else "?")
             kill_task = start_kill(scenario, args, link, log) if args.inject_faults else None  # noqa: F841
+            link_log = asyncio.get_running_loop().create_task(log_link_events(link, log))  # noqa: F841
             shutdown.supervised = True
             fleet = await with_frame(link, fleet, scenario.origin if args.origin == "scenario" else args.origin, log)
             if scenario.mission.kind is MissionKind.CIRCLE:

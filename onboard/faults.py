@@ -3,7 +3,8 @@
 * gossip loss and latency → the bus adapter's seeded `FaultConfig`;
 * a ``kill`` failure → the process kills itself with SIGKILL once its vehicle's time reaches ``at_s`` (a
   crashed companion computer: no goodbye on the bus, the liveliness token vanishes with the TCP links);
-* partitions → `PartitionView`: which peers this drone can hear at a given vehicle time.
+* partitions → `PartitionView`: which peers this drone can hear at a given vehicle time;
+* `log_link_events`: the link's losses, restorations and failsafe resumes as event lines (always on).
 
 Faults are never read from a scenario unless asked for, so a field drone cannot inject them by accident.
 """
@@ -11,11 +12,16 @@ Faults are never read from a scenario unless asked for, so a field drone cannot 
 from __future__ import annotations
 
 import asyncio
+import contextlib
 import os
 import signal
 from collections.abc import Callable
 
+from onboard.events import EventLog
+from onboard.link import VehicleLink
+from onboard.link_core import ActionFinished, ActionKind, FailsafeResume, LinkLost, LinkRestored
 from onboard.zenoh_bus import FaultConfig
+from skybid.flavors import Flavor, mode_name
 from skybid.scenario import FailureKind, Faults, Partition
 
 KILL_POLL_S = 0.002  # wall seconds between looks at the vehicle clock (lockstep waits for our answers anyway)
@@ -55,3 +61,19 @@ class PartitionView:
     def hears(self, sender: int, t_s: float) -> bool:
         p = self.active(t_s)
         return p is None or not p.separates(self.drone_id, sender, t_s)
+
+
+async def log_link_events(link: VehicleLink, log: EventLog) -> None:
+    """Log how the vehicle link rides out faults: losses, restorations and failsafe resumes."""
+    async with contextlib.aclosing(link.events()) as events:
+        async for ev in events:
+            t = link.state.vehicle_time_s
+            if isinstance(ev, LinkLost):
+                log("link_lost", t, reason=ev.reason)
+            elif isinstance(ev, LinkRestored):
+                log("link_restored", t)
+            elif isinstance(ev, FailsafeResume):
+                flavor = link.flavor or Flavor.PX4
+                log("failsafe_resume", t, mode=mode_name(flavor, ev.mode) if ev.mode else "?", reason=ev.reason)
+            elif isinstance(ev, ActionFinished) and ev.kind is ActionKind.RESUME:
+                log("resumed" if ev.ok else "resume_failed", t, detail=ev.detail)

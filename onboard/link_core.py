@@ -158,6 +158,10 @@ class LinkConfig:
         waits on its grace period.
     signing:
         MAVLink 2 signing (sign outgoing; with ``accept_unsigned=False`` unsigned input is dropped).
+    resume_after_link_loss:
+        When the link was lost while we flew the vehicle and its failsafe changed the mode meanwhile (PX4:
+        COM_OF_LOSS_T then COM_OBL_RC_ACT, e.g. Hold), re-enter the offboard mode once the link is back, if
+        the vehicle is still armed and flying (`FailsafeResume`; a failed re-entry is an `OperatorTakeover`).
     """
 
     vehicle_sysid: int | None = None
@@ -187,6 +191,7 @@ class LinkConfig:
     offboard_prestream_s: float = 0.3
     guided_takeoff_hold: bool = False
     signing: SigningConfig | None = None
+    resume_after_link_loss: bool = True
 
     def __post_init__(self) -> None:
         for name in ("vehicle_sysid", "own_sysid"):
@@ -210,6 +215,11 @@ class LinkConfig:
             value = getattr(self, name)
             if not (math.isfinite(value) and value > 0):
                 raise LinkConfigError(f"{name} must be positive, got {value}")
+
+
+FAILSAFE_GAP_S = 0.5  # vehicle seconds without telemetry that make a mode change a link-loss failsafe
+FAILSAFE_DECIDE_WALL_S = 0.5  # wall seconds to wait for the telemetry that decides it
+HEARTBEAT_GAP_S = 1.5  # vehicle seconds between two HEARTBEATs (1 Hz) that mean the link was silent
 
 
 # -- results and events ----------------------------------------------------------------------------------------
@@ -242,6 +252,7 @@ class ActionKind(enum.Enum):
     SET_MODE = "set_mode"
     LAND = "land"
     RETURN_TO_LAUNCH = "return_to_launch"
+    RESUME = "resume"  # started by the core itself: back to offboard after a link-loss failsafe
 
 
 @dataclass(frozen=True, slots=True)
@@ -296,6 +307,15 @@ class OperatorTakeover:
 
 
 @dataclass(frozen=True, slots=True)
+class FailsafeResume:
+    """The link came back after a loss during which the vehicle's failsafe took it (``mode``); the core is
+    re-entering the offboard mode (its `ActionFinished` of kind RESUME says how that went)."""
+
+    mode: FlightMode | None
+    reason: str
+
+
+@dataclass(frozen=True, slots=True)
 class ActionFinished:
     action_id: int
     kind: ActionKind
@@ -325,7 +345,7 @@ class StreamUnavailable:
 
 
 LinkEvent = (VehicleFound | LinkLost | LinkRestored | VehicleRebooted | ReadyChanged | NewSample | ModeChanged
-             | OperatorTakeover | ActionFinished | CommandFinished | StatusText | StreamUnavailable)
+             | OperatorTakeover | FailsafeResume | ActionFinished | CommandFinished | StatusText | StreamUnavailable)
 
 
 @dataclass(slots=True)
@@ -473,6 +493,10 @@ class LinkCore:
         self._next_action = 1
         self._proc: _Procedure | None = None
         self._expected: frozenset[FlightMode] | None = None
+        self._lost_while_flying = False  # the link went while we flew: a failsafe mode change is expected
+        self._last_hb_wall_s: float | None = None
+        # A mode change seen while flying, waiting for the next vehicle time: (reason, vehicle time, wall time).
+        self._pending_takeover: tuple[str, float | None, float] | None = None
 
     # =========================================================================================================
     # input
@@ -501,6 +525,8 @@ class LinkCore:
         """Let time pass: heartbeat, stream checks, command retries, deadlines. Call every ~10-20 ms."""
         self._wall_s = max(self._wall_s, wall_s)
         self._heartbeat_due()
+        if self._pending_takeover is not None and self._wall_s - self._pending_takeover[2] > FAILSAFE_DECIDE_WALL_S:
+            self._decide_takeover(timed_out=True)  # no telemetry after the mode change: treat it as a takeover
         if self._sysid is not None:
             self._check_link()
             self._check_streams()
@@ -590,6 +616,12 @@ class LinkCore:
         if t >= self._boot_ms:
             self._vehicle_s += (t - self._boot_ms) / 1000.0
             self._boot_ms = t
+            if self._last_hb_wall_s == self._wall_s:
+                # A HEARTBEAT carries no time: one that came with this telemetry (same datagram) is this recent;
+                # else a HEARTBEAT ahead of the first telemetry after a silence would look 'lost' at once.
+                self._last_hb_vehicle_s = self._vehicle_s
+            if self._pending_takeover is not None:
+                self._decide_takeover()
         elif t < self._boot_ms - _REBOOT_BACKSTEP_MS:
             self._boot_ms = t  # the vehicle rebooted: our clock stays monotonic, only its base moves
             self._on_reboot(t)
@@ -653,7 +685,11 @@ class LinkCore:
 
     # -- per message ---------------------------------------------------------------------------------------
     def _on_heartbeat(self, m: MAVLinkMessage) -> None:
+        prev_hb = self._last_hb_vehicle_s
+        if prev_hb is not None and self._vehicle_s is not None and self._vehicle_s - prev_hb > HEARTBEAT_GAP_S:
+            self._lost_while_flying = self._lost_while_flying or (self._expected is not None and self._armed)
         self._last_hb_vehicle_s = self._vehicle_s
+        self._last_hb_wall_s = self._wall_s
         if not self._connected:
             self._connected = True
             if self._ever_connected:
@@ -669,6 +705,7 @@ class LinkCore:
         if changed:
             self._events.append(ModeChanged(mode, custom_mode, armed))
         self._check_takeover(was_armed)
+        self._lost_while_flying = False  # only the first HEARTBEAT after a loss tells what the failsafe did
 
     def _on_sys_status(self, m: MAVLinkMessage) -> None:
         present = int(m.onboard_control_sensors_present)
@@ -810,6 +847,8 @@ class LinkCore:
         if reason is None:
             return
         self._connected = False
+        # Flying on our setpoints when it went: a mode change seen when it is back is the failsafe's doing.
+        self._lost_while_flying = self._expected is not None and self._armed and self._proc is None
         self._events.append(LinkLost(reason))
         self._cancel_action(f"link lost: {reason}")
 
@@ -1063,6 +1102,8 @@ class LinkCore:
         self._proc = None
         p.gen.close()  # runs the procedure's `finally` (e.g. ends a quiet window)
         self._events.append(ActionFinished(p.action_id, p.kind, False, why))
+        if p.kind is ActionKind.RESUME and not why.startswith(("superseded", "operator took over")):
+            self._takeover(f"could not resume after a link-loss failsafe: {why}")
 
     def _advance(self) -> None:
         p = self._proc
@@ -1075,6 +1116,8 @@ class LinkCore:
                 self._proc = None
                 failure = stop.value
                 self._events.append(ActionFinished(p.action_id, p.kind, failure is None, failure or "ok"))
+                if failure is not None and p.kind is ActionKind.RESUME:
+                    self._takeover(f"could not resume after a link-loss failsafe: {failure}")
                 return
 
     def _step_done(self, step: _Step) -> bool:
@@ -1118,7 +1161,31 @@ class LinkCore:
         elif self._armed and self._mode not in expected:
             self._expected = None
             name = self._mode.value if self._mode is not None else f"custom_mode {self._custom_mode:#x}"
-            self._takeover(f"mode changed to {name}")
+            reason = f"mode changed to {name}"
+            if self.config.resume_after_link_loss and self._proc is None:
+                if self._lost_while_flying:
+                    self._resume(reason)
+                else:
+                    # Was the link silent meanwhile? The next vehicle time tells (a HEARTBEAT carries none).
+                    self._pending_takeover = (reason, self._vehicle_s, self._wall_s)
+                return
+            self._takeover(reason)
+
+    def _decide_takeover(self, timed_out: bool = False) -> None:
+        """A failsafe while the link was silent (the vehicle clock jumped) -> resume; else a takeover."""
+        assert self._pending_takeover is not None
+        reason, t0, _ = self._pending_takeover
+        self._pending_takeover = None
+        gap = None if t0 is None or self._vehicle_s is None else self._vehicle_s - t0
+        if not timed_out and gap is not None and gap > FAILSAFE_GAP_S and self._armed:
+            self._resume(reason)
+        else:
+            self._takeover(reason)
+
+    def _resume(self, reason: str) -> None:
+        self._lost_while_flying = False
+        self._events.append(FailsafeResume(self._mode, f"failsafe during link loss: {reason}"))
+        self._start(ActionKind.RESUME, self._proc_offboard())
 
     def _takeover(self, reason: str) -> None:
         self._events.append(OperatorTakeover(self._mode, self._armed, reason))

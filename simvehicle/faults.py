@@ -161,6 +161,9 @@ def install(faults: Faults, world: World, servers: Sequence[VehicleServer], reco
         while pending and world.t_s >= pending[0][0] - 1e-9:
             _, sysid = pending.pop(0)
             world.kill_motors(sysid)
+            # What a failure detector does (PX4 flight termination): the motors stay off and the vehicle
+            # reports itself disarmed, so its companion sees an uncommanded disarm and gives up its tasks.
+            world.by_sysid[sysid].autopilot.disarm(world.t_s, force=True)
             log.warning("fault: vehicle %d motors off at t=%.2f s", sysid, world.t_s)
             if recorder is not None:
                 recorder.event("motors_off", sysid=sysid)

@@ -1,0 +1,195 @@
+"""Behaviour under the faults of a scenario's ``[faults]`` section, through real ``skybid run`` processes in
+lockstep (``--speed max``): lossy gossip, failed drones, companion-link outages, and link loss/latency.
+Each run is a small mission (2-3 drones, a few waypoints): tens of seconds."""
+
+from __future__ import annotations
+
+import csv
+import json
+import math
+from pathlib import Path
+from typing import Any
+
+import pytest
+
+from bridge.launcher import RunRequest, run
+
+pytestmark = [pytest.mark.integration, pytest.mark.timeout(400)]
+
+THREE_DRONES = """
+name = "{name}"
+seed = 4
+[[drones]]
+id = 1
+base = [0.0, -4.0, 0.0]
+[[drones]]
+id = 2
+base = [0.0, 0.0, 0.0]
+[[drones]]
+id = 3
+base = [0.0, 4.0, 0.0]
+params = {{ COM_OBL_RC_ACT = 4 }}   # companion lost: land where it is, out of the others' way
+[mission]
+takeoff_alt_m = 5.0
+waypoints = [
+  {{ id = 1, position = [8.0, -8.0, 5.0] }},
+  {{ id = 2, position = [14.0, -8.0, 5.0] }},
+  {{ id = 3, position = [8.0, 0.0, 5.0] }},
+  {{ id = 4, position = [14.0, 0.0, 5.0] }},
+  {{ id = 5, position = [8.0, 8.0, 5.0] }},
+  {{ id = 6, position = [14.0, 8.0, 5.0] }},
+]
+"""
+
+
+async def fly(tmp_path: Path, toml: str, **request: Any) -> dict[str, Any]:
+    path = tmp_path / "scenario.toml"
+    path.write_text(toml)
+    return await run(RunRequest(str(path), out_dir=tmp_path / "run", quiet=True, **request))
+
+
+def events(tmp_path: Path, drone: int) -> list[dict[str, Any]]:
+    lines = (tmp_path / "run" / f"drone{drone}" / "events.jsonl").read_text().splitlines()
+    return [json.loads(x) for x in lines]
+
+
+def onboard(tmp_path: Path, drone: int) -> dict[str, Any]:
+    doc: dict[str, Any] = json.loads((tmp_path / "run" / f"drone{drone}" / "onboard.json").read_text())
+    return doc
+
+
+def assert_each_waypoint_once(result: dict[str, Any]) -> None:
+    """Every waypoint visited, by exactly one drone (none dropped, none counted twice)."""
+    for w in result["waypoints"]:
+        assert w["visited_by"] is not None, w
+        assert len(w["visitors"]) == 1, w
+
+
+async def test_mission_completes_with_agreement_at_20_percent_gossip_loss(tmp_path: Path) -> None:
+    toml = THREE_DRONES.format(name="loss20") + "\n[faults]\ngossip = { loss = 0.2 }\n"
+    result = await fly(tmp_path, toml)
+    assert result["completed"], result
+    assert result["assignment_agreed"] and result["collisions"] == 0
+    assert_each_waypoint_once(result)
+    routes = {}
+    for d in (1, 2, 3):
+        stats = onboard(tmp_path, d)["consensus"]
+        assert stats["injected_drops"] > 0.1 * stats["received"], stats  # the loss really was there
+        first = next(e for e in events(tmp_path, d) if e["event"] == "assignment")
+        assert first["epoch"] == 0
+        routes[d] = first["route"]
+    # Agreement: the epoch-0 routes every drone flies partition the waypoints.
+    flown = sorted(w for r in routes.values() for w in r)
+    assert flown == [1, 2, 3, 4, 5, 6], routes
+
+
+@pytest.mark.parametrize("kind", ["kill", pytest.param("motors_off", marks=pytest.mark.slow)])
+async def test_failed_drones_waypoints_are_reauctioned_and_visited_by_the_others(tmp_path: Path,
+                                                                                 kind: str) -> None:
+    at_s = 15.5
+    toml = THREE_DRONES.format(name=f"fail-{kind}") + (
+        f'\n[[faults.failures]]\ndrone = 3\nat_s = {at_s}\nkind = "{kind}"\n')
+    result = await fly(tmp_path, toml)
+    assert result["completed"], result  # the failed drone is not expected to finish
+    assert result["faults"]["failures"] == [{"drone": 3, "at_s": at_s, "kind": kind}]
+    assert_each_waypoint_once(result)
+    ev3 = events(tmp_path, 3)
+    first_route = next(e for e in ev3 if e["event"] == "assignment")["route"]
+    before = {e["waypoint"] for e in ev3 if e["event"] == "visited" and e["t_s"] <= at_s + 0.1}
+    orphans = set(first_route) - before
+    assert orphans, f"drone 3 had nothing left at {at_s} s (route {first_route}, visited {sorted(before)})"
+    for w in result["waypoints"]:
+        if w["id"] in orphans:
+            assert w["visited_by"] in (1, 2), w  # re-auctioned and flown by the survivors
+    later = [e for d in (1, 2) for e in events(tmp_path, d) if e["event"] == "assignment" and e["epoch"] >= 1]
+    assert later, "a new epoch re-auctioned the failed drone's waypoints"
+    if kind == "kill":
+        assert result["exit_codes"]["3"] == -9
+        assert any(e["event"] == "fault_kill" for e in ev3)
+    else:
+        assert result["exit_codes"]["3"] == 0  # its onboard module saw the vehicle fail and gave up its tasks
+        assert any(e["event"] == "takeover" for e in ev3)
+
+
+LINK_OUTAGE = """
+name = "link-outage"
+seed = 3
+[[drones]]
+id = 1
+base = [0.0, -2.0, 0.0]
+[[drones]]
+id = 2
+base = [0.0, 2.0, 0.0]
+[mission]
+takeoff_alt_m = 5.0
+waypoints = [{{ id = 1, position = [60.0, -4.0, 5.0] }}, {{ id = 2, position = [60.0, 4.0, 5.0] }}]
+[[faults.links]]
+drones = [1]
+outages = [{{ start_s = {start}, end_s = {end} }}]
+"""
+
+
+def _trace(tmp_path: Path, sysid: int) -> list[tuple[float, float, float]]:
+    with open(tmp_path / "run" / "trace.csv", newline="") as f:
+        return [(float(r["t_s"]), float(r["x_m"]), float(r["y_m"])) for r in csv.DictReader(f)
+                if int(r["sysid"]) == sysid]
+
+
+@pytest.mark.parametrize(("flavor", "failsafe_after_s"),
+                         [("px4", 1.0), pytest.param("ardupilot", 3.0, marks=pytest.mark.slow)])
+async def test_companion_link_outage_failsafe_then_resume(tmp_path: Path, flavor: str,
+                                                          failsafe_after_s: float) -> None:
+    """PX4: COM_OF_LOSS_T (1 s) then Hold (COM_OBL_RC_ACT 0); ArduPilot: GUID_TIMEOUT (3 s) then brake and
+    hold in GUIDED. After the outage the onboard module takes the vehicle back and finishes its route."""
+    start, end = 16.0, 24.0
+    result = await fly(tmp_path, LINK_OUTAGE.format(start=start, end=end), flavor=flavor)
+    assert result["completed"], result
+    assert_each_waypoint_once(result)
+    ev1 = events(tmp_path, 1)
+    takeoff = next(e["t_s"] for e in ev1 if e["event"] == "takeoff_done")
+    visit = next(e["t_s"] for e in ev1 if e["event"] == "visited")
+    assert takeoff < start and visit > end, "the outage must fall on the outbound leg"
+    # Ground truth: moving before, stopped by the failsafe during, moving again after the outage.
+    trace = _trace(tmp_path, 1)
+
+    def speed(t0: float, t1: float) -> float:
+        pts = [p for p in trace if t0 <= p[0] <= t1]
+        return math.dist(pts[0][1:], pts[-1][1:]) / (pts[-1][0] - pts[0][0])
+
+    assert speed(start - 3.0, start) > 1.0
+    assert speed(start + failsafe_after_s + 2.5, end) < 0.3, "the vehicle's failsafe held it (after braking)"
+    assert speed(end + 3.0, end + 7.0) > 1.0, "the onboard module resumed the route"
+    link = result["faults"]["link"]["1"]
+    assert link["outage_out"] > 0 and link["outage_in"] > 0
+    if flavor == "px4":
+        resume = [e for e in ev1 if e["event"] in ("failsafe_resume", "resumed")]
+        assert [e["event"] for e in resume] == ["failsafe_resume", "resumed"], ev1
+        assert resume[0]["mode"] == "AUTO.LOITER" and start < resume[0]["t_s"] <= end + 1.0
+    assert not any(e["event"] == "takeover" for e in ev1)
+
+
+CIRCLE_LOSSY = """
+name = "circle-lossy"
+seed = 8
+[[drones]]
+id = 1
+base = [0.0, 0.0, 0.0]
+[mission]
+kind = "circle"
+circle = {{ duration_s = 15.0 }}
+[[faults.links]]
+loss = {loss}
+latency_ms = {latency_ms}
+"""
+
+
+async def test_link_loss_and_latency_are_seeded_and_lockstep_deterministic(tmp_path: Path) -> None:
+    toml = CIRCLE_LOSSY.format(loss=0.05, latency_ms=20)
+    runs = []
+    for i in range(2):
+        result = await fly(tmp_path / str(i), toml)
+        assert result["mission_completed"], result
+        link = result["faults"]["link"]["1"]
+        assert link["dropped_out"] > 0 and link["dropped_in"] > 0 and link["delayed"] > 0
+        runs.append((tmp_path / str(i) / "run" / "drone1" / "certificates.csv").read_text())
+    assert runs[0] == runs[1], "the same faults at the same vehicle times give the same flight"
