@@ -367,6 +367,7 @@ def scenario_from_dict(doc: dict[str, Any], source: str = "<memory>", name: str 
         faults=_faults(r, doc.get("faults", {}), seed, [d.drone_id for d in drones]),
     )
     _check_batteries(r, scenario)
+    _check_bases(r, scenario)
     return scenario
 
 
@@ -553,6 +554,23 @@ def _random_waypoints(r: _Reader, t: dict[str, Any], seed: int, obstacles: list[
             continue
         out.append(Waypoint(first_id + len(out), (round(p[0], 3), round(p[1], 3), round(p[2], 3))))
     return out
+
+
+PAD_MARGIN_M = 1.0  # landing drift allowed on top of the separation between two drones' pads
+
+
+def _check_bases(r: _Reader, s: Scenario) -> None:
+    """Take-offs and landings are vertical over each drone's own pad, where no barrier acts (the autopilot
+    flies them): pads must be farther apart than the separation plus a margin."""
+    need_m = s.mission.separation_m + PAD_MARGIN_M
+    for i, a in enumerate(s.drones):
+        for b in s.drones[i + 1:]:
+            gap_m = math.hypot(a.base_enu_m[0] - b.base_enu_m[0], a.base_enu_m[1] - b.base_enu_m[1])
+            if gap_m < need_m:
+                raise r.fail(f"drones[{s.drones.index(b)}].base",
+                             f"drone {b.drone_id}'s base is {gap_m:.2f} m from drone {a.drone_id}'s; pads must be "
+                             f"at least {need_m:g} m apart (separation_m + {PAD_MARGIN_M:g} m), as take-offs and "
+                             "landings are flown straight up and down")
 
 
 def _check_batteries(r: _Reader, s: Scenario) -> None:

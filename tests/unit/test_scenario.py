@@ -32,6 +32,8 @@ def doc(**changes: object) -> dict:  # type: ignore[type-arg]
     (doc(drones=[{"id": 1, "base": [0, 0]}]), "drones[0].base: expected [x, y, z]"),
     (doc(drones=[{"id": 1, "base": [0, 0, -1]}]), "below ground"),
     (doc(drones=[{"id": 1, "base": [0, 0, 0]}, {"id": 1, "base": [3, 0, 0]}]), "duplicate drone id 1"),
+    (doc(drones=[{"id": 1, "base": [0, 0, 0]}, {"id": 2, "base": [1.5, 0, 0]}]),
+     "drones[1].base: drone 2's base is 1.50 m from drone 1's; pads must be at least 2 m apart"),
     (doc(drones=[{"id": "one", "base": [0, 0, 0]}]), "drones[0].id: expected an integer"),
     (doc(drones=[{"id": 1, "base": [0, 0, 0], "mass_kg": -1}]), "mass_kg: must be > 0"),
     (doc(drones=[{"id": 1, "base": [0, 0, 0], "flavor": "inav"}]), "flavor: expected one of"),
