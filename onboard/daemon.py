@@ -31,7 +31,7 @@ from onboard.field import ExitAction, FleetUnreachableError, exit_mode
 from onboard.link import LinkError, VehicleLink
 from onboard.link_core import OperatorTakeover
 from onboard.telemetry import LandedState
-from skybid.flavors import Flavor, mode_name
+from skybid.flavors import Flavor, FlightMode, mode_name
 
 HAND_BACK_WALL_S = 15.0  # wall seconds the hand-back may take before we give up and exit anyway
 TAKEOVER_RACE_S = 0.2  # wall seconds to let a queued takeover event win over the action error it caused
@@ -61,8 +61,13 @@ class Yielding(Protocol):
         """Publish the vehicle's pose while someone else flies it (other drones' barriers need it)."""
 
 
+#: Modes in which the vehicle follows our setpoints (or is about to): only then does it need an exit mode.
+_OURS = frozenset({FlightMode.OFFBOARD, None})
+
+
 async def hand_back(link: VehicleLink, action: ExitAction, log: EventLog) -> None:
-    """Leave the vehicle to its autopilot: airborne -> ``action``'s mode; armed on the ground -> disarm.
+    """Leave the vehicle to its autopilot: airborne under our control (OFFBOARD/GUIDED) -> ``action``'s mode;
+    armed on the ground -> disarm; in any other mode the autopilot already flies it and it is left alone.
 
     Bounded by ``HAND_BACK_WALL_S``; a failure is logged, never raised (the daemon is exiting anyway).
     """
@@ -71,6 +76,12 @@ async def hand_back(link: VehicleLink, action: ExitAction, log: EventLog) -> Non
     t = state.vehicle_time_s
     if not state.armed:
         log("hand_back", t, action="none", reason="disarmed")
+        return
+    if state.mode not in _OURS and state.landed_state is not LandedState.ON_GROUND:
+        # Already the autopilot's (landing or returning as we asked, a failsafe, the take-off climb ending in
+        # a hold): changing it now would, e.g., stop a landing in mid-air.
+        log("hand_back", t, action="none", mode=mode_name(flavor, state.mode) if state.mode else "?",
+            reason="the autopilot is flying it")
         return
     try:
         async with asyncio.timeout(HAND_BACK_WALL_S):

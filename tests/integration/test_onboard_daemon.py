@@ -263,9 +263,8 @@ async def test_geofence_holds_the_route_inside_and_sigterm_lands_on_request() ->
         assert await d1.exit_code() == 0, d1.log()
         back = d1.find("hand_back")
         assert back is not None and back["action"] == "land", d1.log()
-        gcs.drain()
-        hb = await vehicle_heartbeat(gcs, lambda m: True)
-        assert mode_of(hb) is FlightMode.LAND
+        # (Never in LAND before: it took off and flew the route; the world may have landed it since.)
+        await vehicle_heartbeat(gcs, lambda m: mode_of(m) is FlightMode.LAND)
 
 
 @pytest.mark.parametrize("shift_north_m", [0.0, 100.0])
