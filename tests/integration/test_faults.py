@@ -5,6 +5,7 @@ Each run is a small mission (2-3 drones, a few waypoints): tens of seconds."""
 from __future__ import annotations
 
 import csv
+import itertools
 import json
 import math
 from pathlib import Path
@@ -13,6 +14,8 @@ from typing import Any
 import pytest
 
 from bridge.launcher import RunRequest, run
+from skybid.testing import launch_world
+from tests.integration.mavclient import UdpClient
 
 pytestmark = [pytest.mark.integration, pytest.mark.timeout(400)]
 
@@ -43,6 +46,7 @@ waypoints = [
 
 
 async def fly(tmp_path: Path, toml: str, **request: Any) -> dict[str, Any]:
+    tmp_path.mkdir(parents=True, exist_ok=True)
     path = tmp_path / "scenario.toml"
     path.write_text(toml)
     return await run(RunRequest(str(path), out_dir=tmp_path / "run", quiet=True, **request))
@@ -168,28 +172,62 @@ async def test_companion_link_outage_failsafe_then_resume(tmp_path: Path, flavor
     assert not any(e["event"] == "takeover" for e in ev1)
 
 
-CIRCLE_LOSSY = """
-name = "circle-lossy"
+LOSSY_LINK = """
+name = "lossy-link"
 seed = 8
 [[drones]]
 id = 1
 base = [0.0, 0.0, 0.0]
+prearm_delay_s = 1.0
 [mission]
-kind = "circle"
-circle = {{ duration_s = 15.0 }}
+waypoints = [{ id = 1, position = [4.0, 3.0, 6.0] }]
 [[faults.links]]
-loss = {loss}
-latency_ms = {latency_ms}
+loss = 0.05
+latency_ms = 20
 """
+ARM, SET_MODE, SET_INTERVAL, LOCAL_POSITION_NED = 400, 176, 511, 32
+
+
+async def _lossy_lockstep_flight(scenario: Path, ticks: int) -> tuple[list[tuple[int, float, float, float]],
+                                                                       dict[str, int]]:
+    """A deterministic controller answering every position sample it gets, through a lossy, late link."""
+    events = scenario.with_suffix(f".{ticks}.{len(list(scenario.parent.iterdir()))}.jsonl")
+    samples: list[tuple[int, float, float, float]] = []
+    args = ["--scenario", str(scenario), "--inject-faults", "--wait-for-clients", "--events-file", str(events)]
+    async with launch_world(1, "px4", "max", extra_args=args) as world:
+        async with UdpClient(world.vehicles[0].host_port, 1, 191) as c:
+            c.send(c.mav.command_long_encode(1, 1, SET_INTERVAL, 0, LOCAL_POSITION_NED, 10_000, 0, 0, 0, 0, 0))
+            armed_at = None
+            async for m in c.messages():
+                if m.get_type() != "LOCAL_POSITION_NED":
+                    continue
+                t = m.time_boot_ms
+                if t >= 1500 and (armed_at is None or ((t - armed_at) % 500 == 0 and len(samples) < 300)):
+                    # In answer to a given tick (and again every 0.5 s while the link may lose them).
+                    c.send(c.mav.command_long_encode(1, 1, SET_INTERVAL, 0, LOCAL_POSITION_NED, 10_000, 0, 0, 0, 0,
+                                                     0))
+                    c.send(c.mav.command_long_encode(1, 1, ARM, 0, 1, 0, 0, 0, 0, 0, 0))
+                    c.send(c.mav.command_long_encode(1, 1, SET_MODE, 0, 129, 6, 0, 0, 0, 0, 0))
+                    armed_at = t if armed_at is None else armed_at
+                c.send(c.mav.set_position_target_local_ned_encode(t, 1, 1, 1, 0x9F8, 4.0, 3.0, -6.0,
+                                                                   0, 0, 0, 0, 0, 0, 0.5, 0))
+                if armed_at is not None:
+                    samples.append((t, m.x, m.y, m.z))
+                if len(samples) >= ticks:
+                    break
+    stats = [json.loads(x) for x in events.read_text().splitlines() if '"link_faults"' in x][-1]["vehicles"]["1"]
+    return samples, stats
 
 
 async def test_link_loss_and_latency_are_seeded_and_lockstep_deterministic(tmp_path: Path) -> None:
-    toml = CIRCLE_LOSSY.format(loss=0.05, latency_ms=20)
-    runs = []
-    for i in range(2):
-        result = await fly(tmp_path / str(i), toml)
-        assert result["mission_completed"], result
-        link = result["faults"]["link"]["1"]
-        assert link["dropped_out"] > 0 and link["dropped_in"] > 0 and link["delayed"] > 0
-        runs.append((tmp_path / str(i) / "run" / "drone1" / "certificates.csv").read_text())
-    assert runs[0] == runs[1], "the same faults at the same vehicle times give the same flight"
+    scenario = tmp_path / "lossy.toml"
+    scenario.write_text(LOSSY_LINK)
+    run1, stats1 = await _lossy_lockstep_flight(scenario, 600)
+    run2, _ = await _lossy_lockstep_flight(scenario, 600)
+    assert run1 == run2, "the same faults at the same vehicle times must give bit-identical trajectories"
+    gaps = [b[0] - a[0] for a, b in itertools.pairwise(run1)]
+    assert set(gaps) - {10}, "some position samples were lost"
+    assert gaps.count(10) > 0.8 * len(gaps), "about 5 % lost, not more"
+    assert stats1["dropped_out"] > 0 and stats1["dropped_in"] > 0 and stats1["delayed"] > 0
+    final = run1[-1]
+    assert abs(final[1] - 4.0) < 0.5 and abs(final[2] - 3.0) < 0.5 and abs(final[3] + 6.0) < 0.5, final
