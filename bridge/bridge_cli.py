@@ -104,6 +104,9 @@ async def _bridge_main(args: argparse.Namespace, stop: asyncio.Event) -> int:
     from skybid.signing import load_key
 
     validate_mission_id(args.mission)
+    # Vehicle frames are forwarded from zenoh's receive thread, which must take the GIL from the event loop
+    # for each sample: hand it over within 0.5 ms instead of Python's default 5 ms.
+    sys.setswitchinterval(0.0005)
     origin, known = GeoOrigin(), tuple[int, ...]()
     if args.scenario:
         scenario = load_scenario(args.scenario)

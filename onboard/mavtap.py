@@ -56,10 +56,10 @@ class MavTap:
         self._pending: list[bytes] = []
         self._pending_bytes = 0
         self._flush_scheduled = False
-        # express: sent at once, not held back for zenoh's batching (telemetry latency); DROP: a congested
-        # mesh loses telemetry, it never blocks the flight loop.
+        # DROP: a congested mesh loses telemetry, it never blocks the flight loop. Not express: an express
+        # sample takes a whole slot of zenoh's small transmit queue, and bursts from many drones then drop.
         self._pub = session.declare_publisher(bus.mav_key(mission, drone_id, MavTopic.UP),
-                                              congestion_control=zenoh.CongestionControl.DROP, express=True)
+                                              congestion_control=zenoh.CongestionControl.DROP)
         self._listener = self._pub.declare_matching_listener(self._on_matching)
         self._sub = session.declare_subscriber(bus.mav_key(mission, drone_id, MavTopic.DOWN), self._on_down)
         if self._pub.matching_status.matching:  # type: ignore[attr-defined]  # the stub says bool
