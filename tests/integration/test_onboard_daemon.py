@@ -160,7 +160,8 @@ def released(ev: dict[str, str]) -> list[int]:
     return ids(ev.get("released", "[]"))
 
 
-@pytest.mark.parametrize(("flavor", "hold_name"), [("px4", "AUTO.LOITER"), ("ardupilot", "LOITER")])
+@pytest.mark.parametrize(("flavor", "hold_name"), [
+    ("px4", "AUTO.LOITER"), pytest.param("ardupilot", "LOITER", marks=pytest.mark.slow)])
 async def test_sigterm_hands_back_to_hold_and_the_fleet_rebids(flavor: str, hold_name: str) -> None:
     async with world(flavor=flavor) as w, onboards(w, "paper-multi", [1, 2]) as drones, \
             UdpClient(w.vehicles[0].host_port) as gcs:
@@ -205,6 +206,7 @@ async def test_gcs_mode_change_makes_the_drone_yield_and_the_others_take_its_tas
         assert await d2.exit_code(120.0) == 0, d2.log()
 
 
+@pytest.mark.slow  # ~60-90 s: the fleet waits for the killed drone's zenoh lease and re-bids
 async def test_sigkill_leaves_the_vehicle_to_its_offboard_loss_failsafe() -> None:
     async with world() as w, onboards(w, "paper-multi", [1, 2]) as drones, UdpClient(w.vehicles[0].host_port) as gcs:
         d1, d2 = drones[1], drones[2]
@@ -267,7 +269,7 @@ async def test_geofence_holds_the_route_inside_and_sigterm_lands_on_request() ->
         await vehicle_heartbeat(gcs, lambda m: mode_of(m) is FlightMode.LAND)
 
 
-@pytest.mark.parametrize("shift_north_m", [0.0, 100.0])
+@pytest.mark.parametrize("shift_north_m", [0.0, pytest.param(100.0, marks=pytest.mark.slow)])
 async def test_without_a_scenario_bases_from_home_and_tasks_from_the_fleet(shift_north_m: float) -> None:
     """No scenario file: each drone's base is its vehicle's HOME_POSITION, the fleet is the roster exchanged over
     zenoh, and the waypoints arrive as a TaskAnnounce on the bus (here published the way the ground bridge does).
@@ -327,6 +329,7 @@ async def test_without_a_scenario_bases_from_home_and_tasks_from_the_fleet(shift
                 assert closest[wp] <= 0.5 + 0.3, (wp, closest)
 
 
+@pytest.mark.slow  # ~40 s; the PX4 takeover test covers the same path in the default suite
 async def test_ardupilot_gcs_loiter_makes_the_drone_yield_until_stopped() -> None:
     """ArduPilot: a GCS switches vehicle 1 to LOITER mid-mission. Drone 1 yields, its tasks go to drone 2, and it
     stays yielded while the vehicle loiters; a SIGTERM then ends it without touching the vehicle."""
