@@ -78,6 +78,70 @@ def onboard_main(args: argparse.Namespace) -> None:
     print(json.dumps(result), flush=True)
 
 
+# -- the floor: bare zenoh between two Python processes ---------------------------------------------------
+
+def relay_main(args: argparse.Namespace) -> None:
+    """``--role zpub``: UDP in -> zenoh put; ``--role zsub``: zenoh sample -> UDP to the ground (no MAVLink)."""
+    import zenoh
+
+    from onboard.zenoh_config import loopback_config, to_zenoh
+
+    if args.role == "zpub":
+        session = zenoh.open(to_zenoh(loopback_config(listen_port=args.zenoh_port)))
+        pub = session.declare_publisher("bench/relay", congestion_control=zenoh.CongestionControl.DROP)
+        sock = socket.socket(socket.AF_INET, socket.SOCK_DGRAM)
+        sock.bind(("127.0.0.1", 0))
+        print(sock.getsockname()[1], flush=True)
+        sock.settimeout(1.0)
+        deadline = time.monotonic() + args.duration
+        while time.monotonic() < deadline:
+            with contextlib.suppress(TimeoutError):
+                pub.put(sock.recv(65536))
+    else:
+        session = zenoh.open(to_zenoh(loopback_config(connect=[args.zenoh_port])))
+        out = socket.socket(socket.AF_INET, socket.SOCK_DGRAM)
+        ground = ("127.0.0.1", int(args.vehicle_ports))
+
+        def forward(sample: zenoh.Sample) -> None:
+            out.sendto(sample.payload.to_bytes(), ground)
+
+        session.declare_subscriber("bench/relay", zenoh.handlers.Callback(forward, indirect=False))
+        print("ready", flush=True)
+        time.sleep(args.duration)
+    session.close()  # type: ignore[no-untyped-call]
+
+
+async def _zenoh_floor(rate_hz: float, duration_s: float) -> dict[str, Any]:
+    loop = asyncio.get_running_loop()
+    ground = Ground()
+    loop.add_reader(ground.sock.fileno(), ground.readable)
+    zport = _free_tcp_port()
+    env = {**os.environ, "PYTHONUNBUFFERED": "1"}
+    common = ["--zenoh-port", str(zport), "--duration", str(duration_s + 10.0)]
+    pub = subprocess.Popen([sys.executable, __file__, "--role", "zpub", *common], stdout=subprocess.PIPE, text=True,
+                           env=env)
+    assert pub.stdout is not None
+    port = int(await loop.run_in_executor(None, pub.stdout.readline))
+    subp = subprocess.Popen([sys.executable, __file__, "--role", "zsub", "--vehicle-ports", str(ground.port), *common],
+                            stdout=subprocess.PIPE, text=True, env=env)
+    assert subp.stdout is not None
+    await loop.run_in_executor(None, subp.stdout.readline)
+    s = socket.socket(socket.AF_INET, socket.SOCK_DGRAM)
+    s.bind(("127.0.0.1", 0))
+    v = Vehicle(1, s, MavCodec(1, 1), peer=("127.0.0.1", port))
+    try:
+        await asyncio.sleep(1.0)
+        return await _drive([v], ground, rate_hz, duration_s)
+    finally:
+        loop.remove_reader(ground.sock.fileno())
+        ground.sock.close()
+        s.close()
+        for p in (pub, subp):
+            p.terminate()
+            with contextlib.suppress(subprocess.TimeoutExpired):
+                p.wait(10)
+
+
 # -- the driver ------------------------------------------------------------------------------------------
 
 @dataclass
@@ -286,7 +350,7 @@ async def _baseline(rate_hz: float, duration_s: float) -> dict[str, Any]:
 
 def main() -> None:
     p = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
-    p.add_argument("--role", default="driver", choices=["driver", "onboard"])
+    p.add_argument("--role", default="driver", choices=["driver", "onboard", "zpub", "zsub"])
     p.add_argument("--vehicle-ports", default="")
     p.add_argument("--zenoh-port", type=int, default=0)
     p.add_argument("--no-tap", action="store_true")
@@ -298,11 +362,16 @@ def main() -> None:
     if args.role == "onboard":
         onboard_main(args)
         return
+    if args.role in ("zpub", "zsub"):
+        relay_main(args)
+        return
     d = 3.0 if args.quick else args.duration
     rows: list[dict[str, Any]] = []
 
     async def all_cases() -> None:
         rows.append({"case": "loopback baseline (vehicle socket -> ground socket)", **await _baseline(50.0, d)})
+        rows.append({"case": "floor: bare zenoh put -> callback -> UDP, two processes, no MAVLink",
+                     **await _zenoh_floor(50.0, d)})
         rows.append({"case": "1 vehicle x 50/s through onboard tap, zenoh, bridge",
                      **await _run_case(1, 50.0, d, tap=True, bridge=True)})
         rows.append({"case": f"{args.vehicles} vehicles x {args.rate:g}/s through the bridge",
