@@ -7,7 +7,7 @@ from typing import Any
 
 import pytest
 
-from skybid.scenario import FailureKind, ScenarioError, load_scenario, scenario_from_dict
+from skybid.scenario import FailureKind, LinkFaults, ScenarioError, load_scenario, scenario_from_dict
 
 BASE: dict[str, Any] = {
     "seed": 5,
@@ -98,3 +98,50 @@ def test_bad_faults_are_one_clear_error(faults: Any, needle: str) -> None:
         scenario_from_dict(with_faults(faults), source="mine.toml")
     assert str(info.value).startswith("mine.toml: ")
     assert needle in str(info.value)
+
+
+# -- the injectors' pure parts ----------------------------------------------------------------------------
+
+def test_link_injector_is_seeded_and_loses_about_the_fraction() -> None:
+    from simvehicle.faults import LinkFaultInjector
+
+    spec = LinkFaults(1, loss_frac=0.2)
+    a, b = LinkFaultInjector(spec, seed=3), LinkFaultInjector(spec, seed=3)
+    other = LinkFaultInjector(spec, seed=4)
+    frames = [(32, t / 100) for t in range(5000)]
+    kept_a = [a.outbound(None, m, t, b"x") is not None for m, t in frames]
+    kept_b = [b.outbound(None, m, t, b"x") is not None for m, t in frames]
+    kept_o = [other.outbound(None, m, t, b"x") is not None for m, t in frames]
+    assert kept_a == kept_b, "same seed, same decisions"
+    assert kept_a != kept_o, "another seed, other decisions"
+    assert 0.17 < 1 - sum(kept_a) / len(kept_a) < 0.23
+    assert a.stats.dropped_out == len(kept_a) - sum(kept_a)
+    # Inbound: keyed on the message's own time stamp, so the same answer is lost in every run.
+    lost = [a.inbound(84, t, t / 1000) for t in range(0, 50_000, 10)]
+    assert lost == [b.inbound(84, t, t / 1000) for t in range(0, 50_000, 10)]
+    assert 0.17 < sum(lost) / len(lost) < 0.23
+
+
+def test_link_injector_outages_and_latency() -> None:
+    from simvehicle.faults import LinkFaultInjector
+
+    inj = LinkFaultInjector(LinkFaults(1, latency_s=0.02, outages=((1.0, 2.0),)), seed=0)
+    assert inj.outbound(None, 32, 0.50, b"a") is None  # delayed, not sent now
+    assert inj.release(0.51) == []
+    released = inj.release(0.52)
+    assert [(d.frame, d.sent_ms) for d in released] == [(b"a", 500)]
+    assert inj.outbound(None, 32, 1.5, b"b") is None and inj.inbound(84, 1500, 1.5)  # in the outage: lost
+    assert inj.outbound(None, 32, 1.99, b"c") is None
+    assert inj.release(2.5) == []  # frames made during the outage were lost, not queued
+    assert inj.stats.outage_out == 2 and inj.stats.outage_in == 1
+    assert not inj.inbound(84, 2500, 2.5)
+
+
+def test_partition_view() -> None:
+    from onboard.faults import PartitionView
+
+    s = scenario_from_dict(with_faults({"partitions": [{"groups": [[1], [2, 3]], "start_s": 10, "heal_s": 20}]}))
+    view = PartitionView(1, s.faults.partitions)
+    assert view.hears(2, 5.0) and not view.hears(2, 10.0) and not view.hears(3, 19.99) and view.hears(2, 20.0)
+    assert PartitionView(2, s.faults.partitions).hears(3, 15.0)
+    assert view.active(15.0) is s.faults.partitions[0] and view.active(25.0) is None
