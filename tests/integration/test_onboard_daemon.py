@@ -351,3 +351,21 @@ async def test_ardupilot_gcs_loiter_makes_the_drone_yield_until_stopped() -> Non
         assert await d1.exit_code() == 0, d1.log()
         assert d1.find("yielded", lambda e: e.get("until") == "stop requested") is not None, d1.log()
         assert d1.find("hand_back") is None  # the operator has it: nothing is commanded on the way out
+
+
+async def test_a_second_signal_during_shutdown_exits_at_once() -> None:
+    """The world is paused (SIGSTOP) so that the hand-back hangs waiting for the vehicle; a second SIGTERM then
+    ends the process at once (128 + SIGTERM) instead of waiting for the hand-back's timeouts."""
+    async with world(every_vehicle_flown=False) as w, onboards(w, "paper-multi", [1], "--no-fleet") as drones:
+        d1 = drones[1]
+        await d1.wait("visited")  # flying its route in OFFBOARD: the hand-back has a mode to set
+        w.process.send_signal(signal.SIGSTOP)
+        try:
+            d1.proc.send_signal(signal.SIGTERM)
+            await d1.wait("stopping", timeout_s=20.0)
+            d1.proc.send_signal(signal.SIGTERM)
+            assert await d1.exit_code(timeout_s=5.0) == 128 + signal.SIGTERM, d1.log()
+            assert d1.find("stopped", lambda e: e.get("reason") == "second_signal") is not None, d1.log()
+            assert d1.find("hand_back") is None  # it did not wait for it
+        finally:
+            w.process.send_signal(signal.SIGCONT)
