@@ -263,10 +263,11 @@ async def _main_roster(args: argparse.Namespace, shutdown: Shutdown) -> int:
                 soc=round(soc, 3))
             need = 1 if fleet.require_peers is None else fleet.require_peers
             zcfg = _zenoh_config(args)
-            shutdown.supervised = True
-            # The roster session closes before the bus opens (a loopback seed drone listens on one port).
+            # The roster session closes before the bus opens (a loopback seed drone listens on one port). A
+            # signal until then cancels the start-up: nothing is armed yet.
             async with exchange(zcfg, mission_id, me, need, fleet.fleet_timeout_s) as roster:
                 entries = list(roster.entries.values())
+            shutdown.supervised = True
             peers = roster.peers(args.drone_id)
             log("roster", link.state.vehicle_time_s, drones=sorted(roster.entries), malformed=roster.malformed)
             if len(peers) < need:
