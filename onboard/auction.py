@@ -47,8 +47,9 @@ member set. With ``rebid=True`` every unvisited waypoint is re-auctioned (alloca
 except that each surviving drone keeps the waypoint it is currently flying to as a locked first waypoint
 (changing target mid-leg wastes the leg flown so far; a released waypoint is never kept). With
 ``rebid=False`` every member keeps all its unvisited tasks, in order, as a locked prefix (the paper's
-"without rebidding": a drone returning to recharge keeps its tasks) and only orphans of departed drones
-and previously unassigned waypoints are auctioned, after the locked prefixes.
+"without rebidding": a drone returning to recharge keeps its tasks, so it is planned with a recharged
+battery when its charge cannot fly them) and only orphans of departed drones and previously unassigned
+waypoints are auctioned, after the locked prefixes.
 """
 
 from __future__ import annotations
@@ -57,7 +58,7 @@ import enum
 import hashlib
 import json
 from collections.abc import Collection, Mapping, Sequence
-from dataclasses import dataclass, field
+from dataclasses import dataclass, field, replace
 from typing import Protocol, TypedDict
 
 import numpy as np
@@ -1215,7 +1216,9 @@ def reallocation_inputs(
         True: re-auction every unvisited waypoint, each member keeping only its current target
         (locked first). False (``--no-rebid``): every member keeps all its unvisited previous tasks, in
         order, released ones included; only orphans of drones that left and previously unassigned
-        waypoints are auctioned, after the kept prefixes.
+        waypoints are auctioned, after the kept prefixes. A member whose reported charge cannot fly its
+        kept prefix (it is returning for battery or charging) is planned with a recharged battery, so
+        that the prefix is never cut as battery-infeasible and given to another drone.
     config : AllocatorConfig, optional
         Allocator of the new epoch (default: auction + local search).
     """
@@ -1245,7 +1248,32 @@ def reallocation_inputs(
         return_to_base=instance.return_to_base,
         obstacle_margin_m=instance.obstacle_margin_m,
     )
+    if not rebid and locked:
+        new_instance = _recharge_for_kept_tasks(new_instance, locked)
     return EpochInputs(epoch, new_instance, config or AllocatorConfig(), tuple(sorted(locked.items())))
+
+
+def _recharge_for_kept_tasks(instance: Instance, locked: Mapping[int, tuple[int, ...]]) -> Instance:
+    """Without rebidding, plan a member whose charge cannot fly its kept tasks with a recharged battery.
+
+    Such a drone is returning for battery or charging on its pad: it keeps its tasks and flies them after
+    recharging. Planned with its reported charge, :func:`~onboard.routing.compile_problem` would cut the kept
+    prefix as battery-infeasible and auction the cut tasks to another drone while this one still flies
+    them (both targeted the same waypoint).
+    """
+    problem = compile_problem(instance, locked)
+    short = {
+        drone_id
+        for drone_id, prefix in zip(problem.drone_ids, problem.locked, strict=True)
+        if len(prefix) < len(locked.get(drone_id, ()))
+    }
+    if not short:
+        return instance
+    drones = tuple(
+        replace(d, battery=d.battery.recharged()) if d.drone_id in short and d.battery is not None else d
+        for d in instance.drones
+    )
+    return replace(instance, drones=drones)
 
 
 # ----------------------------------------------------------------------------------------------------

@@ -271,8 +271,9 @@ class FleetRunner:
         self.last_report_t = t_s
         charge = _charge_ah(self.link, self.drone)
         self.bus.publish_pose(int(t_s * 1000), pos, vel)
-        self.bus.report_progress(pos, charge, tuple(self.logic.visited), self.logic.route[0] if self.logic.route
-                                 else None)
+        done = self.fleet_visited()  # the current target, not the route's first (already visited) waypoint
+        target = next((w for w in self.logic.route if w not in done), None)
+        self.bus.report_progress(pos, charge, tuple(self.logic.visited), target)
         self.soc_log.append((round(t_s, 2), round(charge / self.drone.battery_capacity_ah, 5)))
 
     @contextlib.asynccontextmanager
@@ -329,6 +330,8 @@ class FleetRunner:
                     log("return", t, reason=step.return_reason.value,
                         soc=round(_charge_ah(link, self.drone) / self.drone.battery_capacity_ah, 4))
                     if step.return_reason is ReturnReason.BATTERY and step.release:
+                        self.last_report_t = -math.inf  # our visits first: the release's epoch must not re-offer them
+                        self.report(t, sample.pos_enu_m, sample.vel_enu_m_s)
                         self.request_epoch()
                         self.bus.release(step.release)
                         log("released", t, waypoints=list(step.release))

@@ -86,6 +86,8 @@ class WaypointMission:
     def assign(self, route_ids: tuple[int, ...]) -> None:
         """The agreed route of a new epoch (waypoint ids in order)."""
         self.route = tuple(w for w in route_ids if w in self.waypoints)
+        # The agreed assignment decides: a kept task the fleet gave to another drone is not flown twice.
+        self.kept = tuple(w for w in self.kept if w in self.route)
         if self.phase is Phase.FLYING and not self.route and self.kept:
             self.route = self.kept
 

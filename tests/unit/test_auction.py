@@ -21,6 +21,7 @@ from onboard.auction import (
     AuctionRule,
     BidItem,
     ChaosBidRule,
+    DroneRoute,
     EpochInputs,
     HashesAgreed,
     HashMismatch,
@@ -529,6 +530,58 @@ def test_no_rebid_keeps_every_task_of_the_returning_drone() -> None:
     orphans = set(previous.route_of(2)) - visited
     assert orphans <= {w for r in result.assignment.routes for w in r.waypoint_ids}
     assert result.assignment.unassigned == ()
+
+
+def _paper_battery_pair(charge2_ah: float) -> tuple[Instance, Assignment]:
+    """The paper-battery run at drone 1's rejoin: drone 1 back from base with a full battery; drone 2 on
+    its pad (charge ``charge2_ah``) keeping waypoint 8 of its epoch-0 route (5, 6, 7 visited); 2 and 3 were
+    left unassigned (nobody could afford them)."""
+    battery = Battery(1.0, 1.0, reserve_ah=0.1, draw_ah_per_m=0.005)  # range 180 m
+    drones = (
+        Drone(1, (0.0, -2.0, 10.0), (0.0, -2.0, 10.0), 3.0, battery),
+        Drone(2, (0.0, 2.0, 10.0), (0.0, 2.0, 10.0), 3.0, replace(battery, charge_ah=charge2_ah)),
+    )
+    points = {1: (10.0, 10.0), 2: (30.0, 10.0), 3: (35.0, -8.0), 4: (20.0, -10.0), 5: (10.0, -15.0),
+              6: (-5.0, -20.0), 7: (-20.0, -5.0), 8: (-15.0, 15.0)}
+    inst = Instance(drones, tuple(Waypoint(w, (x, y, 10.0)) for w, (x, y) in points.items()), return_to_base=True)
+    previous = Assignment((DroneRoute(1, (1, 4)), DroneRoute(2, (5, 6, 7, 8))), unassigned=(2, 3))
+    return inst, previous
+
+
+def test_no_rebid_keeps_the_tasks_of_a_drone_charging_on_its_pad() -> None:
+    # Drone 2's charge (below its reserve) cannot fly its kept waypoint 8: planned with that charge, the
+    # locked prefix was cut as battery-infeasible and 8 went to drone 1, while drone 2 kept it and flew it.
+    inst, previous = _paper_battery_pair(0.05)
+    inputs = reallocation_inputs(inst, previous, epoch=1, visited={1, 4, 5, 6, 7}, rebid=False)
+    assert dict(inputs.locked) == {2: (8,)}
+    assert inputs.compile().locked[1] == (inputs.compile().waypoint_index(8),)  # the prefix survives compiling
+    assert inputs.instance.drone(2).battery == inst.drone(2).battery.recharged()  # type: ignore[union-attr]
+    result = centralised_replay(inputs)
+    check_partition(inputs.instance, result)
+    assert result.assignment.route_of(2)[:1] == (8,)
+    assert 8 not in result.assignment.route_of(1)
+    assert {2, 3} <= set(result.assignment.route_of(1)) | set(result.assignment.route_of(2))  # only these auctioned
+    # A drone whose charge covers its kept tasks is planned with the charge it reported.
+    enough = reallocation_inputs(_paper_battery_pair(0.5)[0], previous, epoch=1, visited={1, 4, 5, 6, 7}, rebid=False)
+    assert enough.instance.drone(2).battery.charge_ah == 0.5  # type: ignore[union-attr]
+    assert centralised_replay(enough).assignment.route_of(2)[:1] == (8,)
+
+
+def test_rebid_reauctions_what_a_low_drone_cannot_fly_and_keeps_reported_charges() -> None:
+    # The mirror case: with rebidding a drone keeps only its current target, and only while its charge can
+    # fly it (a drone that cannot has released its tasks and returns); nothing is planned as recharged.
+    inst, previous = _paper_battery_pair(0.05)
+    inputs = reallocation_inputs(inst, previous, epoch=1, visited={1, 4, 5, 6, 7}, current_targets={2: 8})
+    assert inputs.instance.drones == inst.drones
+    result = centralised_replay(inputs)
+    check_partition(inputs.instance, result)
+    assert result.assignment.route_of(2) == ()
+    assert 8 in result.assignment.route_of(1)
+    # With the charge to fly it, the current target stays first.
+    inst, previous = _paper_battery_pair(0.5)
+    inputs = reallocation_inputs(inst, previous, epoch=1, visited={1, 4, 5, 6, 7}, current_targets={2: 8})
+    assert dict(inputs.locked) == {2: (8,)}
+    assert centralised_replay(inputs).assignment.route_of(2)[:1] == (8,)
 
 
 # ----------------------------------------------------------------------------------------------------

@@ -47,7 +47,7 @@ from onboard.gossip import (
     ReportProgress,
     better_record,
 )
-from onboard.instance import Instance, Waypoint, random_instance
+from onboard.instance import Battery, Drone, Instance, Waypoint, random_instance
 
 T = TypeVar("T")
 
@@ -637,6 +637,38 @@ def test_leave_and_rejoin() -> None:
     assert a.epoch == 2
     assert not set(visited) & {w.waypoint_id for w in a.record.inputs.instance.waypoints}
     assert a.record.inputs.instance.drone(2).pos_enu_m == base
+
+
+def test_without_rebidding_a_rejoin_leaves_the_tasks_of_a_drone_charging_on_its_pad_locked() -> None:
+    # The paper-battery run with --no-rebid: drone 2 returned for battery after 7 keeping 8 and charges on
+    # its pad; drone 1 (route done) rejoins recharged. Drone 2's reported charge could not fly 8, so the
+    # epoch gave 8 to drone 1 while drone 2 kept it and flew it too.
+    battery = Battery(1.0, 1.0, reserve_ah=0.1, draw_ah_per_m=0.005)  # range 180 m
+    points = {1: (10.0, 10.0), 2: (30.0, 10.0), 3: (35.0, -8.0), 4: (20.0, -10.0), 5: (10.0, -15.0),
+              6: (-5.0, -20.0), 7: (-20.0, -5.0), 8: (-15.0, 15.0)}
+    bases = {1: (0.0, -2.0, 10.0), 2: (0.0, 2.0, 10.0)}
+    inst = Instance(
+        tuple(Drone(d, b, b, 3.0, battery) for d, b in bases.items()),
+        tuple(Waypoint(w, (x, y, 10.0)) for w, (x, y) in points.items()),
+        return_to_base=True,
+    )
+    net = make_net(inst, seed=5, rebid=False)
+    net.start_all()
+    net.run_until(net.agreed())
+    before = check_agreement(net).result.assignment
+    route1, route2 = before.route_of(1), before.route_of(2)
+    assert route1 and len(route2) >= 2
+    kept = route2[-1:]
+    net.emit(2, net.nodes[2].handle(ReportProgress(bases[2], 0.05, route2[:-1], None), net.now))
+    net.emit(1, net.nodes[1].handle(ReportProgress(bases[1], 0.2, route1, None), net.now))
+    net.run_for(0.5)
+    net.emit(1, net.nodes[1].handle(Rejoin(bases[1], 1.0), net.now))
+    net.run_until(lambda: net.agreed()() and net.nodes[1].epoch == 1)
+    a = check_agreement(net)
+    assert dict(a.record.inputs.locked)[2] == kept
+    assert a.result.assignment.route_of(2)[:1] == kept
+    assert kept[0] not in a.result.assignment.route_of(1)
+    assert a.result.assignment.unassigned == ()
 
 
 def test_ground_tasks_start_an_epoch_with_the_new_waypoints() -> None:
