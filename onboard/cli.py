@@ -191,11 +191,11 @@ def spin_seconds(args: argparse.Namespace) -> float:
     return AUTO_SPIN_US * 1e-6 if processes <= (os.cpu_count() or 1) else 0.0
 
 
-def fault_bus_options(scenario: Scenario, args: argparse.Namespace) -> dict[str, Any]:
-    """Keyword arguments of `onboard.zenoh_bus.open_bus` for the scenario's gossip faults."""
+def fault_bus_options(scenario: Scenario, args: argparse.Namespace, link: VehicleLink) -> dict[str, Any]:
+    """Keyword arguments of `onboard.zenoh_bus.open_bus` for the scenario's gossip faults and partitions."""
     from onboard import faults
 
-    return {"faults": faults.bus_faults(scenario.faults, args.drone_id)}
+    return faults.bus_options(scenario.faults, args.drone_id, lambda: link.state.vehicle_time_s)
 
 
 def start_kill(scenario: Scenario, args: argparse.Namespace, link: VehicleLink,
@@ -321,7 +321,7 @@ async def _main(args: argparse.Namespace, shutdown: Shutdown) -> int:
                 from onboard.fleet_app import run_fleet_mission
 
                 zcfg = _zenoh_config(args)
-                bus_options = fault_bus_options(scenario, args) if args.inject_faults else {}
+                bus_options = fault_bus_options(scenario, args, link) if args.inject_faults else {}
                 summary, done = await run_fleet_mission(link, scenario, drone, options, log, zcfg,
                                                         args.mission or scenario.name, fleet, shutdown.stop,
                                                         bus_options=bus_options)

@@ -16,6 +16,7 @@ import contextlib
 import os
 import signal
 from collections.abc import Callable
+from typing import Any
 
 from onboard.events import EventLog
 from onboard.link import VehicleLink
@@ -30,6 +31,15 @@ KILL_POLL_S = 0.002  # wall seconds between looks at the vehicle clock (lockstep
 def bus_faults(faults: Faults, drone_id: int) -> FaultConfig:
     g = faults.gossip
     return FaultConfig(g.loss_frac, g.latency_s, g.jitter_s, faults.seed)
+
+
+def bus_options(faults: Faults, drone_id: int, vehicle_time_s: Callable[[], float | None]) -> dict[str, Any]:
+    """Keyword arguments of `onboard.zenoh_bus.open_bus` for a drone's gossip faults and partitions."""
+    options: dict[str, Any] = {"faults": bus_faults(faults, drone_id)}
+    if faults.partitions:
+        view = PartitionView(drone_id, faults.partitions)
+        options["hears"] = lambda sender: view.hears(sender, vehicle_time_s() or 0.0)
+    return options
 
 
 def kill_time_s(faults: Faults, drone_id: int) -> float | None:
