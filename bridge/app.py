@@ -5,7 +5,8 @@ Theory of operation
 * **Vehicle → ground.** Each drone's onboard tap publishes its vehicle's frames on ``@mav/up``; the bridge
   writes every sample, unchanged, to every ground-station link straight from zenoh's thread (`bridge.gcs`), and
   to the drone's own link with ``--port-per-drone``. Then, on the event loop, it splits the sample into frames
-  (`skybid.mavcodec.MavCodec`) for the recorder and the drone's mode and health.
+  by their headers (`skybid.mavcodec.split_frames`) for the recorder and decodes the autopilot's HEARTBEATs
+  for the drone's mode.
 * **Ground → vehicle.** Frames from a ground station are parsed per link (malformed input is counted and
   dropped, `GcsLink.codec`) and routed by ``target_system``: a drone's sysid → that drone's ``@mav/down``;
   0 or none (HEARTBEAT, broadcasts) → every drone; the fleet's own sysid → `bridge.fleet.FleetSystem`; anything
@@ -40,7 +41,15 @@ from bridge.recorder import Recorder
 from onboard.bus import BusMessage, EpochRecord, TaskAnnounce
 from skybid.endpoints import Endpoint, Scheme
 from skybid.frames import GeoOrigin
-from skybid.mavcodec import MavCodec, MAVLinkMessage, SigningConfig, raw_frame, signing_timestamp
+from skybid.mavcodec import (
+    MavCodec,
+    MAVLinkMessage,
+    SigningConfig,
+    frame_ids,
+    raw_frame,
+    signing_timestamp,
+    split_frames,
+)
 from skybid.mavenums import Severity
 
 log = logging.getLogger(__name__)
@@ -75,12 +84,13 @@ class BridgeStats:
     gcs_unroutable: int = 0
     frames_down: int = 0
     frames_up: int = 0
+    up_malformed: int = 0
     fleet_frames_out: int = 0
     drones: set[int] = field(default_factory=set)
 
     def as_dict(self) -> dict[str, Any]:
         return {"gcs_frames_in": self.gcs_frames_in, "gcs_unroutable": self.gcs_unroutable,
-                "frames_down": self.frames_down, "frames_up": self.frames_up,
+                "frames_down": self.frames_down, "frames_up": self.frames_up, "up_malformed": self.up_malformed,
                 "fleet_frames_out": self.fleet_frames_out, "drones": sorted(self.drones)}
 
 
@@ -192,14 +202,20 @@ class Bridge:
             if codec is None:
                 codec = self._up_codecs[drone_id] = MavCodec(self.fleet.sysid, self.fleet.compid)
                 self._new_drone(drone_id)
-            msgs = codec.receive_datagram(payload)
-            self.stats.frames_up += len(msgs)
-            self.watch.frames(drone_id, len(msgs), mono)
-            for msg in msgs:
+            # The tap sends whole frames its link already accepted: split them by their headers and decode only
+            # the autopilot's HEARTBEATs (1 Hz), not every frame (at lockstep speed that is thousands a second).
+            frames, left = split_frames(payload)
+            if left:
+                self.stats.up_malformed += 1
+            self.stats.frames_up += len(frames)
+            self.watch.frames(drone_id, len(frames), mono)
+            for frame in frames:
                 if self.recorder is not None:
-                    self.recorder.frame(unix_s, raw_frame(msg))
-                if msg.get_msgId() == 0 and msg.get_srcComponent() == 1 and msg.get_srcSystem() == drone_id:
-                    self.watch.heartbeat(drone_id, msg.autopilot, msg.base_mode, msg.custom_mode, mono)
+                    self.recorder.frame(unix_s, frame)
+                sysid, compid, msgid = frame_ids(frame)
+                if msgid == 0 and compid == 1 and sysid == drone_id:
+                    for msg in codec.receive_datagram(frame):
+                        self.watch.heartbeat(drone_id, msg.autopilot, msg.base_mode, msg.custom_mode, mono)
 
     def _new_drone(self, drone_id: int) -> None:
         self.stats.drones.add(drone_id)

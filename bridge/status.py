@@ -17,7 +17,7 @@ from typing import Any
 from bridge.fleetwatch import FleetWatch
 from bridge.mesh import Mesh
 from onboard.bus import BusMessage
-from skybid.mavcodec import MavCodec
+from skybid.mavcodec import MavCodec, frame_ids, split_frames
 
 LINK_STALE_S = 3.0  # no HEARTBEAT for this long: the vehicle link is shown as lost (MAVSDK's timeout)
 
@@ -78,11 +78,13 @@ async def status_main(args: argparse.Namespace, stop: asyncio.Event) -> int:
         while inbox:
             drone_id, payload = inbox.popleft()
             codec = codecs.setdefault(drone_id, MavCodec(255, 0))
-            msgs = codec.receive_datagram(payload)
-            watch.frames(drone_id, len(msgs), now)
-            for m in msgs:
-                if m.get_msgId() == 0 and m.get_srcComponent() == 1 and m.get_srcSystem() == drone_id:
-                    watch.heartbeat(drone_id, m.autopilot, m.base_mode, m.custom_mode, now)
+            frames, _ = split_frames(payload)
+            watch.frames(drone_id, len(frames), now)
+            for frame in frames:
+                sysid, compid, msgid = frame_ids(frame)
+                if msgid == 0 and compid == 1 and sysid == drone_id:
+                    for m in codec.receive_datagram(frame):
+                        watch.heartbeat(drone_id, m.autopilot, m.base_mode, m.custom_mode, now)
 
     await mesh.open()
     try:

@@ -287,4 +287,28 @@ def raw_frame(msg: MAVLinkMessage) -> bytes:
     return bytes(msg.get_msgbuf())
 
 
+def split_frames(data: bytes) -> tuple[list[bytes], int]:
+    """Split a concatenation of whole frames that a `MavCodec` already accepted (e.g. what the onboard tap
+    forwards) without decoding them: ``(frames, bytes left over)``. Splitting stops at the first byte that does
+    not start a complete frame; arbitrary input needs `MavCodec.receive_datagram` (resync, CRC, signatures)."""
+    frames: list[bytes] = []
+    i = 0
+    while i < len(data):
+        if data[i] not in (_V2_MARKER, _V1_MARKER):
+            break
+        n = _frame_length(bytearray(data[i:i + 3]))
+        if n is None or n < 0 or i + n > len(data):
+            break
+        frames.append(data[i:i + n])
+        i += n
+    return frames, len(data) - i
+
+
+def frame_ids(frame: bytes) -> tuple[int, int, int]:
+    """``(sysid, compid, msgid)`` from a whole frame's header (see `split_frames`)."""
+    if frame[0] == _V2_MARKER:
+        return frame[5], frame[6], frame[7] | frame[8] << 8 | frame[9] << 16
+    return frame[3], frame[4], frame[5]
+
+
 OnMessage = Callable[[MAVLinkMessage], None]

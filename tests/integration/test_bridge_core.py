@@ -205,5 +205,6 @@ def test_recorder_writes_a_tlog_pymavlink_reads(tmp_path: Path) -> None:
     got = []
     while (m := log.recv_match()) is not None:
         got.append((m.get_srcSystem(), m._timestamp))
+    log.close()
     assert got == [(1, 1000.0), (2, 1000.0)]
     assert '"waypoint": 3' in (tmp_path / "fleet.tlog.events.jsonl").read_text()

@@ -133,6 +133,7 @@ async def test_gcs_uploads_a_mission_to_the_bridge_and_the_fleet_flies_it(tmp_pa
     while (m := log.recv_match()) is not None:
         sources.add(m.get_srcSystem())
         stamps.append(m._timestamp)
+    log.close()
     assert {1, 2, 255, FLEET_SYSID} <= sources
     assert stamps == sorted(stamps) and len(stamps) > 1000
     events = [json.loads(line) for line in (out / "fleet.tlog.events.jsonl").read_text().splitlines()]
