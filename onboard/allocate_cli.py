@@ -144,6 +144,7 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
     hidden = argparse.SUPPRESS
     p.add_argument("--drone", type=int, default=None, help=hidden)
     p.add_argument("--connect", action="append", default=[], help=hidden)
+    p.add_argument("--zenoh", default=None, help=hidden)  # a json5 config file instead of the loopback peer
     p.add_argument("--mission", default=None, help=hidden)
     p.add_argument("--wait-go", action="store_true", help=hidden)
     p.add_argument("--join-timeout", type=_positive, default=30.0, help=hidden)
@@ -335,13 +336,13 @@ async def _worker(args: argparse.Namespace, instance: Instance, config: Allocato
     from onboard import bus
     from onboard.gossip import Agreed, Disagreed, EpochStarted, GossipConfig, Mission
     from onboard.zenoh_bus import FaultConfig, open_bus
-    from onboard.zenoh_config import loopback_config
+    from onboard.zenoh_config import load_config, loopback_config
 
     me = args.drone
     mission = Mission(args.mission or "allocate", instance, config)
     if me not in mission.drone_ids:
         raise CliError(f"--drone {me} is not a drone of {args.instance}")
-    zcfg = loopback_config(connect=args.connect)
+    zcfg = load_config(args.zenoh) if args.zenoh else loopback_config(connect=args.connect)
     gossip = GossipConfig(join_timeout_s=args.join_timeout, agree_timeout_s=args.agree_timeout)
     latency, jitter = args.latency_ms / 1000.0, min(args.jitter_ms, args.latency_ms) / 1000.0
     faults = FaultConfig(args.loss, latency, jitter, args.seed)

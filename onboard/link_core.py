@@ -850,7 +850,10 @@ class LinkCore:
         # Flying on our setpoints when it went: a mode change seen when it is back is the failsafe's doing.
         self._lost_while_flying = self._expected is not None and self._armed and self._proc is None
         self._events.append(LinkLost(reason))
-        self._cancel_action(f"link lost: {reason}")
+        # Waiting for readiness goes on across a drop (ready needs the link; its own deadline bounds it): a lockstep
+        # world that waits its grace for one slow starter silences every other drone for that long at start-up.
+        if self._proc is not None and self._proc.kind is not ActionKind.WAIT_READY:
+            self._cancel_action(f"link lost: {reason}")
 
     def _sample_fresh(self) -> bool:
         return (self._sample_vehicle_s is not None and self._vehicle_s is not None
