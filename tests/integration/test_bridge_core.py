@@ -208,3 +208,16 @@ def test_recorder_writes_a_tlog_pymavlink_reads(tmp_path: Path) -> None:
     log.close()
     assert got == [(1, 1000.0), (2, 1000.0)]
     assert '"waypoint": 3' in (tmp_path / "fleet.tlog.events.jsonl").read_text()
+
+
+def test_split_frames_of_a_tap_sample() -> None:
+    from skybid.mavcodec import SigningConfig, frame_ids, split_frames
+
+    v2 = MavCodec(3, 1)
+    signed = MavCodec(4, 1, SigningConfig(bytes(range(32))))
+    frames = [v2.encode(v2.mav.heartbeat_encode(2, 12, 0, 0, 3)),
+              signed.encode(signed.mav.attitude_encode(7, 0.1, 0.2, 0.3, 0, 0, 0))]
+    got, left = split_frames(b"".join(frames) + b"\xfd\x20\x00")  # and the start of a frame cut short
+    assert got == frames and left == 3
+    assert [frame_ids(f) for f in got] == [(3, 1, 0), (4, 1, 30)]
+    assert split_frames(b"junk") == ([], 4)
