@@ -28,7 +28,8 @@ Refreshes once a second; --once prints one snapshot and exits.
 
 
 def _add_zenoh(p: argparse.ArgumentParser) -> None:
-    p.add_argument("--mission", required=True, metavar="ID", help="mission id on the bus (skybid run prints it)")
+    p.add_argument("--mission", required=True, metavar="ID",
+                   help="mission id on the bus (skybid run writes it to OUT/mesh.json)")
     p.add_argument("--zenoh", type=Path, metavar="FILE", help="zenoh config (json5); default: a loopback peer")
     p.add_argument("--zenoh-connect", action="append", default=[], metavar="PORT|LOCATOR",
                    help="peer to dial (repeatable) when no --zenoh file is given")
