@@ -128,13 +128,14 @@ def generate(seed: int, work: Path) -> tuple[Generated, Scenario, float | None]:
     charge_s = max(0.6 * longest_s, 1.3 * farthest_rt_s) + vertical_s
     capacity_ah = current_a * charge_s / 3600.0 / 0.9  # 10 % reserve
     # Short missions would fit one full charge: they start part-charged instead, with half the longest route
-    # in the first sortie (but 1.5x every drone's nearest waypoint and back).
+    # in the first sortie (but 1.5x every drone's nearest waypoint and back) plus the 20 s of vertical flight
+    # the scenario check assumes (the planner itself budgets 15 s of landing).
     nearest_rt_s = max(min(2.0 * math.dist(d.pos_enu_m, w.pos_enu_m) for w in inst.waypoints)
                        for d in inst.drones) / SPEED_M_S
-    first_s = max(0.5 * longest_s, 1.5 * nearest_rt_s) + vertical_s
+    first_s = max(0.5 * longest_s, 1.5 * nearest_rt_s) + 20.0
     soc = min(1.0, 0.1 + current_a * first_s / 3600.0 / capacity_ah)
     scenario = _load_text(_scenario_text(seed, n, m, spheres, capacity_ah, soc), path)
-    forced = min(first_s, charge_s) - vertical_s < longest_s
+    forced = min(first_s - 20.0, charge_s - vertical_s) < longest_s
     return Generated(seed, path.read_text(), n, m, len(spheres), capacity_ah, soc, forced), scenario, optimum_s
 
 
@@ -144,13 +145,13 @@ def run_mission(seed: int, work: Path, keep: Path) -> dict[str, Any]:
     shutil.rmtree(out, ignore_errors=True)
     cmd = [sys.executable, "-m", "bridge.cli", "run", str(work / f"soak-{seed}.toml"), "--out", str(out),
            "--speed", "max", "--quiet"]
-    wall0 = time.monotonic()
+    wall0, load0 = time.monotonic(), os.getloadavg()[0]
     proc = subprocess.run(cmd, capture_output=True, text=True)
     wall_s = time.monotonic() - wall0
     row: dict[str, Any] = {"seed": seed, "drones": gen.drones, "waypoints": gen.waypoints, "spheres": gen.spheres,
                            "capacity_ah": round(gen.capacity_ah, 5), "initial_soc": round(gen.initial_soc, 4),
                            "forced_return": gen.forced_return,
-                           "wall_s": round(wall_s, 2),
+                           "wall_s": round(wall_s, 2), "load_1min": round(load0, 1),
                            "exit": proc.returncode, "optimum_s": None if optimum_s is None else round(optimum_s, 3)}
     result_file = out / "result.json"
     if not result_file.exists():
@@ -164,6 +165,12 @@ def run_mission(seed: int, work: Path, keep: Path) -> dict[str, Any]:
         for e in events:
             if e.get("event") == "return":
                 reasons[str(e.get("reason", "?"))] = reasons.get(str(e.get("reason", "?")), 0) + 1
+        # Timing trouble (a starved process): the world stopped waiting for an answer, a link went silent.
+        sim_events = [line for line in (out / "sim_events.jsonl").read_text().splitlines()
+                      if "lockstep_timeout" in line] if (out / "sim_events.jsonl").exists() else []
+        timing = {"lockstep_timeouts": len(sim_events),
+                  "link_losses": sum(1 for e in events if e.get("event") == "link_lost"),
+                  "takeovers": sum(1 for e in events if e.get("event") == "takeover")}
         row.update(
             completed=bool(doc.get("completed")), collisions=int(doc.get("collisions", 0)),
             depleted=int(doc.get("depleted", 0)), visited_once=bool(visits) and all(v == 1 for v in visits),
@@ -175,7 +182,7 @@ def run_mission(seed: int, work: Path, keep: Path) -> dict[str, Any]:
             makespan_s=doc.get("all_landed_s"), completion_s=doc.get("completion_time_s"),
             min_separation_m=doc.get("min_separation_m"), sim_s=doc.get("sim_time_s"),
             rtf=doc.get("real_time_factor"), exit_codes=doc.get("exit_codes"),
-            collision_events=doc.get("collision_events", [])[:5])
+            collision_events=doc.get("collision_events", [])[:5], **timing)
     ok = row.get("completed") and row.get("visited_once") and not row.get("collisions") and not row.get("depleted")
     if ok:
         shutil.rmtree(out, ignore_errors=True)
@@ -214,7 +221,7 @@ def report(rows: list[dict[str, Any]]) -> str:
         if not (r.get("completed") and r.get("visited_once")) or r.get("collisions") or r.get("depleted"):
             lines.append(f"FAILED seed {r['seed']}: " + json.dumps({k: r.get(k) for k in (
                 "completed", "collisions", "depleted", "unvisited", "visited_twice", "exit_codes", "returns",
-                "min_soc", "reproduce", "error")}))
+                "min_soc", "lockstep_timeouts", "link_losses", "takeovers", "load_1min", "reproduce", "error")}))
     return "\n".join(lines)
 
 
@@ -265,7 +272,8 @@ def main() -> None:
         with open(jsonl, "a") as f:
             f.write(json.dumps(row) + "\n")
         status = "ok" if row.get("completed") and row.get("visited_once") else "FAILED"
-        print(f"seed {seed}: {status} {row['drones']}x{row['waypoints']} wall {row['wall_s']} s, "
+        print(f"seed {seed}: {status} {row['drones']}x{row['waypoints']} wall {row['wall_s']} s "
+              f"(load {row['load_1min']}, lockstep timeouts {row.get('lockstep_timeouts')}), "
               f"makespan {row.get('makespan_s')} s (optimum {row.get('optimum_s')}), returns {row.get('returns')}, "
               f"collisions {row.get('collisions')}, depleted {row.get('depleted')}", flush=True)
     if not args.generate_only:
