@@ -354,6 +354,19 @@ def test_wait_ready_times_out_in_vehicle_time() -> None:
     assert 5.0 <= pair.t <= 5.1
 
 
+def test_wait_ready_goes_on_across_a_link_drop() -> None:
+    """A lockstep world waiting its grace for a slow drone silences the others at start-up: that is no reason
+    to give up waiting for readiness (ready needs the link, and the action has its own deadline)."""
+    pair = Pair(Flavor.PX4, prearm_delay_s=2.0, wall_per_vehicle=1.0)
+    ready = pair.core.wait_ready()
+    pair.run_for(0.5)
+    pair.drop_to_core = lambda m: True  # nothing reaches the companion for 3.5 s of wall time
+    pair.run_for(3.5)
+    assert pair.of_type(LinkLost) and pair._finished(ready) is None
+    pair.drop_to_core = None
+    assert pair.run_action(ready, 30.0).ok
+
+
 # -- commands --------------------------------------------------------------------------------------------------
 
 def test_lost_commands_are_retried_with_increasing_confirmation() -> None:
