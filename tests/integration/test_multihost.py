@@ -277,7 +277,8 @@ async def router(tmp: Path, prefix: list[str], listen: str) -> AsyncIterator[lis
         locators = [str(x) for x in json.loads(ports.read_text())["locators"]]
         yield locators
     finally:
-        assert await stop_process(proc) == 0, log.read_text()
+        code = await stop_process(proc)
+    assert code == 0, log.read_text()  # SIGTERM: closed cleanly (only checked when the test body passed)
 
 
 async def test_gossip_agrees_through_a_router_on_loopback(tmp_path: Path) -> None:
@@ -290,3 +291,16 @@ async def test_gossip_agrees_through_a_router_on_loopback(tmp_path: Path) -> Non
         async with drones(tmp_path, path, f"router-{os.getpid()}-{secrets.token_hex(3)}", configs) as workers:
             agreed = await agree(workers, instance)
     _assert_same_as_centralised(agreed, instance)
+
+
+@pytest.mark.parametrize("args", [["--listen", "not-a-locator"], ["--config", "{CFG}"],
+                                  ["--config", "{CFG}", "--listen", "tcp/127.0.0.1:0"]])
+async def test_router_rejects_bad_configs(tmp_path: Path, args: list[str]) -> None:
+    cfg = tmp_path / "router.json5"
+    cfg.write_text('{ mode: "router", no_such_field: 1 }')
+    proc = await asyncio.create_subprocess_exec(
+        sys.executable, "-m", "onboard.zenoh_router", *(a.replace("{CFG}", str(cfg)) for a in args),
+        stdin=asyncio.subprocess.DEVNULL, stdout=asyncio.subprocess.PIPE, stderr=asyncio.subprocess.PIPE)
+    out, err = await proc.communicate()
+    assert proc.returncode == 2 and out == b""
+    assert err.decode().startswith("zenoh_router: ") and len(err.decode().strip().splitlines()) == 1
