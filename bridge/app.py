@@ -226,8 +226,16 @@ class Bridge:
             link = UdpLink(Endpoint(Scheme.UDP_IN, "127.0.0.1", base + drone_id - 1), only=drone_id)
             self._per_drone[drone_id] = link
             task = self._loop.create_task(link.start(self._loop, self._on_gcs))
-            task.add_done_callback(lambda t: self._write_ports_file() if not t.exception() else log.error(
-                "bridge: per-drone port for %d: %s", drone_id, t.exception()))
+
+            def started(t: asyncio.Task[None]) -> None:
+                if t.cancelled():
+                    return
+                if t.exception() is not None:
+                    log.error("bridge: per-drone port for drone %d: %s", drone_id, t.exception())
+                    return
+                self._write_ports_file()
+
+            task.add_done_callback(started)
 
     # -- ground → vehicle (loop thread) ------------------------------------------------------------------
     def _on_gcs(self, link: GcsLink, data: bytes, datagram: bool) -> None:
