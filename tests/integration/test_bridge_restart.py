@@ -66,7 +66,9 @@ async def test_bridge_killed_and_restarted_mid_mission(tmp_path: Path) -> None:
     scenario = tmp_path / "bridge-restart.toml"
     scenario.write_text(SCENARIO)
     out = tmp_path / "run"
-    async with launch_fleet(str(scenario), out, speed="2") as fleet:
+    # Real time (the replacement bridge starts on the wall clock); a machine so loaded that a drone misses its
+    # setpoint deadline for 1 s makes the vehicle hold, which the drone takes as an operator takeover.
+    async with launch_fleet(str(scenario), out, speed="1") as fleet:
         port = await bridge_port(fleet)
         gcs = mavutil.mavlink_connection(f"udpout:127.0.0.1:{port}", source_system=255, source_component=190)
         gcs.mav.heartbeat_send(6, 8, 0, 0, 0)
