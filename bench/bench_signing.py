@@ -32,7 +32,7 @@ def per_frame_us(signed: bool, frames: int) -> float:
     ts = signing_timestamp(time.time())
     sign = SigningConfig(key, initial_timestamp=ts) if signed else None
     vehicle, onboard = MavCodec(1, 1, sign), MavCodec(1, 191, sign)
-    t0 = time.perf_counter()
+    t0 = time.process_time()  # CPU time: steady on a shared, loaded machine
     for i in range(frames // 3):
         out = vehicle.encode(vehicle.mav.local_position_ned_encode(i * 10, 1.0, 2.0, -3.0, 0.1, 0.2, 0.3))
         out += vehicle.encode(vehicle.mav.attitude_encode(i * 10, 0.01, 0.02, 0.03, 0.0, 0.0, 0.0))
@@ -40,7 +40,7 @@ def per_frame_us(signed: bool, frames: int) -> float:
         back = onboard.encode(onboard.mav.set_position_target_local_ned_encode(
             i * 10, 1, 1, 1, 0xC3F, 0, 0, 0, 0, 0, 0, 0.1, 0.2, 0.3, 0, 0))
         assert len(vehicle.receive_datagram(back)) == 1
-    return (time.perf_counter() - t0) / (3 * (frames // 3)) * 1e6
+    return (time.process_time() - t0) / (3 * (frames // 3)) * 1e6
 
 
 def _children_cpu_s() -> float:
