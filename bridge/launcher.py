@@ -24,6 +24,7 @@ from pathlib import Path
 from typing import Any, ClassVar
 
 from bridge import metrics, plots
+from skybid.endpoints import PORTS_PREFIX
 from skybid.scenario import ControllerKind, MissionKind, Scenario, load_scenario
 from skybid.signing import write_run_keys
 from skybid.testing import stop_process
@@ -154,10 +155,10 @@ async def run(req: RunRequest) -> dict[str, Any]:
                     *(["--flavor", req.flavor] if req.flavor else []),
                     *sim_signing, *(["--require-signing"] if keys else []), *fault_args,
                     stdin=asyncio.subprocess.DEVNULL, stdout=log, stderr=log, env=env)
-            await _wait_file(ports, sim, STARTUP_TIMEOUT_S)
-            for v in json.loads(ports.read_text())["vehicles"]:
-                if v["sysid"] in simulated:
-                    urls[v["sysid"]] = v["mavsdk_url"]
+            # The drones start now and take their vehicle's URL from the ports file once the world writes it:
+            # their imports and zenoh start-up overlap the world's (≈ 0.4 s of every run).
+            for sysid in simulated:
+                urls[sysid] = f"{PORTS_PREFIX}{ports}"
         seed_port = free_tcp_port()
         mission_id = f"{scenario.name}-{os.getpid()}"[:64]
         # Where the mesh is, for `skybid bridge` / `skybid status` started by hand.
@@ -188,6 +189,8 @@ async def run(req: RunRequest) -> dict[str, Any]:
             assert proc.stdout is not None
             onboards[d.drone_id] = proc
             pumps.append(asyncio.create_task(_pump_lines(proc.stdout, ddir / "onboard.log", echo)))
+        if sim is not None:
+            await _wait_file(out / "ports.json", sim, STARTUP_TIMEOUT_S)  # a world that fails to start ends the run
         budget_s = scenario.mission.time_limit_s * (1.0 if req.speed == "max" else 1.0 / float(req.speed)) + 120
         codes: dict[int, int] = {}
         try:

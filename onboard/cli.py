@@ -36,7 +36,7 @@ from onboard.link import (
     spin_loop,
 )
 from onboard.link_core import LinkConfig
-from skybid.endpoints import EndpointError
+from skybid.endpoints import EndpointError, resolve_ports_url
 from skybid.flavors import Flavor
 from skybid.frames import GeoOrigin
 from skybid.scenario import ControllerKind, MissionKind, MissionSpec, Scenario, ScenarioError, load_scenario
@@ -51,7 +51,8 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
                         "the waypoints come from the fleet, see docs/field.md)")
     p.add_argument("--id", type=int, required=True, dest="drone_id", help="this drone's id (= MAVLink sysid)")
     p.add_argument("--vehicle", required=True, metavar="URL",
-                   help="autopilot: udpout://host:port, udpin://host:port, tcp://host:port, serial:///dev/X:baud")
+                   help="autopilot: udpout://host:port, udpin://host:port, tcp://host:port, serial:///dev/X:baud, "
+                        "or ports:FILE (this id's entry of a `skybid sim --ports-file`, waited for)")
     p.add_argument("--controller", choices=[c.value for c in ControllerKind], default=None,
                    help="control law (default: the scenario's)")
     p.add_argument("--no-bypass", action="store_true", help="CLBF without bending the reference around conflicts")
@@ -245,7 +246,7 @@ async def _main_roster(args: argparse.Namespace, shutdown: Shutdown) -> int:
     mission_id = args.mission or "skybid"
     mission_spec = MissionSpec(takeoff_alt_m=args.takeoff_alt_m, rebid=not args.no_rebid, controller=controller)
     try:
-        async with open_link(args.vehicle, config) as link:
+        async with open_link(await resolve_ports_url(args.vehicle, args.drone_id), config) as link:
             log("connected", link.state.vehicle_time_s, flavor=link.flavor.value if link.flavor else "?")
             await link.wait_ready()  # HOME_POSITION, battery and a healthy vehicle before anything else
             if args.origin == "scenario":
@@ -306,7 +307,7 @@ async def _main(args: argparse.Namespace, shutdown: Shutdown) -> int:
     route_fence(drone.base_enu_m, scenario.mission.takeoff_alt_m, fleet.max_alt_m, fleet.fence_radius_m)  # check
     wall0 = time.monotonic()
     try:
-        async with open_link(args.vehicle, config) as link:
+        async with open_link(await resolve_ports_url(args.vehicle, args.drone_id), config) as link:
             log("connected", link.state.vehicle_time_s, flavor=link.flavor.value if link.flavor else "?")
             kill_task = start_kill(scenario, args, link, log) if args.inject_faults else None  # noqa: F841
             link_log = asyncio.get_running_loop().create_task(log_link_events(link, log))  # noqa: F841

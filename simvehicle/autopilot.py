@@ -314,6 +314,17 @@ class Autopilot:
         self._guided_takeoff_done = True
         return MavResult.ACCEPTED
 
+    @property
+    def following_setpoints(self) -> bool:
+        """Armed and flown by the companion's setpoints (OFFBOARD / GUIDED), not by the autopilot itself (an
+        ArduPilot in GUIDED idles on the ground and flies its take-off itself until the first setpoint)."""
+        if not self.armed or self.mode is not FlightMode.OFFBOARD:
+            return False
+        if self.flavor is Flavor.PX4:
+            return True  # PX4 OFFBOARD flies the setpoints from the ground up
+        # ArduCopter GUIDED: on the ground it idles until a take-off command, which then flies itself.
+        return self.in_air and not (self._guided_takeoff_done and self.latest_setpoint is None)
+
     def land(self, now: float) -> MavResult:
         if not self.armed and not self.in_air:
             self._set_mode(FlightMode.LAND, now)

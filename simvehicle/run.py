@@ -33,13 +33,13 @@ from typing import cast
 
 from simvehicle.mavserver import VehicleServer
 from simvehicle.world import Collision, World
-from skybid.flavors import FlightMode
 
 log = logging.getLogger(__name__)
 
 MAX_UDP_PEERS = 16
 FAST_POLL_S = 0.05  # lockstep: wall time to poll UDP answers directly before yielding to the event loop
-RELEASED_GRACE_S = 0.01  # lockstep: wall grace for a partner whose vehicle left companion control (see below)
+PACE_WINDOW_S = 1.0  # lockstep: vehicle seconds the world may run ahead of a client it is not waiting for
+RELEASED_GRACE_S = 0.01  # lockstep: wall grace for a partner whose vehicle flies itself (see SimRunner)
 
 
 @dataclass(slots=True)
@@ -78,6 +78,7 @@ class _UdpEndpoint(asyncio.DatagramProtocol):
             if greeting and self.transport is not None:
                 self.transport.sendto(greeting, addr)
         before, bye = self.server.answered_ms, self.server.client_said_goodbye
+        self.runner.on_heard(self.server)
         self.server.receive(self.channel, data, self.runner.world.t_s, datagram=True)
         self.flush()
         if self.server.answered_ms != before:
@@ -151,11 +152,20 @@ class SimRunner:
         self.endpoints: list[dict[str, object]] = []
         self._answer = asyncio.Event()
         self._partner: dict[int, bool] = {s.sysid: False for s in servers}
-        # A partner whose vehicle was armed under companion control (OFFBOARD/GUIDED) and then left it (it
-        # landed, disarmed, or was switched to LAND/RTL/HOLD) usually stops answering: waiting the full grace
-        # for it would stall the clock once per landing. It gets the short grace until it is in control again.
-        self._controlled: dict[int, bool] = {s.sysid: False for s in servers}
+        # A partner whose vehicle flies itself (armed, but not following setpoints: take-off, landing, RTL, hold,
+        # a mission) usually does not answer; waiting the full grace for it would stall the clock once per
+        # take-off or landing, and an ArduPilot GUIDED take-off (the companion must stay quiet) would stall
+        # until the companion's link-loss timeout. Such partners get the short grace. On the ground (disarmed)
+        # and under companion control the full grace holds: there a drone may hold its answer on purpose
+        # while the fleet agrees an epoch.
         self._released: dict[int, bool] = {s.sysid: False for s in servers}
+        # Pacing: a world that does not wait for a released partner must still not run away from it (a
+        # starved companion would overflow its socket buffer and lose the HEARTBEATs it needs): it stays at
+        # most PACE_WINDOW_S of vehicle time ahead of the last datagram it heard from a partner's client (the
+        # onboard link sends a HEARTBEAT per second of the vehicle time it has read, so a 1 s window keeps the
+        # lead from growing).
+        self._heard_s: dict[int, float] = {s.sysid: 0.0 for s in servers}
+        self._paced: dict[int, bool] = {s.sysid: False for s in servers}
         self._stop = asyncio.Event()
         self._selector = selectors.DefaultSelector()
         self._all_connected = asyncio.Event()
@@ -199,6 +209,7 @@ class SimRunner:
             writer.write(greeting)
         try:
             while data := await reader.read(65536):
+                self.on_heard(server)
                 before = server.answered_ms
                 server.receive(link.channel, data, self.world.t_s, datagram=False)
                 link.flush()
@@ -233,15 +244,19 @@ class SimRunner:
         if all(ep.peers for ep in self.udp):
             self._all_connected.set()
 
+    def on_heard(self, server: VehicleServer) -> None:
+        self._heard_s[server.sysid] = self.world.t_s
+
     def on_answer(self, server: VehicleServer) -> None:
         self._partner[server.sysid] = True
-        self._released[server.sysid] = False
+        self._paced[server.sysid] = True
         server.client_said_goodbye = False
         self._answer.set()
 
     def on_goodbye(self, server: VehicleServer) -> None:
         """The companion announced it is shutting down (POWEROFF heartbeat): stop waiting for it now."""
         self._partner[server.sysid] = False
+        self._paced[server.sysid] = False
         if self.on_event is not None:
             self.on_event("companion_goodbye", sysid=server.sysid)
         self._answer.set()
@@ -259,22 +274,20 @@ class SimRunner:
     def _track_control(self) -> None:
         for s in self.servers:
             ap = s.autopilot
-            now_controlled = ap.armed and ap.mode is FlightMode.OFFBOARD
-            if now_controlled:
-                self._released[s.sysid] = False
-            elif self._controlled[s.sysid]:
-                self._released[s.sysid] = True
-            self._controlled[s.sysid] = now_controlled
+            self._released[s.sysid] = ap.armed and not ap.following_setpoints
 
     def _waiting_on(self) -> list[VehicleServer]:
         return [s for s in self.servers
                 if self._partner[s.sysid] and s.answered_ms < s.position_published_ms]
 
-    def _poll_udp(self, deadline: float) -> list[VehicleServer]:
-        """Lockstep fast path: read the UDP sockets directly until every partner answered or a short slice
-        passes. One event-loop round trip per tick costs more than the whole physics step, so answers over
-        UDP are taken here; anything else (TCP partners) falls back to the event loop."""
-        pending = self._waiting_on()
+    def _poll_udp(self, deadline: float,
+                  waiting: Callable[[], list[VehicleServer]] | None = None) -> list[VehicleServer]:
+        """Lockstep fast path: read the UDP sockets directly until every partner answered (or ``waiting``
+        returns nobody) or a short slice passes. One event-loop round trip per tick costs more than the whole
+        physics step, so answers over UDP are taken here; anything else (TCP partners) falls back to the
+        event loop."""
+        waiting = waiting or self._waiting_on
+        pending = waiting()
         now = time.monotonic()
         slice_end = min(deadline, now + FAST_POLL_S)
         spin_end = now + self.spin_s
@@ -287,7 +300,7 @@ class SimRunner:
             timeout = 0.0 if now < spin_end else remaining
             for key, _ in self._selector.select(timeout):
                 cast(_UdpEndpoint, key.data).read_pending()
-            pending = self._waiting_on()
+            pending = waiting()
         return pending
 
     async def _await_answers(self) -> None:
@@ -322,6 +335,27 @@ class SimRunner:
                 async with asyncio.timeout(max(0.0, min(deadline_of(s) for s in pending) - time.monotonic())):
                     await self._answer.wait()
             pending = self._waiting_on()
+
+    def _lagging(self) -> list[VehicleServer]:
+        t = self.world.t_s
+        return [s for s in self.servers if self._paced[s.sysid] and t - self._heard_s[s.sysid] > PACE_WINDOW_S]
+
+    async def _await_pace(self) -> None:
+        lagging = self._lagging()
+        if not lagging:
+            return
+        deadline = time.monotonic() + self.grace_s
+        while lagging and not self._stop.is_set():
+            lagging = self._poll_udp(deadline, self._lagging)
+            if not lagging:
+                return
+            if time.monotonic() >= deadline:
+                for s in lagging:  # silent for a whole grace: gone, until it answers again
+                    self._paced[s.sysid] = False
+                    if self.on_event is not None:
+                        self.on_event("pace_timeout", sysid=s.sysid, grace_s=self.grace_s)
+                return
+            await asyncio.sleep(0)  # TCP clients and signals
 
     async def wait_for_clients(self) -> None:
         """Hold the clock at zero until every vehicle has heard from a client (ArduPilot SITL starts its
@@ -365,6 +399,7 @@ class SimRunner:
             if self.speed is None:
                 self._track_control()
                 await self._await_answers()
+                await self._await_pace()
                 if self.stats.ticks % 20 == 0:
                     await asyncio.sleep(0)  # let sockets and other tasks in even when nothing blocks
             else:

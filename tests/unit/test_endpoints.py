@@ -2,11 +2,15 @@
 
 from __future__ import annotations
 
+import asyncio
+import json
+from pathlib import Path
+
 import pytest
 from hypothesis import given
 from hypothesis import strategies as st
 
-from skybid.endpoints import Endpoint, EndpointError, Scheme, parse_endpoint
+from skybid.endpoints import Endpoint, EndpointError, Scheme, parse_endpoint, resolve_ports_url
 
 
 @pytest.mark.parametrize(("url", "expected"), [
@@ -69,3 +73,26 @@ def test_url_round_trip(scheme: Scheme, h: str, port: int) -> None:
 def test_serial_url_round_trip(device: str, baud: int) -> None:
     e = Endpoint(Scheme.SERIAL, device=device, baud=baud)
     assert parse_endpoint(e.url()) == e
+
+
+async def test_a_ports_url_resolves_to_the_vehicle_entry_once_the_file_is_written(tmp_path: Path) -> None:
+    ports = tmp_path / "ports.json"
+    waiting = asyncio.create_task(resolve_ports_url(f"ports:{ports}", 2, timeout_s=30))
+    await asyncio.sleep(0)  # let it look for the file before the world writes it
+    assert not waiting.done()
+    ports.write_text(json.dumps({"vehicles": [{"sysid": 1, "mavsdk_url": "udpout://127.0.0.1:4001"},
+                                              {"sysid": 2, "mavsdk_url": "udpout://127.0.0.1:4002"}]}))
+    assert await waiting == "udpout://127.0.0.1:4002"
+    assert await resolve_ports_url("udpout://127.0.0.1:9", 2) == "udpout://127.0.0.1:9"
+
+
+async def test_a_ports_url_fails_clearly(tmp_path: Path) -> None:
+    ports = tmp_path / "ports.json"
+    with pytest.raises(EndpointError, match="no ports file after"):
+        await resolve_ports_url(f"ports:{ports}", 1, timeout_s=0.0)
+    ports.write_text(json.dumps({"vehicles": [{"sysid": 1, "mavsdk_url": "udpout://127.0.0.1:4001"}]}))
+    with pytest.raises(EndpointError, match="lists no vehicle 3"):
+        await resolve_ports_url(f"ports:{ports}", 3)
+    ports.write_text("{not json")
+    with pytest.raises(EndpointError, match="unreadable ports file"):
+        await resolve_ports_url(f"ports:{ports}", 1)
