@@ -216,3 +216,36 @@ async def test_onboard_link_counts_and_drops_hostile_vehicle_input(tmp_path: Pat
             assert link.sysid == 1
     finally:
         transport.close()
+
+
+async def test_pymavlink_clients_need_the_vehicles_key(tmp_path: Path) -> None:
+    """The same with pymavlink's own connection objects (mavutil), as a third-party GCS script would use."""
+    from pymavlink import mavutil
+
+    key_file = write_run_keys(tmp_path / "keys", [1])[1]
+    key = load_key(key_file)
+    events = tmp_path / "events.jsonl"
+    args = ["--signing-key", f"1={key_file}", "--require-signing", "--events-file", str(events)]
+    async with launch_world(1, "px4", "4", extra_args=args) as world:
+        url = world.vehicles[0].pymavlink_url
+
+        def attempt(signing_key: bytes | None, sysid: int) -> bool:
+            conn = mavutil.mavlink_connection(url, source_system=sysid, source_component=190, dialect="common")
+            try:
+                if signing_key is not None:
+                    conn.setup_signing(signing_key, sign_outgoing=True, initial_timestamp=signing_timestamp(1.8e9))
+                for _ in range(3):
+                    conn.mav.heartbeat_send(6, 8, 0, 0, 0)
+                    conn.mav.command_long_send(1, 1, REQUEST_AUTOPILOT_CAPABILITIES, 0, 1, 0, 0, 0, 0, 0, 0)
+                    ack = conn.recv_match(type="COMMAND_ACK", blocking=True, timeout=1.0)
+                    if ack is not None and ack.target_system == sysid:
+                        return True
+                return False
+            finally:
+                conn.close()
+
+        assert not await asyncio.to_thread(attempt, None, 241)
+        assert not await asyncio.to_thread(attempt, os.urandom(32), 242)
+        assert await asyncio.to_thread(attempt, key, 243)
+    counters = _mavlink_counters(events)["1"]
+    assert counters["unsigned"] >= 6 and counters["bad_signature"] >= 6, counters
