@@ -24,7 +24,7 @@ from pathlib import Path
 from typing import Any, ClassVar
 
 from bridge import metrics, plots
-from skybid.endpoints import PORTS_PREFIX
+from skybid.portsfile import PORTS_PREFIX
 from skybid.scenario import ControllerKind, MissionKind, Scenario, load_scenario
 from skybid.signing import write_run_keys
 from skybid.testing import stop_process

@@ -36,9 +36,10 @@ from onboard.link import (
     spin_loop,
 )
 from onboard.link_core import LinkConfig
-from skybid.endpoints import EndpointError, resolve_ports_url
+from skybid.endpoints import EndpointError
 from skybid.flavors import Flavor
 from skybid.frames import GeoOrigin
+from skybid.portsfile import resolve_ports_url
 from skybid.scenario import ControllerKind, MissionKind, MissionSpec, Scenario, ScenarioError, load_scenario
 from skybid.signing import SigningKeyError
 

@@ -10,7 +10,8 @@ import pytest
 from hypothesis import given
 from hypothesis import strategies as st
 
-from skybid.endpoints import Endpoint, EndpointError, Scheme, parse_endpoint, resolve_ports_url
+from skybid.endpoints import Endpoint, EndpointError, Scheme, parse_endpoint
+from skybid.portsfile import resolve_ports_url
 
 
 @pytest.mark.parametrize(("url", "expected"), [
