@@ -53,7 +53,8 @@ class Progress:
 
     _PHASES: ClassVar[dict[str, str]] = {
         "ready": "ready", "takeoff_done": "flying", "return": "returning", "landed": "landed",
-        "charging": "charging", "rejoin": "ready", "finished": "finished", "failed": "FAILED"}
+        "charging": "charging", "rejoin": "ready", "finished": "finished", "failed": "FAILED",
+        "fault_kill": "KILLED", "takeover": "yielded"}
 
     def __init__(self, scenario: Scenario) -> None:
         self.total = len(scenario.mission.waypoints)
@@ -78,7 +79,7 @@ class Progress:
         if event in self._PHASES and drone in self.phase:
             self.phase[drone] = self._PHASES[event]
         if event in ("visited", "return", "released", "landed", "charging", "rejoin", "finished", "failed",
-                     "takeoff_done", "assignment"):
+                     "takeoff_done", "assignment", "fault_kill", "failsafe_resume", "resumed", "takeover"):
             drones = "  ".join(f"drone {d}: {p}{' ' + self.soc[d] if d in self.soc else ''}"
                                for d, p in sorted(self.phase.items()))
             waypoints = f"visited {len(self.visited)}/{self.total}  " if self.total else ""
