@@ -39,6 +39,7 @@ from onboard.telemetry import Sample
 from onboard.zenoh_bus import ZenohBus, open_bus
 from skybid.scenario import DroneSpec, Scenario
 
+HOLD_REAL_TIME_S = 0.1  # vehicle seconds passing during a hold that show the world is not waiting for us
 AGREE_HOLD_S = 2.0  # wall seconds a tick answer may be held for an epoch to agree
 PROGRESS_PERIOD_S = 0.05  # vehicle seconds between pose/progress reports (20 Hz)
 REPORT_POLL_S = 0.005  # wall seconds between looks at the latest sample during take-off and landing
@@ -76,7 +77,7 @@ class FleetRunner:
         self.all_ids = set(self.waypoints)
         self.logic = WaypointMission(drone.drone_id, drone.base_enu_m, self.waypoints, energy_model(scenario, drone),
                                      cruise_alt_m=m.takeoff_alt_m, visit_radius_m=m.visit_radius_m, rebid=m.rebid,
-                                     recharge_time_s=m.recharge_time_s)
+                                     recharge_time_s=m.recharge_time_s, has_charger=drone.charge_time_s > 0)
         self.obstacles = [Sphere(o.center_enu_m, o.radius_m) for o in scenario.obstacles]
         gains = gains_for(scenario, drone, options)
         # Bend the reference around static obstacles only: bending around other drones from their gossiped
@@ -131,7 +132,14 @@ class FleetRunner:
         so that allocation takes no vehicle time."""
         bus = self.bus
         deadline = time.monotonic() + AGREE_HOLD_S
+        held_at_s = self.link.state.vehicle_time_s
         while time.monotonic() < deadline:
+            now_s = self.link.state.vehicle_time_s
+            if held_at_s is not None and now_s is not None and now_s - held_at_s > HOLD_REAL_TIME_S:
+                # The vehicle's clock runs on while we hold: not a lockstep world, but real time (or a real
+                # autopilot), where a held setpoint stream trips the offboard-loss failsafe. Stop holding.
+                self.awaiting_epoch_after = None
+                return
             pending = self.awaiting_epoch_after
             agreement = bus.agreement
             if pending is not None and agreement is not None and agreement.epoch > pending:

@@ -59,7 +59,8 @@ class WaypointMission:
     """A drone's mission state (see the module docstring)."""
 
     def __init__(self, drone_id: int, base_enu_m: Vec3, waypoints: dict[int, Vec3], energy: EnergyModel, *,
-                 cruise_alt_m: float, visit_radius_m: float, rebid: bool, recharge_time_s: float) -> None:
+                 cruise_alt_m: float, visit_radius_m: float, rebid: bool, recharge_time_s: float,
+                 has_charger: bool = True) -> None:
         self.drone_id = drone_id
         self.base_enu_m = base_enu_m
         self.waypoints = dict(waypoints)
@@ -68,6 +69,7 @@ class WaypointMission:
         self.visit_radius_m = visit_radius_m
         self.rebid = rebid
         self.recharge_time_s = recharge_time_s
+        self.has_charger = has_charger  # False: no pad at the base, it rejoins with what is left after the wait
         self.phase = Phase.PREFLIGHT
         self.route: tuple[int, ...] = ()
         self.visited: list[int] = []  # by this drone, in order
@@ -121,7 +123,7 @@ class WaypointMission:
                 self.phase = Phase.FINISHED
                 return Step((), ())
             assert self.landed_at_s is not None
-            full = charge_ah >= 0.98 * self.energy.capacity_ah
+            full = charge_ah >= 0.98 * self.energy.capacity_ah or not self.has_charger
             if full and t_s - self.landed_at_s >= self.recharge_time_s:
                 self.phase = Phase.PREFLIGHT
                 return Step((), (), rejoin=True)
