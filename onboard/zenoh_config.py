@@ -212,7 +212,8 @@ def _node_key(node: int | str) -> str:
 
 
 def fleet_acl(nodes: Sequence[int | str], mission: str | None = None) -> ConfigDict:
-    """``access_control`` for a fleet: each node's user may publish only under ``skybid/<mission>/<node>/**``.
+    """``access_control`` for a fleet: each node's user may publish only under ``skybid/<mission>/<node>/**``
+    (and ``.../<node>/@mav/**``, its raw MAVLink).
 
     Everything else (subscribing, querying, liveliness subscribers, our own outgoing traffic) is allowed;
     for every node a deny rule covers its keys for every *other* user. ``mission`` None: any mission.
@@ -228,7 +229,8 @@ def fleet_acl(nodes: Sequence[int | str], mission: str | None = None) -> ConfigD
             continue
         key = _node_key(node)
         rules.append({"id": f"only-{key}", "permission": "deny", "flows": ["ingress"], "messages": _OWN_MESSAGES,
-                      "key_exprs": [f"skybid/{m}/{key}/**"]})
+                      # `**` does not reach verbatim chunks: the raw MAVLink keys (@mav) need their own rule.
+                      "key_exprs": [f"skybid/{m}/{key}/**", f"skybid/{m}/{key}/@mav/**"]})
         subjects.append({"id": f"not-{key}", "usernames": others})
         policies.append({"rules": [f"only-{key}"], "subjects": [f"not-{key}"]})
     return {"enabled": True, "default_permission": "allow", "rules": rules, "subjects": subjects,

@@ -90,7 +90,7 @@ def test_fleet_acl_is_valid_zenoh_config() -> None:
     acl = fleet_acl(NODES, MISSION)
     to_zenoh({**loopback_config(), "access_control": acl})  # zenoh's own validator accepts it
     rules = {r["id"]: r for r in acl["rules"]}
-    assert rules["only-2"]["key_exprs"] == [f"skybid/{MISSION}/2/**"]
+    assert rules["only-2"]["key_exprs"] == [f"skybid/{MISSION}/2/**", f"skybid/{MISSION}/2/@mav/**"]
     subjects = {s["id"]: s["usernames"] for s in acl["subjects"]}
     assert "drone2" not in subjects["not-2"] and {"drone1", "drone3", "ground"} <= set(subjects["not-2"])
 
@@ -118,8 +118,12 @@ def test_router_drops_publications_under_another_nodes_keys(dictionary: Path) ->
         own = bus.key(MISSION, 2, Topic.PROGRESS)
         # The subscriber's declaration travels to d2 through the router: wait until d2's puts arrive.
         assert wait_for(lambda: (d2.put(own, payload), own in inbox.received())[1]), "own key never delivered"
+        mav_sub = d1.declare_subscriber(f"skybid/{MISSION}/*/@mav/**", inbox)
         forged = [bus.key(MISSION, 3, Topic.STATE), bus.key(MISSION, 1, Topic.PROGRESS),
-                  bus.key(MISSION, "ground", Topic.TASKS)]
+                  bus.key(MISSION, "ground", Topic.TASKS), bus.mav_key(MISSION, 3, bus.MavTopic.UP),
+                  bus.mav_key(MISSION, 1, bus.MavTopic.DOWN)]
+        own_mav = bus.mav_key(MISSION, 2, bus.MavTopic.UP)
+        assert wait_for(lambda: (d2.put(own_mav, b"\xfd"), own_mav in inbox.received())[1]), "own @mav key lost"
         for key in forged:
             d2.put(key, payload)
         token = d2.liveliness().declare_token(bus.key(MISSION, 3, Topic.ALIVE))
@@ -134,7 +138,7 @@ def test_router_drops_publications_under_another_nodes_keys(dictionary: Path) ->
         assert wait_for(lambda: bus.key(MISSION, 2, Topic.ALIVE) in [
             str(r.ok.key_expr) for r in d1.liveliness().get(f"skybid/{MISSION}/*/alive", timeout=2.0)
             if r.ok is not None])
-        for entity in (own_token, token, sub):
+        for entity in (own_token, token, sub, mav_sub):
             entity.undeclare()  # type: ignore[no-untyped-call]
 
 
