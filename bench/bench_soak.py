@@ -208,11 +208,15 @@ def report(rows: list[dict[str, Any]]) -> str:
     coll = sum(int(r.get("collisions") or 0) for r in rows)
     depl = sum(int(r.get("depleted") or 0) for r in rows)
     with_returns = sum(1 for r in rows if (r.get("returns") or 0) > 0)
+    # A drone's sortie ends with a return (route done or battery); more returns than drones = recharges.
+    extra = [sum((r.get("return_events") or {}).values()) - int(r["drones"]) for r in rows if r.get("return_events")]
+    recharged = sum(1 for x in extra if x > 0)
     ratios = [r["makespan_s"] / r["optimum_s"] for r in rows
               if r.get("completed") and r.get("optimum_s") and r.get("makespan_s")]
     lines = [f"missions {n}: completed {done}, every waypoint visited exactly once {once}, collisions {coll}, "
              f"depletions {depl}, with battery returns {with_returns} ({sum(int(r.get('returns') or 0) for r in rows)}"
-             " returns)",
+             f" returns), with drones flying again after a recharge {recharged} ({sum(x for x in extra if x > 0)}"
+             " extra sorties)",
              f"wall s per mission: {_fmt([float(r['wall_s']) for r in rows])}; "
              f"RTF: {_fmt([float(r['rtf']) for r in rows if r.get('rtf')])}",
              f"flown makespan / exact battery-free optimum ({len(ratios)} missions with <= {EXACT_MAX_WAYPOINTS} "
