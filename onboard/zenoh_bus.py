@@ -26,6 +26,10 @@ Theory of operation
 * **Fault injection** (:class:`FaultConfig`, seeded): each received sample is dropped with probability
   ``loss`` and/or delayed by ``latency_s`` ± ``jitter_s`` before it reaches the core, i.e. i.i.d. loss on
   every directed link. Liveliness and snapshot queries are not affected.
+* **Partitions** (``hears``, a callable: can this drone hear drone N now?): samples from a drone it cannot
+  hear are dropped (``stats.partition_drops``) and that drone's liveliness token is hidden from the core
+  (it looks gone); when it can be heard again its token reappears (if it is really alive), so the core sees
+  a split and a heal as a real network would show them. Re-checked on every batch and timer wake.
 * **Open and close never hang.** ``zenoh.open`` and ``Session.close`` run in daemon threads bounded by
   ``open_timeout_s``/``close_timeout_s``; a session that opens after its timeout is closed by its thread.
   The liveliness token is undeclared first so peers see this drone leave at once. A safety net
@@ -134,6 +138,7 @@ class BusStats:
     malformed: int = 0
     duplicates: int = 0
     injected_drops: int = 0
+    partition_drops: int = 0
     queue_drops: int = 0
     rejected: int = 0
     own_echo: int = 0
@@ -214,6 +219,7 @@ class ZenohBus:
         *,
         gossip: GossipConfig | None = None,
         faults: FaultConfig | None = None,
+        hears: Callable[[int], bool] | None = None,
         open_timeout_s: float = 10.0,
         close_timeout_s: float = 5.0,
         snapshot_timeout_s: float = 0.5,
@@ -228,6 +234,9 @@ class ZenohBus:
         )
         self.stats = BusStats()
         self.faults = faults or FaultConfig()
+        self._hears = hears
+        self._tokens: dict[int, bool] = {}  # with `hears`: every peer's real liveliness ...
+        self._told: set[int] = set()  # ... and the peers the core was told are up
         self._zconfig = zenoh_config
         self._open_timeout_s = open_timeout_s
         self._close_timeout_s = close_timeout_s
@@ -511,6 +520,9 @@ class ZenohBus:
         inbox = self._inbox
         while inbox:
             item = inbox.popleft()
+            if item[0] is _Item.SAMPLE and self._hears is not None and not self._heard(item[1]):
+                self.stats.partition_drops += 1
+                continue
             if item[0] is _Item.SAMPLE and self.faults.active:
                 if self.faults.loss and self._rng.random() < self.faults.loss:
                     self.stats.injected_drops += 1
@@ -523,6 +535,27 @@ class ZenohBus:
                     continue
             self._ready.append(item)
         self._work.set()
+
+    def _heard(self, key_expr: str) -> bool:
+        assert self._hears is not None
+        try:
+            node, _ = bus.parse_key(key_expr, self.mission.mission_id)
+        except BusProtocolError:
+            return True  # the decoder counts it
+        return not isinstance(node, int) or node == self.drone_id or self._hears(node)
+
+    def _sync_members(self, now: float, outputs: list[GossipOutput]) -> None:
+        """Tell the core which peers are up: alive and, under a partition, heard."""
+        assert self._hears is not None
+        heard = {n for n, up in self._tokens.items() if up and self._hears(n)}
+        if heard == self._told:
+            return
+        for n in sorted(heard - self._told):
+            outputs += self.core.handle(MemberUp(n), now)
+        for n in sorted(self._told - heard):
+            outputs += self.core.handle(MemberDown(n), now)
+        self._told = heard
+        self._alive_changed.set()
 
     def _deliver_late(self, item: _InboxItem) -> None:
         self._ready.append(item)
@@ -543,6 +576,8 @@ class ZenohBus:
             outputs: list[GossipOutput] = []
             for item in batch:
                 self._process(item, outputs)
+            if self._hears is not None:
+                self._sync_members(self._clock(), outputs)
             self._perform(outputs)
 
     def _process(self, item: _InboxItem, outputs: list[GossipOutput]) -> None:
@@ -558,6 +593,10 @@ class ZenohBus:
                 self.stats.malformed += 1
                 return
             if topic is Topic.ALIVE and isinstance(node, int) and node != self.drone_id:
+                if self._hears is not None:
+                    self._tokens[node] = bool(value)
+                    self._sync_members(now, outputs)
+                    return
                 outputs += self.core.handle(MemberUp(node) if value else MemberDown(node), now)
                 self._alive_changed.set()
             return
@@ -604,6 +643,10 @@ class ZenohBus:
                     await self._wake.wait()  # woken early when a batch may have moved the deadline
             deadline = self.core.next_deadline()
             now = self._clock()
+            if not self._held and self._hears is not None and self._started:
+                outputs: list[GossipOutput] = []
+                self._sync_members(now, outputs)  # a partition starts or heals on the vehicle's clock
+                self._perform(outputs)
             if not self._held and deadline is not None and now >= deadline:
                 self._perform(self.core.tick(now))
 

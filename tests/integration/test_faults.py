@@ -34,6 +34,7 @@ base = [0.0, 4.0, 0.0]
 params = {{ COM_OBL_RC_ACT = 4 }}   # companion lost: land where it is, out of the others' way
 [mission]
 takeoff_alt_m = 5.0
+time_limit_s = 200.0  # a stuck run fails within the test's timeout
 waypoints = [
   {{ id = 1, position = [8.0, -8.0, 5.0] }},
   {{ id = 2, position = [14.0, -8.0, 5.0] }},
@@ -126,6 +127,7 @@ id = 2
 base = [0.0, 2.0, 0.0]
 [mission]
 takeoff_alt_m = 5.0
+time_limit_s = 200.0  # a stuck run fails within the test's timeout
 waypoints = [{{ id = 1, position = [60.0, -4.0, 5.0] }}, {{ id = 2, position = [60.0, 4.0, 5.0] }}]
 [[faults.links]]
 drones = [1]
@@ -231,3 +233,68 @@ async def test_link_loss_and_latency_are_seeded_and_lockstep_deterministic(tmp_p
     assert stats1["dropped_out"] > 0 and stats1["dropped_in"] > 0 and stats1["delayed"] > 0
     final = run1[-1]
     assert abs(final[1] - 4.0) < 0.5 and abs(final[2] - 3.0) < 0.5 and abs(final[3] + 6.0) < 0.5, final
+
+
+PARTITION = """
+name = "partition"
+seed = 4
+[[drones]]
+id = 1
+base = [0.0, -4.0, 0.0]
+collision_radius_m = 0.0   # blind to each other while split: the test is about the allocation
+[[drones]]
+id = 2
+base = [0.0, 0.0, 0.0]
+collision_radius_m = 0.0
+[[drones]]
+id = 3
+base = [0.0, 4.0, 0.0]
+collision_radius_m = 0.0
+[mission]
+takeoff_alt_m = 5.0
+time_limit_s = 200.0  # a stuck run fails within the test's timeout
+waypoints = [
+  { id = 1, position = [10.0, -12.0, 5.0] },
+  { id = 2, position = [25.0, -12.0, 5.0] },
+  { id = 3, position = [10.0, 0.0, 5.0] },
+  { id = 4, position = [25.0, 0.0, 5.0] },
+  { id = 5, position = [10.0, 12.0, 5.0] },
+  { id = 6, position = [25.0, 12.0, 5.0] },
+]
+[[faults.partitions]]
+groups = [[1], [2, 3]]
+start_s = START
+heal_s = HEAL
+"""
+
+
+async def test_healed_partition_merges_into_one_epoch_without_losing_or_recounting_waypoints(
+        tmp_path: Path) -> None:
+    start, heal = 12.0, 18.0
+    result = await fly(tmp_path, PARTITION.replace("START", str(start)).replace("HEAL", str(heal)))
+    assert result["completed"], result
+    evs = {d: events(tmp_path, d) for d in (1, 2, 3)}
+    for d in (1, 2, 3):
+        assert onboard(tmp_path, d)["consensus"]["partition_drops"] > 0
+    # While split, each side re-auctioned the other side's waypoints (its peers looked gone).
+    split = {d: [e for e in evs[d] if e["event"] == "assignment" and start <= e["t_s"] < heal] for d in (1, 2, 3)}
+    assert split[1] and (split[2] or split[3]), split
+    # After the heal: one epoch for everyone, whose routes share no waypoint.
+    merged = {}
+    for d in (1, 2, 3):
+        after = [e for e in evs[d] if e["event"] == "assignment" and e["t_s"] >= heal]
+        assert after, f"drone {d} saw no epoch after the heal"
+        merged[d] = after
+    first_common = min(set.intersection(*({e["epoch"] for e in merged[d]} for d in (1, 2, 3))))
+    routes = {d: next(e["route"] for e in merged[d] if e["epoch"] == first_common) for d in (1, 2, 3)}
+    flat = [w for r in routes.values() for w in r]
+    assert len(flat) == len(set(flat)), routes
+    # Every waypoint counted once in result.json, none dropped; nobody flew to one already visited once the
+    # sides knew of each other's visits again.
+    assert all(w["visited_by"] is not None for w in result["waypoints"])
+    first_visit = {w["id"]: w["visited_at_s"] for w in result["waypoints"]}
+    t0 = min(e["t_s"] for d in (1, 2, 3) for e in evs[d] if e["event"] == "takeoff_done")
+    for d in (1, 2, 3):
+        for e in evs[d]:
+            if e["event"] == "visited" and e["t_s"] > heal + 1.0:
+                assert abs((e["t_s"] - t0) - first_visit[e["waypoint"]]) < 0.01, (d, e, first_visit)
