@@ -11,6 +11,10 @@ Theory of operation
   dropped, `GcsLink.codec`) and routed by ``target_system``: a drone's sysid → that drone's ``@mav/down``;
   0 or none (HEARTBEAT, broadcasts) → every drone; the fleet's own sysid → `bridge.fleet.FleetSystem`; anything
   else is counted as unroutable. Frames travel exactly as received (a signed command stays signed).
+* **Signed-only links.** On a link not opened with ``--gcs-allow-unsigned``, a frame that commands or changes
+  state is forwarded only if signed with the key of the system it addresses (`bridge.gcsauth.GroundAuth`:
+  vehicle N's key, the fleet key for the fleet system) and fresh; others are counted per link and dropped.
+  Read-only frames (heartbeats, parameter/mission reads) pass on every link, and so does all telemetry.
 * **Fleet system and events.** `FleetSystem` answers its own traffic; fleet events derived from the gossip
   (`bridge.fleetwatch.FleetWatch`) go out as STATUSTEXT from the fleet system and into the recorder.
 * **No single point of failure.** The bridge only observes gossip and publishes tasks; drones never wait for
@@ -36,6 +40,7 @@ from typing import Any
 from bridge.fleet import Announce, CommandAll, FleetOutput, FleetSystem, Frame, Staged
 from bridge.fleetwatch import FleetEvent, FleetWatch
 from bridge.gcs import GcsLink, UdpLink, make_link
+from bridge.gcsauth import GroundAuth, Verdict
 from bridge.mesh import Mesh
 from bridge.recorder import Recorder
 from onboard.bus import BusMessage, EpochRecord, TaskAnnounce
@@ -75,7 +80,17 @@ class BridgeOptions:
     tlog: Path | None = None
     ports_file: Path | None = None
     print_events: bool = True
-    signing_keys: Mapping[int, bytes] = field(default_factory=dict)  # drone id -> key for the fleet's commands
+    # System id -> key. A drone's key signs the fleet's own commands to it; each key (the fleet sysid's too) is
+    # what a signed-only link's commands to that system must be signed with.
+    signing_keys: Mapping[int, bytes] = field(default_factory=dict)
+    gcs_allow_unsigned: tuple[str, ...] = ()  # links whose commands are forwarded unsigned (MAVSDK 4.1, QGC)
+    per_drone_allow_unsigned: bool = False  # the same for the --port-per-drone links
+
+
+#: Counter (a `bridge.gcs.LinkStats` field, and ``gcs_<name>`` in the bridge's totals) per verdict on a command.
+COMMAND_COUNTERS = {Verdict.SIGNED: "cmd_signed", Verdict.UNCHECKED: "cmd_unchecked",
+                    Verdict.UNSIGNED: "cmd_dropped_unsigned", Verdict.BAD_SIGNATURE: "cmd_dropped_bad_signature",
+                    Verdict.NO_KEY: "cmd_dropped_no_key"}
 
 
 @dataclass(slots=True)
@@ -87,11 +102,14 @@ class BridgeStats:
     up_malformed: int = 0
     fleet_frames_out: int = 0
     drones: set[int] = field(default_factory=set)
+    commands: dict[str, int] = field(default_factory=lambda: dict.fromkeys(COMMAND_COUNTERS.values(), 0))
 
     def as_dict(self) -> dict[str, Any]:
         return {"gcs_frames_in": self.gcs_frames_in, "gcs_unroutable": self.gcs_unroutable,
                 "frames_down": self.frames_down, "frames_up": self.frames_up, "up_malformed": self.up_malformed,
-                "fleet_frames_out": self.fleet_frames_out, "drones": sorted(self.drones)}
+                "fleet_frames_out": self.fleet_frames_out, "drones": sorted(self.drones),
+                **{f"gcs_{k}": n for k, n in self.commands.items()}}
+
 
 
 class Bridge:
@@ -100,12 +118,17 @@ class Bridge:
         self.fleet = FleetSystem(opts.origin, opts.sysid, opts.compid)
         self.fleet.note_waypoint_ids(opts.known_waypoint_ids)
         for drone_id, key in opts.signing_keys.items():
+            if drone_id == opts.sysid:
+                continue  # the fleet key: what ground stations sign their commands to the fleet with
             # Our own signing stream: link id = our sysid, timestamps from the wall clock (replay protection).
             self.fleet.sign_for(drone_id, SigningConfig(key, link_id=opts.sysid & 0xFF,
                                                         initial_timestamp=signing_timestamp(time.time())))
         self.watch = FleetWatch()
         self.stats = BridgeStats()
-        self.links: list[GcsLink] = [make_link(url) for url in opts.gcs]
+        self.auth = GroundAuth(opts.signing_keys)
+        self.links: list[GcsLink] = [*(make_link(url) for url in opts.gcs),
+                                     *(make_link(url, allow_unsigned=True) for url in opts.gcs_allow_unsigned)]
+        self._warned: set[tuple[str, Verdict, int | None]] = set()
         self._shared: tuple[GcsLink, ...] = tuple(self.links)  # read by zenoh's thread: replaced, never mutated
         self._per_drone: dict[int, GcsLink] = {}
         self._up_codecs: dict[int, MavCodec] = {}
@@ -149,8 +172,8 @@ class Bridge:
         path = self.opts.ports_file
         if path is None:
             return
-        doc = {"gcs": [{"url": link.endpoint.url(), "bound": list(b) if (b := getattr(link, "bound", None)) else None}
-                       for link in self.links],
+        doc = {"gcs": [{"url": link.endpoint.url(), "bound": list(b) if (b := getattr(link, "bound", None)) else None,
+                        "allow_unsigned": link.allow_unsigned} for link in self.links],
                "per_drone": {str(d): list(b) if (b := getattr(link, "bound", None)) else None
                              for d, link in self._per_drone.items()},
                "sysid": self.fleet.sysid, "compid": self.fleet.compid, "pid": os.getpid()}
@@ -223,7 +246,8 @@ class Bridge:
             log.warning("bridge: drone %d has the fleet system's sysid; use --sysid to move the fleet", drone_id)
         base = self.opts.port_per_drone
         if base is not None and drone_id not in self._per_drone and self._loop is not None:
-            link = UdpLink(Endpoint(Scheme.UDP_IN, "127.0.0.1", base + drone_id - 1), only=drone_id)
+            link = UdpLink(Endpoint(Scheme.UDP_IN, "127.0.0.1", base + drone_id - 1), only=drone_id,
+                           allow_unsigned=self.opts.per_drone_allow_unsigned)
             self._per_drone[drone_id] = link
             task = self._loop.create_task(link.start(self._loop, self._on_gcs))
 
@@ -254,21 +278,43 @@ class Bridge:
                 self.recorder.frame(unix_s, raw)
             target = _target_system(msg)
             if link.only is not None and target != self.fleet.sysid:
-                if target in (None, 0, link.only):
-                    down.setdefault(link.only, []).append(raw)
-                else:
+                if target not in (None, 0, link.only):
                     self.stats.gcs_unroutable += 1
-            elif target == self.fleet.sysid:
-                self._perform(self.fleet.handle(msg, mono))
-            elif target is None or target == 0:
-                for d in drones:
-                    down.setdefault(d, []).append(raw)
-            elif target in drones:
-                down.setdefault(target, []).append(raw)
-            else:
+                    continue
+                target = link.only
+            if target is None or target == 0:
+                if drones:
+                    to, verdict = self.auth.broadcast(msg, drones, link.allow_unsigned, unix_s)
+                    self._count(link, msg, verdict, target)
+                    for d in to:
+                        down.setdefault(d, []).append(raw)
+                continue
+            if target != self.fleet.sysid and target not in drones:
                 self.stats.gcs_unroutable += 1
+                continue
+            verdict = self.auth.check(msg, target, link.allow_unsigned, unix_s)
+            self._count(link, msg, verdict, target)
+            if not verdict.forwarded:
+                continue
+            if target == self.fleet.sysid:
+                self._perform(self.fleet.handle(msg, mono))
+            else:
+                down.setdefault(target, []).append(raw)
         for d, frames in down.items():
             self._send_down(d, frames)
+
+    def _count(self, link: GcsLink, msg: MAVLinkMessage, verdict: Verdict, target: int | None) -> None:
+        name = COMMAND_COUNTERS.get(verdict)
+        if name is None:
+            return
+        setattr(link.stats, name, getattr(link.stats, name) + 1)
+        self.stats.commands[name] += 1
+        if not verdict.forwarded and (link.name, verdict, target) not in self._warned:
+            self._warned.add((link.name, verdict, target))  # once per link, cause and addressee: no log flood
+            hint = ("sign it with that system's key, or open the link with --gcs-allow-unsigned"
+                    if verdict is not Verdict.NO_KEY else "the bridge has no --signing-key for that system")
+            log.warning("bridge: %s: %s %s to system %s dropped (%s); %s", link.name, verdict.value,
+                        msg.get_type(), target, "signed-only link", hint)
 
     def _send_down(self, drone_id: int, frames: list[bytes]) -> None:
         batch: list[bytes] = []
@@ -355,10 +401,12 @@ class Bridge:
         for link in [*self.links, *self._per_drone.values()]:
             codec = link.codec.stats.as_dict() if link.codec is not None else {}
             out[link.name] = {"in": link.stats.datagrams_in, "out": link.stats.sends,
-                              "send_errors": link.stats.send_errors, **codec}
+                              "send_errors": link.stats.send_errors, "allow_unsigned": link.allow_unsigned,
+                              **{n: getattr(link.stats, n) for n in COMMAND_COUNTERS.values()}, **codec}
         return out
 
 
 def _target_system(msg: MAVLinkMessage) -> int | None:
-    target = getattr(msg, "target_system", None)
+    # MANUAL_CONTROL names its target system ``target``.
+    target = getattr(msg, "target_system", None) if msg.get_type() != "MANUAL_CONTROL" else msg.target
     return int(target) if isinstance(target, int) else None

@@ -19,6 +19,11 @@ its own sysid, its real telemetry and modes; what a ground station sends to a dr
 NAV_WAYPOINT items to it and send MAV_CMD_MISSION_START, and the drones bid for the waypoints; RTL and LAND
 addressed to it go to every drone; fleet events arrive as STATUSTEXT. Default ground-station link:
 udpout://127.0.0.1:14550 (QGroundControl); --gcs replaces it (repeatable).
+
+Ground-station links are signed-only: commands (anything but heartbeats and read-only requests) are forwarded
+only if MAVLink 2 signed with the key of the system they address (--signing-key ID=FILE; the fleet's own sysid
+takes the fleet key). Open a link with --gcs-allow-unsigned URL instead for ground stations that cannot sign
+(MAVSDK 4.1, QGroundControl without signing); telemetry reaches every link either way.
 """
 
 STATUS_DESCRIPTION = """\
@@ -43,9 +48,16 @@ def add_bridge_arguments(p: argparse.ArgumentParser) -> None:
                    help="the mission's scenario: geodetic origin for mission items, waypoint ids in use")
     p.add_argument("--gcs", action="append", default=[], metavar="URL",
                    help="ground-station link: udpout://host:port, udpin://host:port, tcpin://host:port, "
-                        "tcp://host:port (repeatable; replaces the default udpout://127.0.0.1:14550)")
+                        "tcp://host:port (repeatable; replaces the default udpout://127.0.0.1:14550). Signed-only: "
+                        "commands must be signed with the key of the system they address")
+    p.add_argument("--gcs-allow-unsigned", action="append", default=[], metavar="URL",
+                   help="a ground-station link whose commands are forwarded unsigned too, for ground stations that "
+                        "cannot sign (MAVSDK 4.1, QGC without signing); the vehicle's own signing policy still "
+                        "applies (repeatable; also replaces the default link)")
     p.add_argument("--port-per-drone", type=int, default=None, metavar="BASE",
                    help="also serve drone N alone on udpin://127.0.0.1:BASE+N-1 (one system per connection)")
+    p.add_argument("--port-per-drone-allow-unsigned", action="store_true",
+                   help="the --port-per-drone links forward unsigned commands too (as --gcs-allow-unsigned)")
     p.add_argument("--sysid", type=int, default=251, help="the fleet system's MAVLink sysid (default 251)")
     p.add_argument("--compid", type=int, default=1, help="the fleet system's MAVLink compid (default 1)")
     p.add_argument("--tlog", type=Path, metavar="FILE",
@@ -53,8 +65,10 @@ def add_bridge_arguments(p: argparse.ArgumentParser) -> None:
     p.add_argument("--ports-file", type=Path, metavar="FILE", help="write the bound ground-station ports here")
     p.add_argument("--stats-file", type=Path, metavar="FILE", help="write counters here every second and at exit")
     p.add_argument("--signing-key", action="append", default=[], metavar="ID=FILE",
-                   help="sign the fleet system's own commands to drone ID with this key (repeatable); frames "
-                        "from ground stations are always forwarded as they are")
+                   help="the key of system ID (repeatable): the fleet system signs its own commands to drone ID "
+                        "with it, and signed-only links forward commands to ID only if signed with it; "
+                        "ID = the fleet's --sysid (251) gives the fleet key for commands to the fleet itself. "
+                        "Frames from ground stations are forwarded as they are, never re-signed")
     p.add_argument("--quiet", action="store_true", help="do not print fleet events")
 
 
@@ -120,9 +134,13 @@ async def _bridge_main(args: argparse.Namespace, stop: asyncio.Event) -> int:
         if not sep or not head.isdigit():
             raise ValueError(f"--signing-key: expected ID=FILE, got {spec!r}")
         keys[int(head)] = load_key(Path(path))
-    opts = BridgeOptions(args.mission, zenoh_config_of(args), tuple(args.gcs) or (DEFAULT_GCS,),
+    # The implicit QGC link is signed-only like any other: udpout accepts replies from any local process.
+    gcs = tuple(args.gcs) or (() if args.gcs_allow_unsigned else (DEFAULT_GCS,))
+    opts = BridgeOptions(args.mission, zenoh_config_of(args), gcs,
                          args.port_per_drone, args.sysid, args.compid, origin, known, args.tlog, args.ports_file,
-                         print_events=not args.quiet, signing_keys=keys)
+                         print_events=not args.quiet, signing_keys=keys,
+                         gcs_allow_unsigned=tuple(args.gcs_allow_unsigned),
+                         per_drone_allow_unsigned=args.port_per_drone_allow_unsigned)
     bridge = Bridge(opts)
 
     async def write_stats() -> None:
@@ -158,6 +176,9 @@ def add_status_arguments(p: argparse.ArgumentParser) -> None:
     p.add_argument("--wait", type=float, default=2.0, metavar="S",
                    help="with --once: listen this long before printing (default 2 s)")
     p.add_argument("--json", action="store_true", help="with --once: print JSON instead of a table")
+    p.add_argument("--bridge-stats", type=Path, metavar="FILE",
+                   help="a bridge's --stats-file (skybid run: OUT/bridge_stats.json): also show its ground-station "
+                        "command counters (signed, dropped unsigned / bad signature / no key)")
 
 
 def run_status_from_args(args: argparse.Namespace) -> int:

@@ -4,7 +4,9 @@ Every link has a thread-safe `GcsLink.send` (the bridge forwards vehicle traffic
 straight to the sockets, without an event-loop hop: that is most of its latency budget) and hands what a
 ground station sends to ``on_receive(link, data, datagram)`` on the event loop, where the bridge parses and
 routes it. A link with ``only`` set serves one drone (``--port-per-drone``): it carries that system's traffic
-and its ground station's frames go to that drone only.
+and its ground station's frames go to that drone only. A link is *signed-only* unless opened with
+``allow_unsigned``: the bridge then forwards its commands only signed with the addressee's key
+(`bridge.gcsauth`); telemetry goes to every link either way.
 
 * ``udpout://host:port``: send to a fixed address (QGroundControl listens on 14550); replies from anywhere are
   accepted on our ephemeral port.
@@ -44,20 +46,32 @@ class LinkStats:
     sends: int = 0
     bytes_out: int = 0
     send_errors: int = 0
+    # Ground-station commands by verdict (`bridge.gcsauth.Verdict`): forwarded, or dropped and why.
+    cmd_signed: int = 0
+    cmd_unchecked: int = 0
+    cmd_dropped_unsigned: int = 0
+    cmd_dropped_bad_signature: int = 0
+    cmd_dropped_no_key: int = 0
 
 
 class GcsLink:
     """One ground-station endpoint."""
 
-    def __init__(self, endpoint: Endpoint, only: int | None = None) -> None:
+    def __init__(self, endpoint: Endpoint, only: int | None = None, allow_unsigned: bool = False) -> None:
         self.endpoint = endpoint
         self.only = only
+        self.allow_unsigned = allow_unsigned
         self.stats = LinkStats()
         self.codec: MavCodec | None = None  # the bridge's parser of what this ground station sends
 
     @property
     def name(self) -> str:
-        return self.endpoint.url() + (f" (drone {self.only})" if self.only is not None else "")
+        url = self.endpoint.url()
+        bound = getattr(self, "bound", None) or getattr(getattr(self, "parent", None), "bound", None)
+        if self.endpoint.port == 0 and bound:  # two links on port 0 must not share a name (stats are by name)
+            url = f"{url.rsplit(':', 1)[0]}:{bound[1]}"
+        return (url + (f" (drone {self.only})" if self.only is not None else "")
+                + (" (allow unsigned)" if self.allow_unsigned else ""))
 
     @property
     def connected(self) -> bool:
@@ -74,8 +88,8 @@ class GcsLink:
 
 
 class UdpLink(GcsLink):
-    def __init__(self, endpoint: Endpoint, only: int | None = None) -> None:
-        super().__init__(endpoint, only)
+    def __init__(self, endpoint: Endpoint, only: int | None = None, allow_unsigned: bool = False) -> None:
+        super().__init__(endpoint, only, allow_unsigned)
         self.fixed = endpoint.scheme is Scheme.UDP_OUT
         self._peers: dict[tuple[str, int], float] = {}
         if self.fixed:
@@ -163,8 +177,8 @@ class _TcpClient:
 class TcpLink(GcsLink):
     """``tcpin://`` (server, many clients) or ``tcp://`` (client, reconnecting)."""
 
-    def __init__(self, endpoint: Endpoint, only: int | None = None) -> None:
-        super().__init__(endpoint, only)
+    def __init__(self, endpoint: Endpoint, only: int | None = None, allow_unsigned: bool = False) -> None:
+        super().__init__(endpoint, only, allow_unsigned)
         self._clients: list[asyncio.StreamWriter] = []
         self._lock = threading.Lock()
         self._loop: asyncio.AbstractEventLoop | None = None
@@ -251,7 +265,7 @@ class _StreamLink(GcsLink):
     """One TCP client of a `TcpLink`, as the receive side sees it (own framing state in the bridge)."""
 
     def __init__(self, parent: TcpLink, writer: asyncio.StreamWriter) -> None:
-        super().__init__(parent.endpoint, parent.only)
+        super().__init__(parent.endpoint, parent.only, parent.allow_unsigned)
         self.parent = parent
         self.writer = writer
         self.stats = parent.stats
@@ -267,13 +281,13 @@ class _StreamLink(GcsLink):
         self.writer.close()
 
 
-def make_link(url: str, only: int | None = None) -> GcsLink:
+def make_link(url: str, only: int | None = None, allow_unsigned: bool = False) -> GcsLink:
     """A link for a ``--gcs`` URL; EndpointError for schemes a ground station link cannot use."""
     ep = parse_endpoint(url)
     if ep.scheme in (Scheme.UDP_OUT, Scheme.UDP_IN):
         if ep.scheme is Scheme.UDP_OUT and ep.port == 0:
             raise EndpointError(f"bad endpoint {url!r}: udpout needs the ground station's port")
-        return UdpLink(ep, only)
+        return UdpLink(ep, only, allow_unsigned)
     if ep.scheme in (Scheme.TCP, Scheme.TCP_IN):
-        return TcpLink(ep, only)
+        return TcpLink(ep, only, allow_unsigned)
     raise EndpointError(f"bad endpoint {url!r}: a ground station link is udpout://, udpin://, tcpin:// or tcp://")

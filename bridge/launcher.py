@@ -26,8 +26,10 @@ from typing import Any, ClassVar
 from bridge import metrics, plots
 from skybid.portsfile import PORTS_PREFIX
 from skybid.scenario import ControllerKind, MissionKind, Scenario, load_scenario
-from skybid.signing import write_run_keys
+from skybid.signing import write_key, write_run_keys
 from skybid.testing import stop_process
+
+FLEET_SYSID = 251  # the bridge's fleet system (skybid bridge --sysid default)
 
 STARTUP_TIMEOUT_S = 60.0
 
@@ -165,9 +167,17 @@ async def run(req: RunRequest) -> dict[str, Any]:
         # Where the mesh is, for `skybid bridge` / `skybid status` started by hand.
         (out / "mesh.json").write_text(json.dumps({"mission": mission_id, "zenoh_connect": [seed_port]}))
         if scenario.bridge or req.bridge:
+            # The fleet system (sysid 251) gets a key of its own: what ground stations sign commands to it with.
+            fleet_key: dict[int, Path] = {}
+            if req.signing:
+                write_run_keys(out / "keys", [])  # the owner-only folder
+                fleet_key[FLEET_SYSID] = out / "keys" / f"fleet{FLEET_SYSID}.key"
+                fleet_key[FLEET_SYSID].unlink(missing_ok=True)  # a read-only key file of an earlier run
+                write_key(fleet_key[FLEET_SYSID])
             ground = await start_bridge(ref, mission_id, seed_port, out, env,
-                                        [*(a for s, f in keys.items() for a in ("--signing-key", f"{s}={f}")),
-                                         *req.bridge_args])
+                                        [*(a for s, f in {**keys, **fleet_key}.items()
+                                           for a in ("--signing-key", f"{s}={f}")), *req.bridge_args],
+                                        allow_unsigned=not req.signing)
         for k, d in enumerate(scenario.drones):
             ddir = out / f"drone{d.drone_id}"
             ddir.mkdir(exist_ok=True)
@@ -218,10 +228,13 @@ async def run(req: RunRequest) -> dict[str, Any]:
 
 
 async def start_bridge(scenario_ref: str, mission_id: str, seed_port: int, out: Path, env: Mapping[str, str],
-                       extra: Sequence[str] = ()) -> asyncio.subprocess.Process:
+                       extra: Sequence[str] = (), allow_unsigned: bool = False) -> asyncio.subprocess.Process:
     """`skybid bridge` for this run: QGroundControl's udpout 14550 and a udpin on a free port (both written to
-    bridge_ports.json), the fleet-wide recording in fleet.tlog; it dials the mesh like a drone."""
-    gcs = ["--gcs", "udpout://127.0.0.1:14550", "--gcs", "udpin://127.0.0.1:0"] if "--gcs" not in extra else []
+    bridge_ports.json), the fleet-wide recording in fleet.tlog; it dials the mesh like a drone. Its links are
+    signed-only unless the run does not sign (``allow_unsigned``); any ``--gcs*`` link in ``extra`` replaces them."""
+    kind = "--gcs-allow-unsigned" if allow_unsigned else "--gcs"
+    own_links = any(a.split("=", 1)[0] in ("--gcs", "--gcs-allow-unsigned") for a in extra)
+    gcs = [] if own_links else [kind, "udpout://127.0.0.1:14550", kind, "udpin://127.0.0.1:0"]
     with open(out / "bridge.log", "wb") as log:
         return await asyncio.create_subprocess_exec(
             sys.executable, "-m", "bridge.cli", "bridge", "--mission", mission_id, "--scenario", scenario_ref,

@@ -12,6 +12,7 @@ import asyncio
 import json
 import time
 from collections import deque
+from pathlib import Path
 from typing import Any
 
 from bridge.fleetwatch import FleetWatch
@@ -51,6 +52,32 @@ def render(watch: FleetWatch, now_s: float) -> str:
         lines.append(f"{r['drone']:>5} {'yes' if r['alive'] else 'no':>5} {mode:<14} "
                      f"{'yes' if r['armed'] else 'no':>5} {charge:>8} {r['target'] or '-'!s:>6} "
                      f"{len(r['visited']):>7} {pos:<24} {r['link']}")
+    return "\n".join(lines)
+
+
+_COMMAND_COUNTERS = ("cmd_signed", "cmd_unchecked", "cmd_dropped_unsigned", "cmd_dropped_bad_signature",
+                     "cmd_dropped_no_key")
+
+
+def bridge_commands(path: Path | None) -> dict[str, dict[str, Any]] | None:
+    """Per ground-station link: its command counters from a bridge's stats file (None if none/unreadable)."""
+    if path is None:
+        return None
+    try:
+        doc = json.loads(path.read_text())
+        return {name: {k: link[k] for k in ("allow_unsigned", *_COMMAND_COUNTERS) if k in link}
+                for name, link in doc.get("gcs", {}).items()}
+    except (OSError, ValueError, AttributeError, TypeError):
+        return None
+
+
+def render_bridge(links: dict[str, dict[str, Any]]) -> str:
+    lines = ["ground link                         policy         signed  unchecked  unsigned  bad sig  no key"]
+    for name, c in links.items():
+        policy = "allow-unsigned" if c.get("allow_unsigned") else "signed-only"
+        lines.append(f"{name:<35} {policy:<14} {c.get('cmd_signed', 0):>6} {c.get('cmd_unchecked', 0):>10} "
+                     f"{c.get('cmd_dropped_unsigned', 0):>9} {c.get('cmd_dropped_bad_signature', 0):>8} "
+                     f"{c.get('cmd_dropped_no_key', 0):>7}")
     return "\n".join(lines)
 
 
@@ -96,16 +123,20 @@ async def status_main(args: argparse.Namespace, stop: asyncio.Event) -> int:
                 drain()
                 await asyncio.sleep(0.05)
             drain()
+            links = bridge_commands(args.bridge_stats)
             if args.json:
                 print(json.dumps({"epoch": watch.record.epoch if watch.record else None,
                                   "waypoints": sorted(watch.waypoint_ids), "visited": sorted(watch.visited),
-                                  "drones": rows(watch, time.monotonic())}))
+                                  "drones": rows(watch, time.monotonic()),
+                                  **({"bridge_commands": links} if links is not None else {})}))
             else:
-                print(render(watch, time.monotonic()))
+                print(render(watch, time.monotonic()) + ("\n\n" + render_bridge(links) if links else ""))
             return 0
         while not stop.is_set():
             drain()
-            print("\x1b[2J\x1b[H" + render(watch, time.monotonic()), flush=True)
+            links = bridge_commands(args.bridge_stats)
+            print("\x1b[2J\x1b[H" + render(watch, time.monotonic()) + ("\n\n" + render_bridge(links) if links else ""),
+                  flush=True)
             try:
                 async with asyncio.timeout(1.0):
                     await stop.wait()

@@ -45,6 +45,10 @@ waypoints = [{ id = 1, position = [10.0, 0.0, 8.0] }]
 GROUND_WAYPOINTS = [(12.0, 10.0, 8.0), (-8.0, 10.0, 8.0), (0.0, -14.0, 8.0)]
 
 
+#: `skybid run` argument: the bridge's udpin link forwards unsigned commands (pymavlink without a key, MAVSDK).
+UNSIGNED_GCS = "--bridge-arg=--gcs-allow-unsigned=udpin://127.0.0.1:0"
+
+
 async def bridge_port(fleet: FleetHandle, timeout_s: float = 90.0) -> int:
     path = fleet.out_dir / "bridge_ports.json"
     async with asyncio.timeout(timeout_s):
@@ -98,7 +102,8 @@ async def test_gcs_uploads_a_mission_to_the_bridge_and_the_fleet_flies_it(tmp_pa
     scenario = tmp_path / "bridge-mission.toml"
     scenario.write_text(SCENARIO)
     out = tmp_path / "run"
-    async with launch_fleet(str(scenario), out, speed="max") as fleet:
+    # An unsigned pymavlink ground station: its link is opened with --gcs-allow-unsigned.
+    async with launch_fleet(str(scenario), out, speed="max", extra_args=[UNSIGNED_GCS]) as fleet:
         port = await bridge_port(fleet)
         gcs = mavutil.mavlink_connection(f"udpout:127.0.0.1:{port}", source_system=255, source_component=190)
         try:

@@ -17,7 +17,7 @@ from pymavlink import mavutil
 
 from skybid.frames import GeoOrigin
 from skybid.testing import launch_fleet, stop_process
-from tests.integration.test_bridge_mission import FLEET_SYSID, TEXTS, bridge_port, recv, upload
+from tests.integration.test_bridge_mission import FLEET_SYSID, TEXTS, UNSIGNED_GCS, bridge_port, recv, upload
 
 pytestmark = [pytest.mark.integration, pytest.mark.slow, pytest.mark.timeout(300)]
 
@@ -68,7 +68,7 @@ async def test_bridge_killed_and_restarted_mid_mission(tmp_path: Path) -> None:
     out = tmp_path / "run"
     # Real time (the replacement bridge starts on the wall clock); a machine so loaded that a drone misses its
     # setpoint deadline for 1 s makes the vehicle hold, which the drone takes as an operator takeover.
-    async with launch_fleet(str(scenario), out, speed="1") as fleet:
+    async with launch_fleet(str(scenario), out, speed="1", extra_args=[UNSIGNED_GCS]) as fleet:
         port = await bridge_port(fleet)
         gcs = mavutil.mavlink_connection(f"udpout:127.0.0.1:{port}", source_system=255, source_component=190)
         gcs.mav.heartbeat_send(6, 8, 0, 0, 0)
@@ -87,7 +87,7 @@ async def test_bridge_killed_and_restarted_mid_mission(tmp_path: Path) -> None:
         log = open(new_dir / "bridge.log", "wb")  # noqa: SIM115 - closed below
         proc = await asyncio.create_subprocess_exec(
             sys.executable, "-m", "bridge.cli", "bridge", "--mission", mesh["mission"], "--scenario", str(scenario),
-            "--zenoh-connect", str(mesh["zenoh_connect"][0]), "--gcs", "udpin://127.0.0.1:0",
+            "--zenoh-connect", str(mesh["zenoh_connect"][0]), "--gcs-allow-unsigned", "udpin://127.0.0.1:0",
             "--ports-file", str(new_dir / "ports.json"), "--tlog", str(new_dir / "fleet.tlog"),
             stdin=asyncio.subprocess.DEVNULL, stdout=log, stderr=log)
         try:

@@ -19,7 +19,7 @@ from pymavlink import mavutil
 
 from skybid.signing import load_key
 from skybid.testing import launch_fleet
-from tests.integration.test_bridge_mission import bridge_port
+from tests.integration.test_bridge_mission import UNSIGNED_GCS, bridge_port
 
 pytestmark = [pytest.mark.integration, pytest.mark.slow, pytest.mark.timeout(300)]
 
@@ -112,7 +112,7 @@ async def test_operator_rtl_through_the_bridge_makes_the_drone_yield_and_the_fle
 
 async def test_rtl_all_through_the_fleet_system_brings_every_drone_home(tmp_path: Path) -> None:
     out = tmp_path / "run"
-    async with launch_fleet("paper-multi", out, speed="max", extra_args=["--bridge"]) as fleet:
+    async with launch_fleet("paper-multi", out, speed="max", extra_args=["--bridge", UNSIGNED_GCS]) as fleet:
         port = await bridge_port(fleet)
         with mavlink2():  # COMMAND_ACK's target fields are MAVLink 2 extensions
             gcs = mavutil.mavlink_connection(f"udpout:127.0.0.1:{port}", source_system=255, source_component=190)
