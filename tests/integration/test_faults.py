@@ -128,7 +128,7 @@ base = [0.0, 2.0, 0.0]
 [mission]
 takeoff_alt_m = 5.0
 time_limit_s = 200.0  # a stuck run fails within the test's timeout
-waypoints = [{{ id = 1, position = [60.0, -4.0, 5.0] }}, {{ id = 2, position = [60.0, 4.0, 5.0] }}]
+waypoints = [{{ id = 1, position = [100.0, -4.0, 5.0] }}, {{ id = 2, position = [100.0, 4.0, 5.0] }}]
 [[faults.links]]
 drones = [1]
 outages = [{{ start_s = {start}, end_s = {end} }}]
@@ -141,13 +141,13 @@ def _trace(tmp_path: Path, sysid: int) -> list[tuple[float, float, float]]:
                 if int(r["sysid"]) == sysid]
 
 
-@pytest.mark.parametrize(("flavor", "failsafe_after_s"),
-                         [("px4", 1.0), pytest.param("ardupilot", 3.0, marks=pytest.mark.slow)])
-async def test_companion_link_outage_failsafe_then_resume(tmp_path: Path, flavor: str,
-                                                          failsafe_after_s: float) -> None:
+@pytest.mark.parametrize(("flavor", "failsafe_after_s", "start"),
+                         [("px4", 1.0, 16.0), pytest.param("ardupilot", 3.0, 32.0, marks=pytest.mark.slow)])
+async def test_companion_link_outage_failsafe_then_resume(tmp_path: Path, flavor: str, failsafe_after_s: float,
+                                                          start: float) -> None:
     """PX4: COM_OF_LOSS_T (1 s) then Hold (COM_OBL_RC_ACT 0); ArduPilot: GUID_TIMEOUT (3 s) then brake and
     hold in GUIDED. After the outage the onboard module takes the vehicle back and finishes its route."""
-    start, end = 16.0, 24.0
+    end = start + 8.0  # on the 100 m outbound leg (ArduPilot's EKF makes it ready later than PX4)
     result = await fly(tmp_path, LINK_OUTAGE.format(start=start, end=end), flavor=flavor)
     assert result["completed"], result
     assert_each_waypoint_once(result)
