@@ -3,12 +3,13 @@
 from __future__ import annotations
 
 import asyncio
+import contextlib
 import json
 import random
 import socket
 import sys
 import time
-from collections.abc import AsyncIterator
+from collections.abc import AsyncIterator, Callable
 from contextlib import asynccontextmanager
 from pathlib import Path
 from typing import Any
@@ -72,6 +73,20 @@ def fleet_answers(sock: socket.socket, timeout_s: float = 3.0) -> list[Any]:
     return out
 
 
+async def _stats_when(path: Path, ready: Callable[[dict[str, Any]], bool], timeout_s: float = 15.0
+                      ) -> dict[str, Any]:
+    """The bridge's stats file once ``ready`` holds for it (bounded), else the last one read."""
+    deadline = time.monotonic() + timeout_s
+    stats: dict[str, Any] = {}
+    while time.monotonic() < deadline:
+        with contextlib.suppress(OSError, ValueError, KeyError):
+            stats = json.loads(path.read_text())
+            if ready(stats):
+                break
+        await asyncio.sleep(0.1)
+    return stats
+
+
 async def test_malformed_gcs_frames_are_counted_and_dropped(tmp_path: Path) -> None:
     rng = random.Random(7)
     gcs = MavCodec(255, 190)
@@ -82,9 +97,15 @@ async def test_malformed_gcs_frames_are_counted_and_dropped(tmp_path: Path) -> N
             for _ in range(50):
                 for junk in garbage(rng, valid_request(gcs)):
                     sock.sendto(junk, ("127.0.0.1", udp_port))
-            # A valid frame wrapped in garbage still gets through, and the fleet system still answers.
-            sock.sendto(b"\x00junk" + valid_request(gcs) + b"\xfd\x01", ("127.0.0.1", udp_port))
-            assert await asyncio.to_thread(fleet_answers, sock), "no MISSION_COUNT after the fuzz"
+            # A valid frame wrapped in garbage still gets through, and the fleet system still answers. It is
+            # re-sent as a ground station would: the 3 MB burst can overflow the socket and drop a datagram.
+            wrapped = b"\x00junk" + valid_request(gcs) + b"\xfd\x01"
+            answered = False
+            for _ in range(10):
+                sock.sendto(wrapped, ("127.0.0.1", udp_port))
+                if answered := bool(await asyncio.to_thread(fleet_answers, sock, 1.0)):
+                    break
+            assert answered, "no MISSION_COUNT after the fuzz"
         reader, writer = await asyncio.open_connection("127.0.0.1", tcp_port)
         for _ in range(20):
             for junk in garbage(rng, valid_request(gcs)):
@@ -97,8 +118,8 @@ async def test_malformed_gcs_frames_are_counted_and_dropped(tmp_path: Path) -> N
                 counts = [m for m in codec.receive_data(await reader.read(65536)) if m.get_type() == "MISSION_COUNT"]
         writer.close()
         await writer.wait_closed()
-        await asyncio.sleep(1.2)  # the stats file is rewritten every second
-        stats = json.loads(stats_path.read_text())
+        stats = await _stats_when(stats_path, lambda st: all(  # the file is rewritten once a second
+            v["garbage"] > 0 for k, v in st["gcs"].items() if k.startswith(("udpin", "tcpin"))))
     udp = next(v for k, v in stats["gcs"].items() if k.startswith("udpin"))
     assert udp["garbage"] > 1000 and udp["bad_crc"] + udp["bad_header"] >= 50, udp
     assert stats["bridge"]["gcs_frames_in"] >= 1
