@@ -35,7 +35,7 @@ from simvehicle.autopilot import (
     StatusText,
 )
 from simvehicle.faults import LinkFaultInjector
-from simvehicle.mission import Ack, Count, MissionItem, MissionServer, Replaced, RequestItem, SendItem
+from simvehicle.mission import MissionServer, Replaced
 from simvehicle.mission import Output as MissionOutput
 from simvehicle.parameters import ParamError
 from simvehicle.world import SimVehicle, Telemetry
@@ -43,6 +43,7 @@ from skybid import flavors, frames
 from skybid.flavors import Flavor, FlightMode
 from skybid.frames import GeoOrigin
 from skybid.mavcodec import MavCodec, MAVLinkMessage, SigningConfig, raw_frame
+from skybid.missionproto import encode_output, item_from_message
 
 log = logging.getLogger(__name__)
 
@@ -92,8 +93,6 @@ PX4_FORCE_MAGIC, ARDUPILOT_FORCE_MAGIC = 21196, 2989
 _BOOT_TEXT_ARDUPILOT = b"Init Gyro***\n"
 _MAX_HOME_ALT_OFFSET_M = 100_000.0
 
-#: MAV_FRAMEs whose x/y are latitude/longitude (MISSION_ITEM carries them as float degrees).
-_GLOBAL_FRAMES = frozenset({0, 3, 5, 6, 10, 11})
 
 
 @dataclass(slots=True, eq=False)
@@ -548,13 +547,10 @@ class VehicleServer:
         self._mission_out(ch, self.mission.on_count(src, m.count, m.mission_type, now))
 
     def _on_mission_item_int(self, ch: Channel, m: MAVLinkMessage, src: tuple[int, int], now: float) -> None:
-        self._mission_out(ch, self.mission.on_item(src, _item_from(m, m.x, m.y), now, legacy=False))
+        self._mission_out(ch, self.mission.on_item(src, item_from_message(m), now, legacy=False))
 
     def _on_mission_item(self, ch: Channel, m: MAVLinkMessage, src: tuple[int, int], now: float) -> None:
-        global_frame = m.frame in _GLOBAL_FRAMES
-        x = round(m.x * 1e7) if global_frame else round(m.x)
-        y = round(m.y * 1e7) if global_frame else round(m.y)
-        self._mission_out(ch, self.mission.on_item(src, _item_from(m, x, y), now, legacy=True))
+        self._mission_out(ch, self.mission.on_item(src, item_from_message(m), now, legacy=True))
 
     def _on_mission_request_list(self, ch: Channel, m: MAVLinkMessage, src: tuple[int, int], now: float) -> None:
         self._mission_out(ch, self.mission.on_request_list(src, m.mission_type))
@@ -573,28 +569,9 @@ class VehicleServer:
             self._broadcast(self._mission_current_msg(ch))
 
     def _mission_out(self, ch: Channel, outputs: list[MissionOutput]) -> None:
-        mav = ch.codec.mav
         for out in outputs:
-            if isinstance(out, RequestItem):
-                enc = mav.mission_request_encode if out.legacy else mav.mission_request_int_encode
-                self._send(ch, enc(out.target[0], out.target[1], out.seq, out.mission_type))
-            elif isinstance(out, Ack):
-                self._send(ch, mav.mission_ack_encode(out.target[0], out.target[1], int(out.result), out.mission_type))
-            elif isinstance(out, Count):
-                self._send(ch, mav.mission_count_encode(out.target[0], out.target[1], out.count, out.mission_type))
-            elif isinstance(out, SendItem):
-                it = out.item
-                if out.legacy:
-                    global_frame = it.frame in _GLOBAL_FRAMES
-                    x = it.x * 1e-7 if global_frame else float(it.x)
-                    y = it.y * 1e-7 if global_frame else float(it.y)
-                    msg = mav.mission_item_encode(out.target[0], out.target[1], it.seq, it.frame, it.command,
-                                                  it.current, it.autocontinue, it.param1, it.param2, it.param3,
-                                                  it.param4, x, y, it.z, it.mission_type)
-                else:
-                    msg = mav.mission_item_int_encode(out.target[0], out.target[1], it.seq, it.frame, it.command,
-                                                      it.current, it.autocontinue, it.param1, it.param2,
-                                                      it.param3, it.param4, it.x, it.y, it.z, it.mission_type)
+            msg = encode_output(ch.codec.mav, out)
+            if msg is not None:
                 self._send(ch, msg)
             elif isinstance(out, Replaced) and out.mission_type == 0:
                 self.autopilot.replace_mission(list(self.mission.items))
@@ -817,11 +794,6 @@ def _param_id(raw: bytes | str) -> str:
     if isinstance(raw, bytes):
         raw = raw.decode("ascii", errors="replace")
     return raw.rstrip("\x00")
-
-
-def _item_from(m: MAVLinkMessage, x: int, y: int) -> MissionItem:
-    return MissionItem(m.seq, m.frame, m.command, m.current, m.autocontinue, m.param1, m.param2, m.param3,
-                       m.param4, x, y, m.z, m.mission_type)
 
 
 _BUILDERS = {
