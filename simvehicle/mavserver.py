@@ -641,6 +641,12 @@ class VehicleServer:
         if published:
             self.position_published_ms = int(round(now * 1000))
 
+    def keepalive(self, now: float) -> None:
+        """A HEARTBEAT on every channel while the clock is held (lockstep): an autopilot is never silent for
+        seconds of wall time, and a companion's link-loss timer counts wall time too."""
+        for ch in self.channels.values():
+            self._send(ch, self._heartbeat_msg(ch, now))
+
     # -- message builders ----------------------------------------------------------------------------
     def _tel(self) -> Telemetry:
         tel = self.vehicle.telemetry

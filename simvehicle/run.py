@@ -38,6 +38,7 @@ log = logging.getLogger(__name__)
 
 MAX_UDP_PEERS = 16
 FAST_POLL_S = 0.05  # lockstep: wall time to poll UDP answers directly before yielding to the event loop
+KEEPALIVE_S = 0.5  # lockstep: wall seconds between HEARTBEATs to every client while the clock is held
 PACE_WINDOW_S = 1.0  # lockstep: vehicle seconds the world may run ahead of a client it is not waiting for
 RELEASED_GRACE_S = 0.01  # lockstep: wall grace for a partner whose vehicle flies itself (see SimRunner)
 
@@ -316,9 +317,13 @@ class SimRunner:
                 deadline[s.sysid] = start + (self.released_grace_s if self._released[s.sysid] else self.grace_s)
             return deadline[s.sysid]
 
+        next_keepalive = start + KEEPALIVE_S
         while pending and not self._stop.is_set():
-            pending = self._poll_udp(min(deadline_of(s) for s in pending))
+            pending = self._poll_udp(min(next_keepalive, *(deadline_of(s) for s in pending)))
             now = time.monotonic()
+            if now >= next_keepalive:
+                next_keepalive = now + KEEPALIVE_S
+                self._keepalive()
             for s in pending:
                 if deadline_of(s) <= now:
                     self._partner[s.sysid] = False
@@ -332,9 +337,17 @@ class SimRunner:
             if not pending or self._stop.is_set():
                 return
             with contextlib.suppress(TimeoutError):
-                async with asyncio.timeout(max(0.0, min(deadline_of(s) for s in pending) - time.monotonic())):
+                wake = min(next_keepalive, *(deadline_of(s) for s in pending))
+                async with asyncio.timeout(max(0.0, wake - time.monotonic())):
                     await self._answer.wait()
             pending = self._waiting_on()
+
+    def _keepalive(self) -> None:
+        """The clock is held for a slow partner: tell every client the vehicles are alive (see KEEPALIVE_S)."""
+        now = self.world.t_s
+        for s in self.servers:
+            s.keepalive(now)
+        self._flush_all()
 
     def _lagging(self) -> list[VehicleServer]:
         t = self.world.t_s
@@ -345,10 +358,14 @@ class SimRunner:
         if not lagging:
             return
         deadline = time.monotonic() + self.grace_s
+        next_keepalive = time.monotonic() + KEEPALIVE_S
         while lagging and not self._stop.is_set():
-            lagging = self._poll_udp(deadline, self._lagging)
+            lagging = self._poll_udp(min(deadline, next_keepalive), self._lagging)
             if not lagging:
                 return
+            if time.monotonic() >= next_keepalive:
+                next_keepalive = time.monotonic() + KEEPALIVE_S
+                self._keepalive()
             if time.monotonic() >= deadline:
                 for s in lagging:  # silent for a whole grace: gone, until it answers again
                     self._paced[s.sysid] = False

@@ -85,8 +85,20 @@ async def test_a_partner_that_just_goes_quiet_still_holds_the_clock() -> None:
         async with UdpClient(world.vehicles[0].host_port, 1, 191) as c:
             c.send(c.mav.command_long_encode(1, 1, SET_INTERVAL, 0, LOCAL_POSITION_NED, 10_000, 0, 0, 0, 0, 0))
             last = await asyncio.wait_for(_answer_until(c, 2000), 20)
+            heartbeats, newest = 0, last
+
+            async def listen() -> None:
+                nonlocal heartbeats, newest
+                async for m in c.messages():
+                    if m.get_type() == "HEARTBEAT":
+                        heartbeats += 1
+                    elif m.get_type() == "LOCAL_POSITION_NED":
+                        newest = max(newest, int(m.time_boot_ms))
+
             with pytest.raises(TimeoutError):
-                await asyncio.wait_for(_clock_runs_past(c, last + 50), 2)
+                await asyncio.wait_for(listen(), 2)
+            assert newest <= last + 10, (last, newest)  # the clock is held ...
+            assert heartbeats >= 2, heartbeats  # ... but the vehicle still says it is alive (every 0.5 s wall)
 
 
 async def test_a_released_companion_still_paces_the_world() -> None:
