@@ -325,6 +325,12 @@ class Autopilot:
         # ArduCopter GUIDED: on the ground it idles until a take-off command, which then flies itself.
         return self.in_air and not (self._guided_takeoff_done and self.latest_setpoint is None)
 
+    @property
+    def flying_own_takeoff(self) -> bool:
+        """An ArduPilot GUIDED take-off in progress: the companion must stay quiet (a setpoint cancels it)."""
+        return (self.flavor is Flavor.ARDUPILOT and self.armed and self.mode is FlightMode.OFFBOARD
+                and self._guided_takeoff_done and self.latest_setpoint is None)
+
     def land(self, now: float) -> MavResult:
         if not self.armed and not self.in_air:
             self._set_mode(FlightMode.LAND, now)

@@ -153,13 +153,13 @@ class SimRunner:
         self.endpoints: list[dict[str, object]] = []
         self._answer = asyncio.Event()
         self._partner: dict[int, bool] = {s.sysid: False for s in servers}
-        # A partner whose vehicle flies itself (armed, but not following setpoints: take-off, landing, RTL, hold,
-        # a mission) usually does not answer; waiting the full grace for it would stall the clock once per
-        # take-off or landing, and an ArduPilot GUIDED take-off (the companion must stay quiet) would stall
-        # until the companion's link-loss timeout. Such partners get the short grace. On the ground (disarmed)
-        # and under companion control the full grace holds: there a drone may hold its answer on purpose
-        # while the fleet agrees an epoch.
-        self._released: dict[int, bool] = {s.sysid: False for s in servers}
+        # A partner whose vehicle left companion control since its last answer (a LAND, RTL or HOLD command, a
+        # failsafe) usually stops answering, and a companion must stay quiet during an ArduPilot GUIDED
+        # take-off: waiting the full grace would stall the clock once per landing or take-off. Such partners
+        # get the short grace. Everywhere else the full grace holds: on the ground a drone may hold its answer
+        # on purpose while the fleet agrees an epoch, and a PX4 take-off and the switch to OFFBOARD stay in
+        # lockstep (the companion streams setpoints through them).
+        self._following_at_answer: dict[int, bool] = {s.sysid: False for s in servers}
         # Pacing: a world that does not wait for a released partner must still not run away from it (a
         # starved companion would overflow its socket buffer and lose the HEARTBEATs it needs): it stays at
         # most PACE_WINDOW_S of vehicle time ahead of the last datagram it heard from a partner's client (the
@@ -250,6 +250,7 @@ class SimRunner:
 
     def on_answer(self, server: VehicleServer) -> None:
         self._partner[server.sysid] = True
+        self._following_at_answer[server.sysid] = server.autopilot.following_setpoints
         self._paced[server.sysid] = True
         server.client_said_goodbye = False
         self._answer.set()
@@ -271,11 +272,6 @@ class SimRunner:
             ep.flush()
         for link in self.tcp_links:
             link.flush()
-
-    def _track_control(self) -> None:
-        for s in self.servers:
-            ap = s.autopilot
-            self._released[s.sysid] = ap.armed and not ap.following_setpoints
 
     def _waiting_on(self) -> list[VehicleServer]:
         return [s for s in self.servers
@@ -310,12 +306,13 @@ class SimRunner:
             return
         self.stats.lockstep_waits += 1
         start = time.monotonic()
-        deadline: dict[int, float] = {}
 
         def deadline_of(s: VehicleServer) -> float:
-            if s.sysid not in deadline:
-                deadline[s.sysid] = start + (self.released_grace_s if self._released[s.sysid] else self.grace_s)
-            return deadline[s.sysid]
+            # Re-evaluated while waiting: a LAND or RTL that arrives during the wait releases the vehicle now.
+            ap = s.autopilot
+            left_control = self._following_at_answer[s.sysid] and ap.armed and not ap.following_setpoints
+            released = left_control or ap.flying_own_takeoff
+            return start + (self.released_grace_s if released else self.grace_s)
 
         next_keepalive = start + KEEPALIVE_S
         while pending and not self._stop.is_set():
@@ -414,7 +411,6 @@ class SimRunner:
                 s.tick(now)
             self._flush_all()
             if self.speed is None:
-                self._track_control()
                 await self._await_answers()
                 await self._await_pace()
                 if self.stats.ticks % 20 == 0:

@@ -142,12 +142,14 @@ def _trace(tmp_path: Path, sysid: int) -> list[tuple[float, float, float]]:
 
 
 @pytest.mark.parametrize(("flavor", "failsafe_after_s", "start"),
-                         [("px4", 1.0, 16.0), pytest.param("ardupilot", 3.0, 32.0, marks=pytest.mark.slow)])
+                         [("px4", 1.0, 22.0), pytest.param("ardupilot", 3.0, 32.0, marks=pytest.mark.slow)])
 async def test_companion_link_outage_failsafe_then_resume(tmp_path: Path, flavor: str, failsafe_after_s: float,
                                                           start: float) -> None:
     """PX4: COM_OF_LOSS_T (1 s) then Hold (COM_OBL_RC_ACT 0); ArduPilot: GUID_TIMEOUT (3 s) then brake and
     hold in GUIDED. After the outage the onboard module takes the vehicle back and finishes its route."""
-    end = start + 8.0  # on the 100 m outbound leg (ArduPilot's EKF makes it ready later than PX4)
+    # On the 100 m outbound leg, with a few seconds of margin after the take-off: when the drone is ready
+    # depends on the pre-arm checks, and the world does not wait for a companion that is not streaming yet.
+    end = start + 8.0
     result = await fly(tmp_path, LINK_OUTAGE.format(start=start, end=end), flavor=flavor)
     assert result["completed"], result
     assert_each_waypoint_once(result)
