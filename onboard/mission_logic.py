@@ -10,6 +10,7 @@ drone has just visited, and whether to release tasks, land, rejoin or stop.
 Phases::
 
     PREFLIGHT --takeoff--> FLYING --route done or battery flag--> RETURNING --above base--> LANDING
+    RETURNING (route done) --new waypoints agreed--> FLYING
     LANDING --landed--> CHARGING --charged and recharge time over--> PREFLIGHT (rejoin) ... or FINISHED
 
 The battery flag (control.md §6.4, `onboard.energy.should_return`) fires when the charge above the reserve
@@ -108,6 +109,11 @@ class WaypointMission:
         if self.phase is Phase.FLYING:
             return self._flying(t_s, pos_enu_m, charge_ah, fleet_visited, done_fleet)
         if self.phase is Phase.RETURNING:
+            if self.returns and self.returns[-1][2] is ReturnReason.DONE and self._remaining(fleet_visited):
+                # Heading home idle, and a new epoch gave us waypoints (released by a drone returning for
+                # charge): turn back now rather than land first. The battery flag of `_flying` still applies.
+                self.phase = Phase.FLYING
+                return self._flying(t_s, pos_enu_m, charge_ah, fleet_visited, done_fleet)
             home = self.home_enu_m
             if math.hypot(pos_enu_m[0] - home[0], pos_enu_m[1] - home[1]) < 0.5 and abs(pos_enu_m[2] - home[2]) < 1.0:
                 self.phase = Phase.LANDING

@@ -9,7 +9,7 @@ from pathlib import Path
 import pytest
 
 from bridge.launcher import RunRequest, run
-from skybid.scenario import ControllerKind, load_scenario
+from skybid.scenario import SCENARIO_DIR, ControllerKind, load_scenario
 
 pytestmark = [pytest.mark.integration, pytest.mark.timeout(400)]
 
@@ -42,18 +42,37 @@ async def test_paper_battery_returns_rebids_and_recharges(tmp_path: Path) -> Non
     result = await run(RunRequest("paper-battery", ControllerKind.CLBF, out_dir=tmp_path, quiet=True))
     _check_safe_and_complete(result, "paper-battery")
     drones = {d["id"]: d for d in result["drones"]}
-    # The battery flag fired mid-route for drone 1; its released waypoint was taken by drone 2 after recharging.
+    # The battery flag fired mid-route for drone 1; drone 2, heading home with its route done, took the
+    # released waypoint at once: it turned back and visited it before it first landed (no recharge first).
     assert drones[1]["returns_to_base"] >= 1
     assert 5 not in drones[1]["visited"] and 5 in drones[2]["visited"]
+    events2 = [json.loads(line) for line in (tmp_path / "drone2" / "events.jsonl").read_text().splitlines()]
+    visited_5 = next(e["t_s"] for e in events2 if e["event"] == "visited" and e["waypoint"] == 5)
+    assert visited_5 < next(e["t_s"] for e in events2 if e["event"] == "landed")
     reserve = load_scenario("paper-battery").drone(1).battery_reserve_frac
     assert drones[1]["min_soc"] >= reserve * 0.9  # returned with (about) the reserve left, never empty
-    assert result["consensus"]["epochs"] >= 3
+    assert result["consensus"]["epochs"] >= 2  # the start, drone 1's release
+
+
+async def test_identical_packs_the_released_waypoint_waits_for_a_recharged_drone(tmp_path: Path) -> None:
+    """Both drones on drone 1's 0.15 Ah pack run low together: drone 2 cannot take the released waypoint on
+    the way home, so whoever recharges first flies it; the drone that left the bidding recharges and rejoins."""
+    text = SCENARIO_DIR.joinpath("paper-battery.toml").read_text()
+    identical = tmp_path / "paper-battery-identical.toml"
+    identical.write_text(text.replace("battery_capacity_ah = 0.20", "battery_capacity_ah = 0.15"))
+    assert [d.battery_capacity_ah for d in load_scenario(identical).drones] == [0.15, 0.15]
+    out = tmp_path / "run"
+    result = await run(RunRequest(str(identical), ControllerKind.CLBF, out_dir=out, quiet=True))
+    _check_safe_and_complete(result, "paper-battery")
+    drones = {d["id"]: d for d in result["drones"]}
+    assert drones[1]["returns_to_base"] >= 1 and 5 not in drones[1]["visited"]
+    assert result["consensus"]["epochs"] >= 3  # start, release, rejoin
     # Deciding epochs takes no vehicle time: the recharge lasts what the pad and the recharge time need
     # (it once skipped 13 s while the leaving drone waited for an epoch it was not part of).
-    events = [json.loads(line) for line in (tmp_path / "drone1" / "events.jsonl").read_text().splitlines()]
+    events = [json.loads(line) for line in (out / "drone1" / "events.jsonl").read_text().splitlines()]
     charging = next(e["t_s"] for e in events if e["event"] == "charging")
     rejoin = next(e["t_s"] for e in events if e["event"] == "rejoin")
-    mission = load_scenario("paper-battery").mission
+    mission = load_scenario(identical).mission
     assert rejoin - charging <= mission.recharge_time_s + 1.5, (charging, rejoin)
 
 
@@ -62,3 +81,8 @@ async def test_paper_battery_without_rebid_keeps_tasks(tmp_path: Path) -> None:
     _check_safe_and_complete(result, "paper-battery")
     drones = {d["id"]: d for d in result["drones"]}
     assert drones[1]["returns_to_base"] >= 1 and 5 in drones[1]["visited"]
+    events = [json.loads(line) for line in (tmp_path / "drone1" / "events.jsonl").read_text().splitlines()]
+    charging = next(e["t_s"] for e in events if e["event"] == "charging")
+    rejoin = next(e["t_s"] for e in events if e["event"] == "rejoin")
+    mission = load_scenario("paper-battery").mission
+    assert rejoin - charging <= mission.recharge_time_s + 1.5, (charging, rejoin)

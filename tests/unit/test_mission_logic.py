@@ -19,10 +19,10 @@ def mission(*, rebid: bool = True, has_charger: bool = True) -> WaypointMission:
     return m
 
 
-def land(m: WaypointMission, t_s: float, charge_ah: float) -> None:
-    step = m.step(t_s, m.home_enu_m, charge_ah, set(), landed=False, all_waypoint_ids=ALL)
+def land(m: WaypointMission, t_s: float, charge_ah: float, fleet_visited: frozenset[int] = frozenset()) -> None:
+    step = m.step(t_s, m.home_enu_m, charge_ah, set(fleet_visited), landed=False, all_waypoint_ids=ALL)
     assert step.land and m.phase is Phase.LANDING
-    m.step(t_s, BASE, charge_ah, set(), landed=True, all_waypoint_ids=ALL)
+    m.step(t_s, BASE, charge_ah, set(fleet_visited), landed=True, all_waypoint_ids=ALL)
     assert m.phase is Phase.CHARGING
 
 
@@ -35,6 +35,27 @@ def test_visits_in_order_then_returns_when_the_route_is_done() -> None:
     done = m.step(3.0, (30.0, 0.3, 10.0), 1.0, {2}, landed=False, all_waypoint_ids=ALL)
     assert done.visited == (3,) and done.return_reason is ReturnReason.DONE
     assert done.route_enu_m == (m.home_enu_m,) and m.visited == [1, 3]
+
+
+def test_heading_home_idle_it_turns_back_for_waypoints_a_new_epoch_gives_it() -> None:
+    m = mission()
+    m.step(0.0, (30.0, 0.0, 10.0), 1.0, {1, 2}, landed=False, all_waypoint_ids=ALL)
+    assert m.phase is Phase.RETURNING
+    m.add_waypoints({4: (5.0, 5.0, 10.0)})
+    m.assign((4,))  # released by a drone returning for charge
+    step = m.step(1.0, (25.0, 0.0, 10.0), 1.0, {1, 2}, landed=False, all_waypoint_ids=ALL | {4})
+    assert m.phase is Phase.FLYING and step.route_ids == (4,) and not step.land
+    # Visiting it ends the route again: home.
+    done = m.step(9.0, (5.0, 5.2, 10.0), 1.0, {1, 2}, landed=False, all_waypoint_ids=ALL | {4})
+    assert done.visited == (4,) and done.return_reason is ReturnReason.DONE and m.phase is Phase.RETURNING
+
+
+def test_heading_home_for_charge_it_does_not_turn_back() -> None:
+    m = mission()
+    m.step(0.0, (10.0, 0.0, 10.0), 0.11, set(), landed=False, all_waypoint_ids=ALL)
+    m.assign((2, 3))  # an epoch decided before the release still lists them
+    step = m.step(1.0, (8.0, 0.0, 10.0), 0.11, set(), landed=False, all_waypoint_ids=ALL)
+    assert m.phase is Phase.RETURNING and step.route_enu_m == (m.home_enu_m,)
 
 
 def test_a_low_battery_releases_the_rest_when_rebidding() -> None:
@@ -75,7 +96,7 @@ def test_rejoin_waits_for_a_full_battery_and_the_recharge_time() -> None:
 def test_without_a_charging_pad_it_rejoins_with_what_is_left() -> None:
     m = mission(has_charger=False)
     m.step(0.0, (10.0, 0.0, 10.0), 0.5, {2, 3}, landed=False, all_waypoint_ids=ALL | {4})
-    land(m, 10.0, 0.5)
+    land(m, 10.0, 0.5, frozenset({2, 3}))
     assert not m.step(12.0, BASE, 0.5, set(), landed=True, all_waypoint_ids=ALL | {4}).rejoin
     assert m.step(15.0, BASE, 0.5, set(), landed=True, all_waypoint_ids=ALL | {4}).rejoin
 
