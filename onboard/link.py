@@ -309,7 +309,7 @@ class VehicleLink:
         self._subscribers: list[asyncio.Queue[LinkEvent | None]] = []
         self._closed: LinkClosedError | None = None
         self._tasks: list[asyncio.Task[None]] = []
-        self._tap: Callable[[bytes], None] | None = None  # onboard.mavtap: every received frame, raw
+        self._tap: Callable[[list[bytes]], None] | None = None  # onboard.mavtap: received frames, raw
 
     # -- state ---------------------------------------------------------------------------------------------
     @property
@@ -458,15 +458,20 @@ class VehicleLink:
 
     def _feed_tapped(self, data: bytes, datagram: bool) -> None:
         # The core's own receive path, with every valid frame also handed to the tap exactly as received.
+        # The frames go to the tap before the core handles them: the ground sees them without waiting for
+        # the flight loop's work on this datagram.
         core, tap, now = self.core, self._tap, time.monotonic()
         assert tap is not None
-        for msg in core.codec.receive_datagram(data) if datagram else core.codec.receive_data(data):
-            tap(raw_frame(msg))
+        msgs = core.codec.receive_datagram(data) if datagram else core.codec.receive_data(data)
+        if msgs:
+            tap([raw_frame(msg) for msg in msgs])
+        for msg in msgs:
             core.handle_message(msg, now)
         core.tick(now)
 
-    def set_tap(self, tap: Callable[[bytes], None] | None) -> None:
-        """Hand every frame received from the vehicle, unchanged, to ``tap`` (None: stop)."""
+    def set_tap(self, tap: Callable[[list[bytes]], None] | None) -> None:
+        """Hand the frames of every datagram (or stream read) received from the vehicle, unchanged, to ``tap``
+        (None: stop)."""
         self._tap = tap
 
     def send_raw(self, frames: list[bytes]) -> None:

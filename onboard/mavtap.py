@@ -4,9 +4,10 @@ Theory of operation
 -------------------
 * **Up.** Every valid frame the link receives from the autopilot is published on
   ``skybid/<mission>/<drone>/@mav/up`` byte for byte (signed frames keep their signature: the tap never
-  re-encodes). Frames that arrive in one event-loop iteration are concatenated into one sample (at most
-  :data:`MAX_BATCH_BYTES`), flushed with ``call_soon`` so the flush runs before the application's coroutine
-  answers the sample: batching costs no extra loop iteration.
+  re-encodes). The frames of one datagram (or stream read) are concatenated into one sample (at most
+  :data:`MAX_BATCH_BYTES`) and published at once, before the link's core handles them: the ground does not
+  wait for the flight loop. (Batching across the datagrams of one loop iteration, flushed with
+  ``call_soon``, cost 0.1-0.3 ms of latency; zenoh batches small samples on the wire anyway.)
 * **Cheap without a bridge.** A matching listener tells the tap whether anyone subscribes to its ``up`` key;
   while nobody does the link keeps its usual receive path and the tap costs nothing per frame.
 * **Down.** Frames published on ``skybid/<mission>/<drone>/@mav/down`` (the bridge routes a ground station's
@@ -53,9 +54,6 @@ class MavTap:
         self.link = link
         self.stats = TapStats()
         self._loop = asyncio.get_running_loop()
-        self._pending: list[bytes] = []
-        self._pending_bytes = 0
-        self._flush_scheduled = False
         # DROP: a congested mesh loses telemetry, it never blocks the flight loop. Not express: an express
         # sample takes a whole slot of zenoh's small transmit queue, and bursts from many drones then drop.
         self._pub = session.declare_publisher(bus.mav_key(mission, drone_id, MavTopic.UP),
@@ -63,7 +61,7 @@ class MavTap:
         self._listener = self._pub.declare_matching_listener(self._on_matching)
         self._sub = session.declare_subscriber(bus.mav_key(mission, drone_id, MavTopic.DOWN), self._on_down)
         if self._pub.matching_status.matching:  # type: ignore[attr-defined]  # the stub says bool
-            link.set_tap(self._on_frame)
+            link.set_tap(self._on_frames)
 
     # -- up ----------------------------------------------------------------------------------------------
     def _on_matching(self, status: zenoh.MatchingStatus) -> None:  # zenoh thread
@@ -71,31 +69,21 @@ class MavTap:
             self._loop.call_soon_threadsafe(self._set_active, bool(status.matching))
 
     def _set_active(self, active: bool) -> None:
-        self.link.set_tap(self._on_frame if active else None)
-        if not active:
-            self._pending.clear()
-            self._pending_bytes = 0
+        self.link.set_tap(self._on_frames if active else None)
 
-    def _on_frame(self, frame: bytes) -> None:  # loop thread, from the link's receive path
-        if self._pending_bytes + len(frame) > MAX_BATCH_BYTES:
-            self._flush()
-        self._pending.append(frame)
-        self._pending_bytes += len(frame)
-        self.stats.frames_up += 1
-        if not self._flush_scheduled:
-            self._flush_scheduled = True
-            self._loop.call_soon(self._flush_soon)
+    def _on_frames(self, frames: list[bytes]) -> None:  # loop thread, from the link's receive path
+        self.stats.frames_up += len(frames)
+        batch: list[bytes] = []
+        size = 0
+        for frame in frames:
+            if batch and size + len(frame) > MAX_BATCH_BYTES:
+                self._put(b"".join(batch))
+                batch, size = [], 0
+            batch.append(frame)
+            size += len(frame)
+        self._put(b"".join(batch))
 
-    def _flush_soon(self) -> None:
-        self._flush_scheduled = False
-        self._flush()
-
-    def _flush(self) -> None:
-        if not self._pending:
-            return
-        payload = b"".join(self._pending)
-        self._pending.clear()
-        self._pending_bytes = 0
+    def _put(self, payload: bytes) -> None:
         try:
             self._pub.put(payload)
         except zenoh.ZError as exc:
@@ -120,7 +108,6 @@ class MavTap:
         self.stats.bytes_down += len(data)
 
     def close(self) -> None:
-        self._flush()
         self.link.set_tap(None)
         for entity in (self._sub, self._listener, self._pub):
             with contextlib.suppress(zenoh.ZError):
