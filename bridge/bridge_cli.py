@@ -70,6 +70,9 @@ def add_bridge_arguments(p: argparse.ArgumentParser) -> None:
                         "ID = the fleet's --sysid (251) gives the fleet key for commands to the fleet itself. "
                         "Frames from ground stations are forwarded as they are, never re-signed")
     p.add_argument("--quiet", action="store_true", help="do not print fleet events")
+    p.add_argument("--inject-faults", action="store_true",
+                   help="apply the scenario's [faults.bridge]: SIGKILL this bridge at that vehicle time "
+                        "(skybid run passes it; docs/scenarios.md)")
 
 
 def zenoh_config_of(args: argparse.Namespace) -> Any:
@@ -149,15 +152,35 @@ async def _bridge_main(args: argparse.Namespace, stop: asyncio.Event) -> int:
             await asyncio.sleep(1.0)
 
     stats_task = asyncio.create_task(write_stats()) if args.stats_file else None
+    kill_task = _start_fault(args, bridge)
     try:
         await bridge.run(stop)
     finally:
+        if kill_task is not None:
+            kill_task.cancel()
         if stats_task is not None:
             stats_task.cancel()
             with contextlib.suppress(asyncio.CancelledError):
                 await stats_task
             _write_stats(args.stats_file, bridge)
     return 0
+
+
+def _start_fault(args: argparse.Namespace, bridge: Any) -> asyncio.Task[None] | None:
+    """The scenario's bridge crash: SIGKILL at the fleet's vehicle time (the drones' poses carry it)."""
+    from onboard.faults import kill_at
+    from skybid.scenario import load_scenario
+
+    if not (args.inject_faults and args.scenario):
+        return None
+    fault = load_scenario(args.scenario).faults.bridge
+    if fault is None:
+        return None
+
+    def announce(t_s: float) -> None:
+        print(f"bridge event=fault_kill t={t_s:.3f} at_s={fault.kill_at_s:g}", flush=True)
+
+    return asyncio.create_task(kill_at(lambda: bridge.watch.vehicle_time_s, fault.kill_at_s, announce))
 
 
 def _write_stats(path: Path | None, bridge: Any) -> None:

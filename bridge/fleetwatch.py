@@ -61,6 +61,7 @@ class FleetWatch:
     _agreed_epochs: set[int] = field(default_factory=set)
     _hashes: dict[int, dict[int, str]] = field(default_factory=dict)  # epoch -> drone -> hash
     _complete_for: frozenset[int] = frozenset()
+    vehicle_time_s: float | None = None  # the latest vehicle time any drone's pose carried (the fleet's clock)
 
     def drone(self, drone_id: int) -> DroneView:
         view = self.drones.get(drone_id)
@@ -105,6 +106,9 @@ class FleetWatch:
             return self._progress(msg)
         if isinstance(msg, Pose):
             self.drone(msg.drone_id).pos_enu_m = msg.pos_enu_m
+            t_s = msg.time_boot_ms / 1000.0
+            if self.vehicle_time_s is None or t_s > self.vehicle_time_s:
+                self.vehicle_time_s = t_s
             return []
         if isinstance(msg, EpochRecord):
             return self._record(msg)

@@ -12,13 +12,15 @@ import asyncio
 import contextlib
 import csv
 import datetime
+import functools
 import json
 import math
 import os
+import signal
 import socket
 import sys
 import time
-from collections.abc import Callable, Collection, Mapping, Sequence
+from collections.abc import Awaitable, Callable, Collection, Mapping, Sequence
 from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any, ClassVar
@@ -89,6 +91,7 @@ class Progress:
 
 
 LOCKSTEP_GRACE_S = 3.0  # > onboard.fleet_app.AGREE_HOLD_S (2 s)
+LOCKSTEP_FLEET_TIMEOUT_S = 900.0  # wall seconds a lockstep drone waits for the mesh and epoch 0 (default 60 s)
 
 
 def free_tcp_port() -> int:
@@ -140,6 +143,8 @@ async def run(req: RunRequest) -> dict[str, Any]:
     onboards: dict[int, asyncio.subprocess.Process] = {}
     pumps: list[asyncio.Task[None]] = []
     ground: asyncio.subprocess.Process | None = None
+    bridges: list[asyncio.subprocess.Process] = []  # the run's bridge, and the one restarted after a crash
+    supervisor: asyncio.Task[None] | None = None
     keys = write_run_keys(out / "keys", simulated) if req.signing and simulated else {}
     sim_signing = [a for s, f in keys.items() for a in ("--signing-key", f"{s}={f}")]
     fault_args = ["--inject-faults"] if scenario.faults.active else []
@@ -166,7 +171,8 @@ async def run(req: RunRequest) -> dict[str, Any]:
         mission_id = f"{scenario.name}-{os.getpid()}"[:64]
         # Where the mesh is, for `skybid bridge` / `skybid status` started by hand.
         (out / "mesh.json").write_text(json.dumps({"mission": mission_id, "zenoh_connect": [seed_port]}))
-        if scenario.bridge or req.bridge:
+        bridge_fault = scenario.faults.bridge
+        if scenario.bridge or req.bridge or bridge_fault is not None:
             # The fleet system (sysid 251) gets a key of its own: what ground stations sign commands to it with.
             fleet_key: dict[int, Path] = {}
             if req.signing:
@@ -174,10 +180,16 @@ async def run(req: RunRequest) -> dict[str, Any]:
                 fleet_key[FLEET_SYSID] = out / "keys" / f"fleet{FLEET_SYSID}.key"
                 fleet_key[FLEET_SYSID].unlink(missing_ok=True)  # a read-only key file of an earlier run
                 write_key(fleet_key[FLEET_SYSID])
+            bridge_args = [*(a for s, f in {**keys, **fleet_key}.items() for a in ("--signing-key", f"{s}={f}")),
+                           *req.bridge_args]
             ground = await start_bridge(ref, mission_id, seed_port, out, env,
-                                        [*(a for s, f in {**keys, **fleet_key}.items()
-                                           for a in ("--signing-key", f"{s}={f}")), *req.bridge_args],
+                                        [*bridge_args, *(["--inject-faults"] if bridge_fault else [])],
                                         allow_unsigned=not req.signing)
+            bridges.append(ground)
+            if bridge_fault is not None and bridge_fault.restart:
+                supervisor = asyncio.create_task(_supervise_bridge(ground, functools.partial(
+                    start_bridge, ref, mission_id, seed_port, out, env, bridge_args,
+                    allow_unsigned=not req.signing, instance=2), bridges))
         for k, d in enumerate(scenario.drones):
             ddir = out / f"drone{d.drone_id}"
             ddir.mkdir(exist_ok=True)
@@ -187,6 +199,10 @@ async def run(req: RunRequest) -> dict[str, Any]:
             # Zenoh peer mode on loopback: the first drone listens on a known port, the others dial it and
             # gossip finds the rest (explicit endpoints, multicast off: parallel runs never meet).
             args += ["--zenoh-listen", str(seed_port)] if k == 0 else ["--zenoh-connect", str(seed_port)]
+            if req.speed == "max":
+                # Lockstep holds the vehicles' clock while the fleet agrees, so waiting costs no mission time;
+                # a 20-drone epoch 0 takes minutes of wall time on 2 cores (docs/benchmarks.md, "Scale").
+                args += ["--fleet-timeout-s", str(LOCKSTEP_FLEET_TIMEOUT_S)]
             if not req.bypass:
                 args.append("--no-bypass")
             if not req.rebid:
@@ -217,8 +233,12 @@ async def run(req: RunRequest) -> dict[str, Any]:
     finally:
         for proc in onboards.values():
             await stop_process(proc)
-        if ground is not None:
-            await stop_process(ground)
+        if supervisor is not None:
+            supervisor.cancel()
+            with contextlib.suppress(asyncio.CancelledError):
+                await supervisor
+        for bridge in bridges:
+            await stop_process(bridge)
         if sim is not None:
             await stop_process(sim)
     wall_s = time.monotonic() - wall0
@@ -228,19 +248,31 @@ async def run(req: RunRequest) -> dict[str, Any]:
 
 
 async def start_bridge(scenario_ref: str, mission_id: str, seed_port: int, out: Path, env: Mapping[str, str],
-                       extra: Sequence[str] = (), allow_unsigned: bool = False) -> asyncio.subprocess.Process:
+                       extra: Sequence[str] = (), allow_unsigned: bool = False,
+                       instance: int = 1) -> asyncio.subprocess.Process:
     """`skybid bridge` for this run: QGroundControl's udpout 14550 and a udpin on a free port (both written to
     bridge_ports.json), the fleet-wide recording in fleet.tlog; it dials the mesh like a drone. Its links are
-    signed-only unless the run does not sign (``allow_unsigned``); any ``--gcs*`` link in ``extra`` replaces them."""
+    signed-only unless the run does not sign (``allow_unsigned``); any ``--gcs*`` link in ``extra`` replaces them.
+    A bridge restarted after a crash (``instance`` 2, 3, ...) writes its own files (bridge-2.log, fleet-2.tlog,
+    ...): the crashed one's recording is kept."""
     kind = "--gcs-allow-unsigned" if allow_unsigned else "--gcs"
     own_links = any(a.split("=", 1)[0] in ("--gcs", "--gcs-allow-unsigned") for a in extra)
     gcs = [] if own_links else [kind, "udpout://127.0.0.1:14550", kind, "udpin://127.0.0.1:0"]
-    with open(out / "bridge.log", "wb") as log:
+    n = "" if instance == 1 else f"-{instance}"
+    with open(out / f"bridge{n}.log", "wb") as log:
         return await asyncio.create_subprocess_exec(
             sys.executable, "-m", "bridge.cli", "bridge", "--mission", mission_id, "--scenario", scenario_ref,
-            "--zenoh-connect", str(seed_port), *gcs, "--ports-file", str(out / "bridge_ports.json"),
-            "--stats-file", str(out / "bridge_stats.json"), "--tlog", str(out / "fleet.tlog"), *extra,
+            "--zenoh-connect", str(seed_port), *gcs, "--ports-file", str(out / f"bridge{n}_ports.json"),
+            "--stats-file", str(out / f"bridge{n}_stats.json"), "--tlog", str(out / f"fleet{n}.tlog"), *extra,
             stdin=asyncio.subprocess.DEVNULL, stdout=log, stderr=log, env=dict(env))
+
+
+async def _supervise_bridge(first: asyncio.subprocess.Process, restart: Callable[[], Awaitable[
+        asyncio.subprocess.Process]], bridges: list[asyncio.subprocess.Process]) -> None:
+    """The scenario's bridge crash ([faults.bridge] with restart): once the bridge dies of SIGKILL, start a new
+    one at once, as systemd would (it resynchronises from the drones' snapshots). One restart per run."""
+    if await first.wait() == -signal.SIGKILL:
+        bridges.append(await restart())
 
 
 # -- results ----------------------------------------------------------------------------------------------
@@ -260,6 +292,20 @@ def _read_jsonl(path: Path) -> list[dict[str, Any]]:
         with contextlib.suppress(json.JSONDecodeError):
             out.append(json.loads(line))
     return out
+
+
+def _bridge_fault_result(kill_at_s: float, out: Path) -> dict[str, Any]:
+    """What became of the bridge crash: when it died (vehicle time), and whether a new bridge came up and
+    learnt the fleet from the drones' snapshots (its fleet events marked "(history)")."""
+    def text(name: str) -> str:
+        path = out / name
+        return path.read_text(errors="replace") if path.exists() else ""
+
+    killed = [line for line in text("bridge.log").splitlines() if "event=fault_kill" in line]
+    fields = dict(part.split("=", 1) for part in killed[0].split() if "=" in part) if killed else {}
+    second = text("bridge-2.log")
+    return {"kill_at_s": kill_at_s, "killed_at_s": float(fields["t"]) if "t" in fields else None,
+            "restarted": (out / "bridge-2.log").exists(), "resynced": "(history)" in second}
 
 
 def _finite(x: float | None) -> float | None:
@@ -299,6 +345,8 @@ def collect(scenario: Scenario, out: Path, controller: ControllerKind, codes: di
                     and float(c.get("t_s", 0.0)) >= failed[c["sysid"]].at_s]  # e.g. a motors_off vehicle's fall
         collisions = [c for c in collisions if c not in expected]
         result["faults"]["expected_collisions"] = expected
+        if scenario.faults.bridge is not None:
+            result["faults"]["bridge"] = _bridge_fault_result(scenario.faults.bridge.kill_at_s, out)
         result["collisions"], result["collision_events"] = len(collisions), collisions
     if scenario.mission.kind is MissionKind.CIRCLE:
         result.update(_circle_result(scenario, out, obstacles))

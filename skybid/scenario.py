@@ -166,6 +166,15 @@ class Failure:
 
 
 @dataclass(frozen=True, slots=True)
+class BridgeFault:
+    """The ground bridge crashes (SIGKILL) at ``kill_at_s`` of vehicle time; with ``restart`` a new one starts
+    at once and resynchronises from the drones, as a supervisor (systemd) would do."""
+
+    kill_at_s: float
+    restart: bool = True
+
+
+@dataclass(frozen=True, slots=True)
 class Faults:
     """The ``[faults]`` section: everything injected into a run, seeded (``seed``) and on vehicle time."""
 
@@ -174,10 +183,12 @@ class Faults:
     partitions: tuple[Partition, ...] = ()
     links: tuple[LinkFaults, ...] = ()
     failures: tuple[Failure, ...] = ()
+    bridge: BridgeFault | None = None
 
     @property
     def active(self) -> bool:
-        return bool(self.gossip != GossipFaults() or self.partitions or self.links or self.failures)
+        return bool(self.gossip != GossipFaults() or self.partitions or self.links or self.failures
+                    or self.bridge is not None)
 
     def link_of(self, drone_id: int) -> LinkFaults | None:
         return next((x for x in self.links if x.drone_id == drone_id), None)
@@ -433,7 +444,7 @@ def _mission(r: _Reader, t: dict[str, Any], seed: int, obstacles: list[Obstacle]
     )
 
 
-_FAULTS = {"seed", "gossip", "partitions", "links", "failures"}
+_FAULTS = {"seed", "gossip", "partitions", "links", "failures", "bridge"}
 MAX_LATENCY_S = 2.0
 
 
@@ -527,7 +538,14 @@ def _faults(r: _Reader, raw: Any, seed: int, drone_ids: list[int]) -> Faults:
                                 r.choice(ft, "kind", where, FailureKind, FailureKind.KILL)))
     if failures and len(failures) == len(drone_ids):
         raise r.fail("faults.failures", "every drone fails: nobody would be left to finish the mission")
-    return Faults(fseed, gossip, tuple(partitions), tuple(links), tuple(failures))
+    bridge: BridgeFault | None = None
+    if "bridge" in t:
+        bt = r.table(t["bridge"], "faults.bridge", {"kill_at_s", "restart"})
+        if "kill_at_s" not in bt:
+            raise r.fail("faults.bridge.kill_at_s", "missing")
+        bridge = BridgeFault(r.number(bt, "kill_at_s", "faults.bridge", non_negative=True),
+                             r.boolean(bt, "restart", "faults.bridge", True))
+    return Faults(fseed, gossip, tuple(partitions), tuple(links), tuple(failures), bridge)
 
 
 def _random_waypoints(r: _Reader, t: dict[str, Any], seed: int, obstacles: list[Obstacle],

@@ -16,7 +16,7 @@ from bridge.recorder import Recorder
 from bridge.status import render, rows
 from onboard import bus
 from onboard.auction import AllocatorConfig, EpochInputs, StateMessage
-from onboard.bus import BusProtocolError, EpochReason, EpochRecord, GossipState, MavTopic, Progress, TaskAnnounce
+from onboard.bus import BusProtocolError, EpochReason, EpochRecord, GossipState, MavTopic, Pose, Progress, TaskAnnounce
 from onboard.instance import Drone, Instance, Waypoint
 from skybid.frames import GeoOrigin
 from skybid.mavcodec import MavCodec
@@ -168,6 +168,14 @@ def test_events_are_derived_once_from_repeated_gossip() -> None:
     assert [e.kind for e in w.message(record(1, [1, 2, 1001], reason=EpochReason.TASKS))] == ["rebid"]
     assert [e.kind for e in w.message(Progress(2, 1, 2, visited=(2, 1001)))] == ["visited", "complete"]
     assert w.drones[1].charge_ah == 1.2 and w.drones[1].leaving
+
+
+def test_the_fleet_clock_is_the_latest_vehicle_time_of_any_pose() -> None:
+    w = FleetWatch()
+    assert w.vehicle_time_s is None
+    w.message(Pose(1, 12_500, (1.0, 2.0, 3.0), (0.0, 0.0, 0.0)))
+    w.message(Pose(2, 12_000, (4.0, 5.0, 6.0), (0.0, 0.0, 0.0)))  # a late pose does not turn the clock back
+    assert w.vehicle_time_s == 12.5 and w.drones[2].pos_enu_m == (4.0, 5.0, 6.0)
 
 
 def test_disagreeing_hashes_are_not_reported_as_agreed() -> None:

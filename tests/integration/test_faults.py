@@ -300,3 +300,26 @@ async def test_healed_partition_merges_into_one_epoch_without_losing_or_recounti
         for e in evs[d]:
             if e["event"] == "visited" and e["t_s"] > heal + 1.0:
                 assert abs((e["t_s"] - t0) - first_visit[e["waypoint"]]) < 0.01, (d, e, first_visit)
+
+
+async def test_a_crashed_bridge_neither_stops_nor_changes_the_mission_and_its_successor_resyncs(
+        tmp_path: Path) -> None:
+    toml = THREE_DRONES.format(name="bridge-crash") + "\n[faults.bridge]\nkill_at_s = 10.0\n"
+    result = await fly(tmp_path, toml)
+    assert result["completed"], result
+    assert result["assignment_agreed"] and result["collisions"] == 0
+    assert_each_waypoint_once(result)
+    crash = result["faults"]["bridge"]
+    assert crash["kill_at_s"] == 10.0 and 10.0 <= crash["killed_at_s"] < 11.0, crash
+    assert crash["restarted"] and crash["resynced"], crash  # the new bridge learnt the fleet from snapshots
+    # The mission did not change: every drone flew its epoch-0 route, and no epoch started while
+    # the drones were flying (the one after landing is every run's own bookkeeping).
+    for d in (1, 2, 3):
+        ev = events(tmp_path, d)
+        route0 = next(e["route"] for e in ev if e["event"] == "assignment" and e["epoch"] == 0)
+        assert sorted(e["waypoint"] for e in ev if e["event"] == "visited") == sorted(route0), d  # (fly-through)
+        landed = next(e["t_s"] for e in ev if e["event"] == "landed")
+        assert all(e["t_s"] >= landed for e in ev if e["event"] == "assignment" and e["epoch"] > 0), d
+    # Both recordings are kept: the crashed bridge's and its successor's.
+    for name in ("fleet.tlog", "fleet-2.tlog"):
+        assert (tmp_path / "run" / name).stat().st_size > 0, name

@@ -53,6 +53,13 @@ def test_full_section_is_read() -> None:
     assert f.failure_of(1) is None
 
 
+def test_bridge_crash_is_read_with_a_restart_by_default() -> None:
+    f = scenario_from_dict(with_faults({"bridge": {"kill_at_s": 12.5}})).faults
+    assert f.active and f.bridge is not None and f.bridge.kill_at_s == 12.5 and f.bridge.restart
+    f = scenario_from_dict(with_faults({"bridge": {"kill_at_s": 3, "restart": False}})).faults
+    assert f.bridge is not None and not f.bridge.restart
+
+
 def test_links_without_drones_apply_to_every_drone() -> None:
     f = scenario_from_dict(with_faults({"links": [{"loss": 0.1}]})).faults
     assert [x.drone_id for x in f.links] == [1, 2, 3]
@@ -92,6 +99,11 @@ def test_links_without_drones_apply_to_every_drone() -> None:
     ({"failures": [{"drone": 1, "at_s": 3, "kind": "kill"}, {"drone": 1, "at_s": 4, "kind": "motors_off"}]},
      "drone 1 already fails"),
     ({"failures": [{"drone": d, "at_s": 3, "kind": "kill"} for d in (1, 2, 3)]}, "every drone fails"),
+    ({"bridge": {}}, "faults.bridge.kill_at_s: missing"),
+    ({"bridge": {"kill_at_s": -1}}, "faults.bridge.kill_at_s: must be >= 0"),
+    ({"bridge": {"kill_at_s": 5, "restart": "yes"}}, "faults.bridge.restart: expected true or false"),
+    ({"bridge": {"kill_at_s": 5, "after_s": 3}}, "faults.bridge.after_s: unknown key"),
+    ({"bridge": 5}, "faults.bridge: expected a table"),
 ])
 def test_bad_faults_are_one_clear_error(faults: Any, needle: str) -> None:
     with pytest.raises(ScenarioError) as info:
