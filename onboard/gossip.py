@@ -119,6 +119,7 @@ __all__ = [
 
 _MAX_DRONE_ID = (1 << 31) - 1
 _SEQ_WINDOW = 64
+RESEND_BACKOFF_DOUBLINGS = 4  # re-publish intervals back off to at most 16x resend_busy_s / resend_lossy_s
 
 
 # ----------------------------------------------------------------------------------------------------
@@ -179,7 +180,8 @@ class GossipConfig:
         Estimated message loss (from gaps in peers' publish counters) above which relays are sent.
     resend_busy_s : float
         While this drone's epoch is not agreed, re-publish the state when nothing was published for this
-        long (loss recovery of last resort; never fires while the auction progresses).
+        long (loss recovery of last resort; never fires while the auction progresses). Doubles with every
+        such re-publish until the drone's own auction moves again, up to 16× (``RESEND_BACKOFF_DOUBLINGS``).
     resend_lossy_s : float
         The same while losses are observed (the only recovery between two drones, which have nobody to
         relay for them).
@@ -426,6 +428,7 @@ class GossipNode:
         self._disagreed = False
         self._done_at: float | None = None
         self._next_resend = 0.0
+        self._stalled_resends = 0  # timer re-publishes since this drone's auction last moved (backoff)
         self._next_progress = 0.0
         self._next_record = 0.0
         self._last_record_pub = -1e18
@@ -579,6 +582,8 @@ class GossipNode:
         self._now = now
         if now >= self._next_resend:
             quiet = self._quiet()
+            if not quiet:
+                self._stalled_resends += 1
             if self._node is not None:
                 out.append(self._publish_state(full=quiet))
             self._next_resend = now + self._resend_interval()
@@ -787,6 +792,7 @@ class GossipNode:
         self._agreement, self._verdict, self._disagreed, self._done_at = None, False, False, None
         self._epoch_at = now
         self.stats.epochs += 1
+        self._stalled_resends = 0
         self._next_resend = now + self.config.resend_busy_s
         out: list[GossipOutput] = [EpochStarted(record, node is not None)]
         out += self._publish_record(now, force=True)
@@ -943,6 +949,7 @@ class GossipNode:
                     if self._relay_due is None and self.loss_estimate >= self.config.relay_loss:
                         self._relay_due = now + self.config.relay_delay_s
                 else:
+                    self._stalled_resends = 0  # our own auction moved: peers need it now, back to the base rate
                     out.append(self._publish_state())
             elif isinstance(o, AllocationDone):
                 self._done_at = now
@@ -959,10 +966,14 @@ class GossipNode:
         return out
 
     def _resend_interval(self) -> float:
+        # Exponential backoff while the auction waits: a round waits for the slowest member's bid, and on a
+        # starved machine (20 drones on 2 cores: rounds of ~1 s) fixed 50 ms re-publishes of unchanged
+        # states flooded every peer with duplicates to decode, slowing the round they were waiting for.
         cfg = self.config
         if self._quiet():
             return cfg.resend_idle_s
-        return cfg.resend_lossy_s if self.loss_estimate >= cfg.relay_loss else cfg.resend_busy_s
+        base = cfg.resend_lossy_s if self.loss_estimate >= cfg.relay_loss else cfg.resend_busy_s
+        return base * (2.0 ** min(self._stalled_resends, RESEND_BACKOFF_DOUBLINGS))
 
     def _quiet(self) -> bool:
         """Agreed, and every peer's last state showed it agreed too (or not a member): re-publish slowly."""
