@@ -54,6 +54,7 @@ async def test_paper_battery_returns_rebids_and_recharges(tmp_path: Path) -> Non
     assert result["consensus"]["epochs"] >= 2  # the start, drone 1's release
 
 
+@pytest.mark.slow  # (default suite time; `-m slow` runs it)
 async def test_identical_packs_the_released_waypoint_waits_for_a_recharged_drone(tmp_path: Path) -> None:
     """Both drones on drone 1's 0.15 Ah pack run low together: drone 2 cannot take the released waypoint on
     the way home, so whoever recharges first flies it; the drone that left the bidding recharges and rejoins."""

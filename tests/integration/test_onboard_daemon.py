@@ -353,6 +353,7 @@ async def test_ardupilot_gcs_loiter_makes_the_drone_yield_until_stopped() -> Non
         assert d1.find("hand_back") is None  # the operator has it: nothing is commanded on the way out
 
 
+@pytest.mark.slow  # (default suite time; `-m slow` runs it)
 async def test_a_second_signal_during_shutdown_exits_at_once() -> None:
     """The world is paused (SIGSTOP) so that the hand-back hangs waiting for the vehicle; a second SIGTERM then
     ends the process at once (128 + SIGTERM) instead of waiting for the hand-back's timeouts."""

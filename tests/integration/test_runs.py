@@ -40,6 +40,7 @@ async def test_circle_s1_converges_and_tracks(tmp_path: Path) -> None:
     assert result["tracking_rmse_m"] < 0.01
 
 
+@pytest.mark.slow  # (default suite time; `-m slow` runs it)
 async def test_pid_bf_recovers_slower_than_clbf(tmp_path: Path) -> None:
     clbf = await run(RunRequest("circle-obstacle", ControllerKind.CLBF, out_dir=tmp_path / "clbf", quiet=True))
     pid = await run(RunRequest("circle-obstacle", ControllerKind.PID_BF, out_dir=tmp_path / "pid", quiet=True))
