@@ -10,7 +10,10 @@ import logging
 import signal
 import sys
 from pathlib import Path
-from typing import Any
+from typing import TYPE_CHECKING, Any
+
+if TYPE_CHECKING:
+    from skybid.scenario import BridgeFault
 
 BRIDGE_DESCRIPTION = """\
 Join a mission's zenoh mesh as a peer and serve it to ground stations over MAVLink 2: every drone appears with
@@ -126,9 +129,12 @@ async def _bridge_main(args: argparse.Namespace, stop: asyncio.Event) -> int:
     # for each sample: hand it over within 0.5 ms instead of Python's default 5 ms.
     sys.setswitchinterval(0.0005)
     origin, known = GeoOrigin(), tuple[int, ...]()
+    bridge_fault: BridgeFault | None = None
     if args.scenario:
         scenario = load_scenario(args.scenario)
         origin, known = scenario.origin, tuple(w.waypoint_id for w in scenario.mission.waypoints)
+        if args.inject_faults:
+            bridge_fault = scenario.faults.bridge
     if not 1 <= args.sysid <= 255:
         raise ValueError(f"--sysid must be 1..255, got {args.sysid}")
     keys: dict[int, bytes] = {}
@@ -152,7 +158,7 @@ async def _bridge_main(args: argparse.Namespace, stop: asyncio.Event) -> int:
             await asyncio.sleep(1.0)
 
     stats_task = asyncio.create_task(write_stats()) if args.stats_file else None
-    kill_task = _start_fault(args, bridge)
+    kill_task = _start_fault(bridge_fault, bridge)
     try:
         await bridge.run(stop)
     finally:
@@ -166,21 +172,18 @@ async def _bridge_main(args: argparse.Namespace, stop: asyncio.Event) -> int:
     return 0
 
 
-def _start_fault(args: argparse.Namespace, bridge: Any) -> asyncio.Task[None] | None:
+def _start_fault(fault: BridgeFault | None, bridge: Any) -> asyncio.Task[None] | None:
     """The scenario's bridge crash: SIGKILL at the fleet's vehicle time (the drones' poses carry it)."""
     from onboard.faults import kill_at
-    from skybid.scenario import load_scenario
 
-    if not (args.inject_faults and args.scenario):
-        return None
-    fault = load_scenario(args.scenario).faults.bridge
     if fault is None:
         return None
+    at_s = fault.kill_at_s
 
     def announce(t_s: float) -> None:
-        print(f"bridge event=fault_kill t={t_s:.3f} at_s={fault.kill_at_s:g}", flush=True)
+        print(f"bridge event=fault_kill t={t_s:.3f} at_s={at_s:g}", flush=True)
 
-    return asyncio.create_task(kill_at(lambda: bridge.watch.vehicle_time_s, fault.kill_at_s, announce))
+    return asyncio.create_task(kill_at(lambda: bridge.watch.vehicle_time_s, at_s, announce))
 
 
 def _write_stats(path: Path | None, bridge: Any) -> None:

@@ -142,7 +142,6 @@ async def run(req: RunRequest) -> dict[str, Any]:
     simulated = [d.drone_id for d in scenario.drones if d.drone_id not in urls]
     onboards: dict[int, asyncio.subprocess.Process] = {}
     pumps: list[asyncio.Task[None]] = []
-    ground: asyncio.subprocess.Process | None = None
     bridges: list[asyncio.subprocess.Process] = []  # the run's bridge, and the one restarted after a crash
     supervisor: asyncio.Task[None] | None = None
     keys = write_run_keys(out / "keys", simulated) if req.signing and simulated else {}
@@ -182,12 +181,11 @@ async def run(req: RunRequest) -> dict[str, Any]:
                 write_key(fleet_key[FLEET_SYSID])
             bridge_args = [*(a for s, f in {**keys, **fleet_key}.items() for a in ("--signing-key", f"{s}={f}")),
                            *req.bridge_args]
-            ground = await start_bridge(ref, mission_id, seed_port, out, env,
-                                        [*bridge_args, *(["--inject-faults"] if bridge_fault else [])],
-                                        allow_unsigned=not req.signing)
-            bridges.append(ground)
+            bridges.append(await start_bridge(ref, mission_id, seed_port, out, env,
+                                              [*bridge_args, *(["--inject-faults"] if bridge_fault else [])],
+                                              allow_unsigned=not req.signing))
             if bridge_fault is not None and bridge_fault.restart:
-                supervisor = asyncio.create_task(_supervise_bridge(ground, functools.partial(
+                supervisor = asyncio.create_task(_supervise_bridge(bridges[0], functools.partial(
                     start_bridge, ref, mission_id, seed_port, out, env, bridge_args,
                     allow_unsigned=not req.signing, instance=2), bridges))
         for k, d in enumerate(scenario.drones):

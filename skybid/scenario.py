@@ -541,8 +541,6 @@ def _faults(r: _Reader, raw: Any, seed: int, drone_ids: list[int]) -> Faults:
     bridge: BridgeFault | None = None
     if "bridge" in t:
         bt = r.table(t["bridge"], "faults.bridge", {"kill_at_s", "restart"})
-        if "kill_at_s" not in bt:
-            raise r.fail("faults.bridge.kill_at_s", "missing")
         bridge = BridgeFault(r.number(bt, "kill_at_s", "faults.bridge", non_negative=True),
                              r.boolean(bt, "restart", "faults.bridge", True))
     return Faults(fseed, gossip, tuple(partitions), tuple(links), tuple(failures), bridge)
