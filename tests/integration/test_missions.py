@@ -38,6 +38,19 @@ async def test_paper_multi_two_drones_eight_waypoints(tmp_path: Path) -> None:
         assert (tmp_path / name).exists(), name
 
 
+def _events(run_dir: Path, drone: int) -> list[dict]:  # type: ignore[type-arg]
+    return [json.loads(line) for line in (run_dir / f"drone{drone}" / "events.jsonl").read_text().splitlines()]
+
+
+def _check_recharge_takes_no_extra_time(run_dir: Path, scenario_ref: str | Path) -> None:
+    """Deciding epochs takes no vehicle time: drone 1's recharge lasts what the pad and the recharge time need
+    (it once skipped 13 s while the leaving drone waited for an epoch it was not part of)."""
+    events = _events(run_dir, 1)
+    charging = next(e["t_s"] for e in events if e["event"] == "charging")
+    rejoin = next(e["t_s"] for e in events if e["event"] == "rejoin")
+    assert rejoin - charging <= load_scenario(scenario_ref).mission.recharge_time_s + 1.5, (charging, rejoin)
+
+
 async def test_paper_battery_returns_rebids_and_recharges(tmp_path: Path) -> None:
     result = await run(RunRequest("paper-battery", ControllerKind.CLBF, out_dir=tmp_path, quiet=True))
     _check_safe_and_complete(result, "paper-battery")
@@ -46,7 +59,7 @@ async def test_paper_battery_returns_rebids_and_recharges(tmp_path: Path) -> Non
     # released waypoint at once: it turned back and visited it before it first landed (no recharge first).
     assert drones[1]["returns_to_base"] >= 1
     assert 5 not in drones[1]["visited"] and 5 in drones[2]["visited"]
-    events2 = [json.loads(line) for line in (tmp_path / "drone2" / "events.jsonl").read_text().splitlines()]
+    events2 = _events(tmp_path, 2)
     visited_5 = next(e["t_s"] for e in events2 if e["event"] == "visited" and e["waypoint"] == 5)
     assert visited_5 < next(e["t_s"] for e in events2 if e["event"] == "landed")
     reserve = load_scenario("paper-battery").drone(1).battery_reserve_frac
@@ -68,13 +81,7 @@ async def test_identical_packs_the_released_waypoint_waits_for_a_recharged_drone
     drones = {d["id"]: d for d in result["drones"]}
     assert drones[1]["returns_to_base"] >= 1 and 5 not in drones[1]["visited"]
     assert result["consensus"]["epochs"] >= 3  # start, release, rejoin
-    # Deciding epochs takes no vehicle time: the recharge lasts what the pad and the recharge time need
-    # (it once skipped 13 s while the leaving drone waited for an epoch it was not part of).
-    events = [json.loads(line) for line in (out / "drone1" / "events.jsonl").read_text().splitlines()]
-    charging = next(e["t_s"] for e in events if e["event"] == "charging")
-    rejoin = next(e["t_s"] for e in events if e["event"] == "rejoin")
-    mission = load_scenario(identical).mission
-    assert rejoin - charging <= mission.recharge_time_s + 1.5, (charging, rejoin)
+    _check_recharge_takes_no_extra_time(out, identical)
 
 
 async def test_paper_battery_without_rebid_keeps_tasks(tmp_path: Path) -> None:
@@ -82,8 +89,4 @@ async def test_paper_battery_without_rebid_keeps_tasks(tmp_path: Path) -> None:
     _check_safe_and_complete(result, "paper-battery")
     drones = {d["id"]: d for d in result["drones"]}
     assert drones[1]["returns_to_base"] >= 1 and 5 in drones[1]["visited"]
-    events = [json.loads(line) for line in (tmp_path / "drone1" / "events.jsonl").read_text().splitlines()]
-    charging = next(e["t_s"] for e in events if e["event"] == "charging")
-    rejoin = next(e["t_s"] for e in events if e["event"] == "rejoin")
-    mission = load_scenario("paper-battery").mission
-    assert rejoin - charging <= mission.recharge_time_s + 1.5, (charging, rejoin)
+    _check_recharge_takes_no_extra_time(tmp_path, "paper-battery")
