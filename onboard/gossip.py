@@ -405,6 +405,7 @@ class GossipNode:
         self._record_digest = record_digest(self._record)
         self._inputs_digest = inputs_digest(self._record.inputs)
         self._members = self._record.members
+        self._other_members = frozenset(self._members) - {drone_id}  # next_deadline() runs often: a set test
         self._node: AllocationNode | None = None
         self._node_digest: str | None = None
         self._started = False
@@ -613,7 +614,7 @@ class GossipNode:
             assert self._done_at is not None
             times.append(self._done_at + self.config.agree_timeout_s)
         join_deadline = self._epoch_at + self.config.join_timeout_s
-        if join_deadline > self._now and any(m not in self._alive and m != self.drone_id for m in self._members):
+        if join_deadline > self._now and not self._alive.issuperset(self._other_members):
             times.append(join_deadline)
         return min(times)
 
@@ -761,6 +762,7 @@ class GossipNode:
         self._record_digest = digest
         self._inputs_digest = new_digest
         self._members = members
+        self._other_members = frozenset(members) - {self.drone_id}
         self._known_wids.update(w.waypoint_id for w in record.inputs.instance.waypoints)
         for key in [k for k in self._pending if k[0] < record.epoch]:
             del self._pending[key]
