@@ -14,11 +14,17 @@ Theory of operation
   :meth:`ZenohBus.start`).
 * **Threads.** zenoh callbacks run on zenoh threads and only copy the key and bytes out into the inbox
   and, if the loop is not already due to drain it, call ``loop.call_soon_threadsafe`` once (a closed loop
-  is ignored): a burst of samples costs one loop wake-up. Queries are handed over the same way and
-  answered from the loop. Decoding, the core and publishing all run on the event loop.
+  is ignored): a burst of samples costs one loop wake-up. The loop applies the injected faults, keeps the
+  other drones' poses (the barriers need them now) and passes everything else, in arrival order with the
+  application's commands, to the **gossip worker**: one thread that owns the core (decoding, merging,
+  allocating, timers, publishing, snapshot answers). An allocation can take a second of CPU at 20×200;
+  on the worker it never stalls the flight loop, which keeps answering the vehicle (the GIL is handed
+  over every few ms). Notifications come back to the loop with ``call_soon_threadsafe``. The loop reads
+  the core's views (``agreement``, ``alive``, ``visited``, ...) directly: each is one attribute read or one
+  C-level copy under the GIL.
 * **Inbox.** Bounded (``queue_size``); a full inbox drops and counts, which is safe: every message is
   idempotent state that the sender re-publishes (``stats.queue_drops``).
-* **Batches and coalescing.** The loop drains the whole inbox, feeds each sample to the core, then
+* **Batches and coalescing.** The worker drains its whole queue, feeds each item to the core, then
   publishes each topic the core asked for once, with the latest content (the core's ``Publish`` markers).
 * **Dropped and malformed input.** Payloads that fail :func:`onboard.bus.decode_sample` (garbage, wrong
   version, foreign mission, sender and key disagreeing) are counted in ``stats.malformed`` and dropped;
@@ -86,6 +92,17 @@ log = logging.getLogger(__name__)
 T = TypeVar("T")
 
 _MIN_TIMER_S = 0.0005
+_POSE_SUFFIX = "/" + Topic.POSE.value
+
+
+def _set_exception(fut: asyncio.Future[None], exc: BaseException) -> None:
+    if not fut.done():
+        fut.set_exception(exc)
+
+
+def _set_result(fut: asyncio.Future[None]) -> None:
+    if not fut.done():
+        fut.set_result(None)
 
 Notification = EpochStarted | Agreed | Disagreed | Rejected
 """Outputs of the core the application may want to see (everything but ``Publish``)."""
@@ -153,6 +170,10 @@ class _Item(enum.Enum):
     SAMPLE = 1
     ALIVE = 2
     QUERY = 3
+    COMMAND = 4  # from the application (loop thread): a GossipEvent
+    START = 5
+    MESSAGE = 6  # an already decoded message (snapshot replies at join)
+    BARRIER = 7  # resolves a loop future once everything queued before it is processed
 
 
 _InboxItem = tuple[_Item, str, Any]
@@ -246,10 +267,12 @@ class ZenohBus:
         self._queue_size = queue_size
         self._inbox: deque[_InboxItem] = deque()  # appended by zenoh threads, drained by the loop
         self._drain_due = False
-        self._ready: list[_InboxItem] = []  # after fault injection, waiting for the drain
+        self._work: deque[_InboxItem] = deque()  # loop -> gossip worker, in arrival order
+        self._work_ready = threading.Event()
+        self._worker: threading.Thread | None = None
+        self._stopping = False
+        self._failed: asyncio.Future[None] | None = None  # the worker's exception, for the loop
         self._notes: asyncio.Queue[Notification] = asyncio.Queue(1024)
-        self._wake = asyncio.Event()
-        self._work = asyncio.Event()
         self._agreed = asyncio.Event()
         self._alive_changed = asyncio.Event()
         self._loop: asyncio.AbstractEventLoop | None = None
@@ -323,10 +346,7 @@ class ZenohBus:
 
     def start(self) -> None:
         """Start the allocation (only needed with ``autostart=False``)."""
-        if self._started:
-            return
-        self._started = True
-        self._perform(self.core.start(self._clock()))
+        self._to_worker((_Item.START, "", None))
 
     def hold(self) -> None:
         """Stop taking part (before closing when the whole fleet stops): incoming messages, liveliness
@@ -365,7 +385,7 @@ class ZenohBus:
         self._command(Rejoin(pos_enu_m, charge_ah))
 
     def _command(self, event: GossipEvent) -> None:
-        self._perform(self.core.handle(event, self._clock()))
+        self._to_worker((_Item.COMMAND, "", event))
 
     # -- open / close --------------------------------------------------------------------------------
 
@@ -406,6 +426,14 @@ class ZenohBus:
         )
         if autostart:
             self.start()
+        await self._synced()  # the caller sees the caught-up (and started) core
+
+    async def _synced(self) -> None:
+        """Wait until the worker has processed everything queued so far."""
+        assert self._loop is not None
+        done: asyncio.Future[None] = self._loop.create_future()
+        self._to_worker((_Item.BARRIER, "", done))
+        await done
 
     def _declare(self) -> None:
         s, m, me = self.session, self.mission.mission_id, self.drone_id
@@ -445,7 +473,6 @@ class ZenohBus:
         except (TimeoutError, zenoh.ZError) as exc:
             log.warning("drone %d: snapshot query failed: %s", self.drone_id, exc)
             return
-        now = self._clock()
         for key_expr, payload in replies:
             try:
                 node, msg = bus.decode_sample(self.mission.mission_id, key_expr, payload)
@@ -456,9 +483,10 @@ class ZenohBus:
             if node == self.drone_id:
                 continue
             self.stats.snapshot_replies += 1
-            self._perform(self.core.handle(msg, now))
+            self._to_worker((_Item.MESSAGE, key_expr, msg))
 
     async def _close(self) -> None:
+        await self._stop_worker()
         session = self._session
         if session is None:
             return
@@ -533,8 +561,8 @@ class ZenohBus:
                     assert self._loop is not None
                     self._loop.call_later(delay, self._deliver_late, item)
                     continue
-            self._ready.append(item)
-        self._work.set()
+            self._route(item)
+        self._work_ready.set()
 
     def _heard(self, key_expr: str) -> bool:
         assert self._hears is not None
@@ -555,37 +583,129 @@ class ZenohBus:
         for n in sorted(self._told - heard):
             outputs += self.core.handle(MemberDown(n), now)
         self._told = heard
-        self._alive_changed.set()
+        self._to_loop(self._alive_changed.set)
 
     def _deliver_late(self, item: _InboxItem) -> None:
-        self._ready.append(item)
-        self._work.set()
+        self._route(item)
+        self._work_ready.set()
 
-    # -- loop tasks ----------------------------------------------------------------------------------
+    def _route(self, item: _InboxItem) -> None:  # loop thread
+        """Poses are kept here at once (the flight loop's barriers use them); the rest goes to the worker."""
+        if item[0] is _Item.SAMPLE and item[1].endswith(_POSE_SUFFIX):
+            self._take_pose(item[1], item[2])
+            return
+        self._work.append(item)
 
-    async def _pump(self) -> None:
-        while True:
-            await self._work.wait()
-            self._work.clear()
-            batch, self._ready = self._ready, []
-            if self._held:
-                for kind, _, value in batch:
-                    if kind is _Item.QUERY:
-                        value.drop()
-                continue
+    def _take_pose(self, key_expr: str, payload: bytes) -> None:  # loop thread
+        self.stats.received += 1
+        self.stats.bytes_in += len(payload)
+        try:
+            node, msg = bus.decode_sample(self.mission.mission_id, key_expr, payload)
+        except BusProtocolError as exc:
+            self.stats.malformed += 1
+            log.debug("drone %d: dropped %s: %s", self.drone_id, key_expr, exc)
+            return
+        if node == self.drone_id:
+            self.stats.own_echo += 1
+        elif isinstance(msg, bus.Pose):
+            self.poses[msg.drone_id] = PoseSeen(msg.pos_enu_m, msg.vel_enu_m_s, msg.time_boot_ms, self._clock())
+        else:  # a valid message of another kind cannot come with a pose key (decode_sample checks)
+            self.stats.malformed += 1
+
+    def _to_worker(self, item: _InboxItem) -> None:  # loop thread
+        self._work.append(item)
+        self._work_ready.set()
+
+    def _to_loop(self, fn: Callable[..., object], *args: object) -> None:  # worker thread
+        loop = self._loop
+        if loop is None:
+            return
+        with contextlib.suppress(RuntimeError):  # loop closed during shutdown
+            loop.call_soon_threadsafe(fn, *args)
+
+    # -- the gossip worker -------------------------------------------------------------------------
+
+    def _start_worker(self) -> None:
+        assert self._loop is not None
+        self._failed = self._loop.create_future()
+        self._worker = threading.Thread(target=self._run_worker, name=f"skybid-gossip-{self.drone_id}", daemon=True)
+        self._worker.start()
+
+    async def _stop_worker(self) -> None:
+        worker, self._worker = self._worker, None
+        if worker is None:
+            return
+        self._stopping = True
+        self._work_ready.set()
+        # An allocation in progress finishes first (it cannot be interrupted): bounded like the session close.
+        await asyncio.to_thread(worker.join, self._close_timeout_s)
+        if worker.is_alive():
+            log.error("drone %d: gossip worker still busy after %s s", self.drone_id, self._close_timeout_s)
+
+    async def _watch_worker(self) -> None:
+        """Loop task: re-raise the worker's exception in the loop (a broken core must not go unnoticed)."""
+        assert self._failed is not None
+        await self._failed
+
+    def _run_worker(self) -> None:  # worker thread
+        try:
+            self._work_forever()
+        except BaseException as exc:
+            log.exception("drone %d: gossip worker failed", self.drone_id)
+            if self._failed is not None:
+                self._to_loop(_set_exception, self._failed, exc)
+
+    def _work_forever(self) -> None:  # worker thread
+        while not self._stopping:
+            deadline = None if self._held else self.core.next_deadline()
+            # Always wait (at least 0.5 ms): a deadline that tick() does not move must never spin.
+            delay = 0.25 if deadline is None else max(_MIN_TIMER_S, deadline - self._clock())
+            self._work_ready.wait(delay)
+            self._work_ready.clear()  # before draining: an item queued from now on wakes the next wait
+            if self._stopping:
+                return
             outputs: list[GossipOutput] = []
-            for item in batch:
+            work = self._work
+            while work:
+                item = work.popleft()
+                if self._held:
+                    if item[0] is _Item.QUERY:
+                        with contextlib.suppress(Exception):
+                            item[2].drop()
+                    elif item[0] is _Item.BARRIER:
+                        self._to_loop(_set_result, item[2])
+                    continue
                 self._process(item, outputs)
-            if self._hears is not None:
-                self._sync_members(self._clock(), outputs)
+            if self._held:
+                continue
+            now = self._clock()
+            if self._hears is not None and self._started:
+                self._sync_members(now, outputs)  # a partition starts or heals on the vehicle's clock
+            deadline = self.core.next_deadline()
+            if deadline is not None and now >= deadline:
+                outputs += self.core.tick(now)
             self._perform(outputs)
 
-    def _process(self, item: _InboxItem, outputs: list[GossipOutput]) -> None:
+    def _process(self, item: _InboxItem, outputs: list[GossipOutput]) -> None:  # worker thread
         kind, key_expr, value = item
+        now = self._clock()
+        if kind is _Item.COMMAND:
+            outputs += self.core.handle(value, now)
+            return
+        if kind is _Item.START:
+            if not self._started:
+                self._started = True
+                outputs += self.core.start(now)
+            return
+        if kind is _Item.MESSAGE:
+            outputs += self.core.handle(value, now)
+            return
+        if kind is _Item.BARRIER:
+            self._to_loop(_set_result, value)
+            return
         if kind is _Item.QUERY:
             self._answer(value)
             return
-        now = self._clock()
         if kind is _Item.ALIVE:
             try:
                 node, topic = bus.parse_key(key_expr, self.mission.mission_id)
@@ -598,7 +718,7 @@ class ZenohBus:
                     self._sync_members(now, outputs)
                     return
                 outputs += self.core.handle(MemberUp(node) if value else MemberDown(node), now)
-                self._alive_changed.set()
+                self._to_loop(self._alive_changed.set)
             return
         payload: bytes = value
         self.stats.received += 1
@@ -615,9 +735,6 @@ class ZenohBus:
         if node == self.drone_id:
             self.stats.own_echo += 1
             return
-        if isinstance(msg, bus.Pose):
-            self.poses[msg.drone_id] = PoseSeen(msg.pos_enu_m, msg.vel_enu_m_s, msg.time_boot_ms, self._clock())
-            return
         self._last_payload[key_expr] = payload
         outputs += self.core.handle(msg, now)
 
@@ -632,26 +749,8 @@ class ZenohBus:
         finally:
             query.drop()  # type: ignore[no-untyped-call]
 
-    async def _timer(self) -> None:
-        while not self._held:
-            deadline = self.core.next_deadline()
-            # Always await (at least 0.5 ms): a deadline that tick() does not move must never spin the loop.
-            delay = 0.25 if deadline is None else max(_MIN_TIMER_S, deadline - self._clock())
-            self._wake.clear()
-            with contextlib.suppress(TimeoutError):
-                async with asyncio.timeout(delay):
-                    await self._wake.wait()  # woken early when a batch may have moved the deadline
-            deadline = self.core.next_deadline()
-            now = self._clock()
-            if not self._held and self._hears is not None and self._started:
-                outputs: list[GossipOutput] = []
-                self._sync_members(now, outputs)  # a partition starts or heals on the vehicle's clock
-                self._perform(outputs)
-            if not self._held and deadline is not None and now >= deadline:
-                self._perform(self.core.tick(now))
-
-    def _perform(self, outputs: list[GossipOutput]) -> None:
-        """Publish each requested topic once (latest content); deliver notifications."""
+    def _perform(self, outputs: list[GossipOutput]) -> None:  # worker thread
+        """Publish each requested topic once (latest content); hand notifications to the loop."""
         state_full: bool | None = None
         topics: set[Topic] = set()
         for o in outputs:
@@ -673,11 +772,10 @@ class ZenohBus:
                     list(o.record.members),
                 )
             elif isinstance(o, Agreed):
-                self._agreed.set()
+                self._to_loop(self._agreed.set)
             elif isinstance(o, Disagreed):
                 log.error("drone %d: epoch %d assignment hashes differ: %s", self.drone_id, o.epoch, o.hashes)
-            self._notify(o)
-        self._wake.set()
+            self._to_loop(self._notify, o)
         if self._session is None or not self._started:
             return
         if Topic.EPOCH in topics:
@@ -698,7 +796,7 @@ class ZenohBus:
         self.stats.published += 1
         self.stats.bytes_out += len(payload)
 
-    def _notify(self, note: Notification) -> None:
+    def _notify(self, note: Notification) -> None:  # loop thread
         if self._notes.full():
             with contextlib.suppress(asyncio.QueueEmpty):
                 self._notes.get_nowait()  # notifications are hints; the state is in the core
@@ -727,14 +825,13 @@ async def open_bus(
     zbus = ZenohBus(mission, drone_id, zenoh_config, **options)
     try:
         await zbus._open()
+        zbus._start_worker()
         async with asyncio.TaskGroup() as tg:
-            pump = tg.create_task(zbus._pump(), name=f"skybid-bus-pump-{drone_id}")
-            timer = tg.create_task(zbus._timer(), name=f"skybid-bus-timer-{drone_id}")
+            watch = tg.create_task(zbus._watch_worker(), name=f"skybid-bus-watch-{drone_id}")
             try:
                 await zbus._join(autostart)
                 yield zbus
             finally:
-                pump.cancel()
-                timer.cancel()
+                watch.cancel()
     finally:
         await zbus._close()

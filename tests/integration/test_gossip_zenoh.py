@@ -347,6 +347,31 @@ async def test_wait_agreed_hook_and_bounded_hold() -> None:
 
 @integration
 @pytest.mark.timeout(60)
+async def test_an_allocation_never_stalls_the_event_loop() -> None:
+    # One drone and 120 waypoints: the whole auction and its local search run in one go (a few hundred ms of
+    # CPU). On the gossip worker the loop, where the flight loop answers the vehicle, keeps running meanwhile.
+    solo = Mission("worker-solo", random_instance(np.random.default_rng(28), 1, 120))
+    async with open_bus(solo, 1, loopback_config(), autostart=False) as zbus:
+        ticks = 0
+
+        async def flight_loop() -> None:
+            nonlocal ticks
+            while True:
+                await asyncio.sleep(0.001)
+                ticks += 1
+
+        flying = asyncio.create_task(flight_loop())
+        zbus.start()
+        assert zbus.agreement is None  # start() only queued the work
+        agreement = await zbus.wait_agreed(30.0)
+        flying.cancel()
+    assert agreement is not None
+    assert agreement.result.assignment == centralised_replay(solo.instance).assignment
+    assert ticks >= 5, ticks
+
+
+@integration
+@pytest.mark.timeout(60)
 async def test_open_failures_are_bus_errors_and_never_hang() -> None:
     inst = random_instance(np.random.default_rng(27), 1, 2)
     mission = Mission("open-test", inst)
