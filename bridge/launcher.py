@@ -100,6 +100,16 @@ def free_tcp_port() -> int:
         return int(s.getsockname()[1])
 
 
+def distinct_free_tcp_ports(n: int) -> list[int]:
+    """``n`` different free loopback ports (at least one)."""
+    ports: list[int] = []
+    while len(ports) < max(1, n):
+        port = free_tcp_port()
+        if port not in ports:
+            ports.append(port)
+    return ports
+
+
 def default_out_dir(name: str) -> Path:
     stamp = datetime.datetime.now().strftime("%Y%m%d-%H%M%S")
     base = Path("runs") / f"{name}-{stamp}"
@@ -166,10 +176,10 @@ async def run(req: RunRequest) -> dict[str, Any]:
             # their imports and zenoh start-up overlap the world's (≈ 0.4 s of every run).
             for sysid in simulated:
                 urls[sysid] = f"{PORTS_PREFIX}{ports}"
-        seed_port = free_tcp_port()
+        mesh_ports = distinct_free_tcp_ports(len(scenario.drones))  # the first drone's is the mesh's seed
         mission_id = f"{scenario.name}-{os.getpid()}"[:64]
         # Where the mesh is, for `skybid bridge` / `skybid status` started by hand.
-        (out / "mesh.json").write_text(json.dumps({"mission": mission_id, "zenoh_connect": [seed_port]}))
+        (out / "mesh.json").write_text(json.dumps({"mission": mission_id, "zenoh_connect": mesh_ports}))
         bridge_fault = scenario.faults.bridge
         if scenario.bridge or req.bridge or bridge_fault is not None:
             # The fleet system (sysid 251) gets a key of its own: what ground stations sign commands to it with.
@@ -181,12 +191,12 @@ async def run(req: RunRequest) -> dict[str, Any]:
                 write_key(fleet_key[FLEET_SYSID])
             bridge_args = [*(a for s, f in {**keys, **fleet_key}.items() for a in ("--signing-key", f"{s}={f}")),
                            *req.bridge_args]
-            bridges.append(await start_bridge(ref, mission_id, seed_port, out, env,
+            bridges.append(await start_bridge(ref, mission_id, mesh_ports, out, env,
                                               [*bridge_args, *(["--inject-faults"] if bridge_fault else [])],
                                               allow_unsigned=not req.signing))
             if bridge_fault is not None and bridge_fault.restart:
                 supervisor = asyncio.create_task(_supervise_bridge(bridges[0], functools.partial(
-                    start_bridge, ref, mission_id, seed_port, out, env, bridge_args,
+                    start_bridge, ref, mission_id, mesh_ports, out, env, bridge_args,
                     allow_unsigned=not req.signing, instance=2), bridges))
         for k, d in enumerate(scenario.drones):
             ddir = out / f"drone{d.drone_id}"
@@ -194,9 +204,13 @@ async def run(req: RunRequest) -> dict[str, Any]:
             args = [sys.executable, "-m", "onboard", "--scenario", ref, "--id", str(d.drone_id),
                     "--vehicle", urls[d.drone_id], "--out", str(ddir), "--controller", controller.value,
                     "--mission", mission_id]
-            # Zenoh peer mode on loopback: the first drone listens on a known port, the others dial it and
-            # gossip finds the rest (explicit endpoints, multicast off: parallel runs never meet).
-            args += ["--zenoh-listen", str(seed_port)] if k == 0 else ["--zenoh-connect", str(seed_port)]
+            # Zenoh peer mode on loopback, multicast off (parallel runs never meet): every drone listens on a
+            # port of its own and dials every drone before it, so each pair has a configured endpoint that
+            # zenoh retries until it connects. (Gossip scouting alone, from one seed, left some pairs of a
+            # 20-drone fleet starting on 2 cores unconnected for good: the fleet never agreed.)
+            args += ["--zenoh-listen", str(mesh_ports[k])]
+            for port in mesh_ports[:k]:
+                args += ["--zenoh-connect", str(port)]
             if req.speed == "max":
                 # Lockstep holds the vehicles' clock while the fleet agrees, so waiting costs no mission time;
                 # a 20-drone epoch 0 takes minutes of wall time on 2 cores (docs/benchmarks.md, "Scale").
@@ -245,14 +259,15 @@ async def run(req: RunRequest) -> dict[str, Any]:
     return result
 
 
-async def start_bridge(scenario_ref: str, mission_id: str, seed_port: int, out: Path, env: Mapping[str, str],
+async def start_bridge(scenario_ref: str, mission_id: str, mesh_ports: Sequence[int], out: Path,
+                       env: Mapping[str, str],
                        extra: Sequence[str] = (), allow_unsigned: bool = False,
                        instance: int = 1) -> asyncio.subprocess.Process:
     """`skybid bridge` for this run: QGroundControl's udpout 14550 and a udpin on a free port (both written to
     bridge_ports.json), the fleet-wide recording in fleet.tlog; it dials the mesh like a drone. Its links are
     signed-only unless the run does not sign (``allow_unsigned``); any ``--gcs*`` link in ``extra`` replaces them.
     A bridge restarted after a crash (``instance`` 2, 3, ...) writes its own files (bridge-2.log, fleet-2.tlog,
-    ...): the crashed one's recording is kept."""
+    ...): the crashed one's recording is kept. It dials every drone's port (``mesh_ports``)."""
     kind = "--gcs-allow-unsigned" if allow_unsigned else "--gcs"
     own_links = any(a.split("=", 1)[0] in ("--gcs", "--gcs-allow-unsigned") for a in extra)
     gcs = [] if own_links else [kind, "udpout://127.0.0.1:14550", kind, "udpin://127.0.0.1:0"]
@@ -260,7 +275,8 @@ async def start_bridge(scenario_ref: str, mission_id: str, seed_port: int, out: 
     with open(out / f"bridge{n}.log", "wb") as log:
         return await asyncio.create_subprocess_exec(
             sys.executable, "-m", "bridge.cli", "bridge", "--mission", mission_id, "--scenario", scenario_ref,
-            "--zenoh-connect", str(seed_port), *gcs, "--ports-file", str(out / f"bridge{n}_ports.json"),
+            *(a for port in mesh_ports for a in ("--zenoh-connect", str(port))), *gcs,
+            "--ports-file", str(out / f"bridge{n}_ports.json"),
             "--stats-file", str(out / f"bridge{n}_stats.json"), "--tlog", str(out / f"fleet{n}.tlog"), *extra,
             stdin=asyncio.subprocess.DEVNULL, stdout=log, stderr=log, env=dict(env))
 

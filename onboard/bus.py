@@ -97,6 +97,7 @@ __all__ = [
     "parse_key",
     "parse_mav_key",
     "record_digest",
+    "state_without_seq",
     "validate_mission_id",
 ]
 
@@ -553,6 +554,37 @@ def encode(message: BusMessage) -> bytes:
     return out
 
 
+_STATE_FIELDS = 9  # the body of a state message (_enc_state / _dec_state)
+_STATE_SEQ_INDEX = 5  # [version, kind, epoch, inputs_digest, sender, seq, ...]
+
+
+def state_without_seq(payload: bytes) -> tuple[int, bytes] | None:
+    """``(seq, the payload with its seq cut out)`` for a payload shaped like a state message, else None.
+
+    Re-publishes of one state differ only in the publish counter ``seq``: a receiver that keeps the rest of
+    the last state it decoded from a sender recognises a repeat by one bytes comparison instead of decoding it
+    again (a full 200-round state costs milliseconds, and every drone re-publishes its state every second).
+    Only the header is unpacked here; anything odd returns None and the caller decodes as usual.
+    """
+    try:
+        unpacker = msgpack.Unpacker(raw=False, max_buffer_size=len(payload) + 1)
+        unpacker.feed(payload)
+        if unpacker.read_array_header() != 2 + _STATE_FIELDS:
+            return None
+        if unpacker.unpack() != SCHEMA_VERSION or unpacker.unpack() != Kind.STATE.value:
+            return None
+        for _ in range(_STATE_SEQ_INDEX - 2):
+            unpacker.skip()
+        seq_at = unpacker.tell()
+        seq = unpacker.unpack()
+        rest_at = unpacker.tell()
+    except (ValueError, TypeError, msgpack.UnpackException):
+        return None
+    if isinstance(seq, bool) or not isinstance(seq, int) or seq < 0:
+        return None
+    return seq, payload[:seq_at] + payload[rest_at:]
+
+
 def topic_of(message: BusMessage) -> Topic:
     """The topic a message travels on."""
     return _TOPIC_OF[type(message)]
@@ -752,7 +784,8 @@ def _dec_record(value: object, where: str) -> EpochRecord:
 
 
 def _dec_state(value: object, where: str) -> GossipState:
-    epoch, digest, sender, seq, round_index, closed_from, closed_v, bids_v, hashes_v = _list(value, where, 9)
+    fields = _list(value, where, _STATE_FIELDS)
+    epoch, digest, sender, seq, round_index, closed_from, closed_v, bids_v, hashes_v = fields
     r_end = _int(round_index, f"{where}.round_index", 0, _U31_MAX)
     r0 = _int(closed_from, f"{where}.closed_from", 0, _U31_MAX)
     if r0 > r_end:

@@ -114,6 +114,7 @@ __all__ = [
     "Rejoin",
     "ReleaseTasks",
     "ReportProgress",
+    "StateRepeat",
     "better_record",
 ]
 
@@ -276,7 +277,16 @@ class Rejoin:
     charge_ah: float | None = None
 
 
-GossipEvent = BusMessage | MemberUp | MemberDown | ReportProgress | ReleaseTasks | Leave | Rejoin
+@dataclass(frozen=True, slots=True)
+class StateRepeat:
+    """Input: drone ``sender`` re-published, as number ``seq``, the state it last sent (the adapter recognised
+    the repeat without decoding it). Only the publish counter is news: it feeds the loss estimate."""
+
+    sender: int
+    seq: int
+
+
+GossipEvent = BusMessage | MemberUp | MemberDown | ReportProgress | ReleaseTasks | Leave | Rejoin | StateRepeat
 
 
 @dataclass(frozen=True, slots=True)
@@ -566,6 +576,10 @@ class GossipNode:
             return self._on_snapshot(event, now)
         if isinstance(event, Pose):
             return []  # poses feed other drones' barriers, not the allocation
+        if isinstance(event, StateRepeat):
+            if event.sender != self.drone_id and event.sender in self._mission_ids:
+                self._count_seq(event.sender, event.seq)
+            return []
         if isinstance(event, MemberUp):
             return self._on_up(event.drone_id, now)
         if isinstance(event, MemberDown):

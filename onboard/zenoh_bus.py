@@ -81,6 +81,7 @@ from onboard.gossip import (
     Rejoin,
     ReleaseTasks,
     ReportProgress,
+    StateRepeat,
 )
 from onboard.instance import Point3
 from onboard.zenoh_config import to_zenoh
@@ -93,6 +94,7 @@ T = TypeVar("T")
 
 _MIN_TIMER_S = 0.0005
 _POSE_SUFFIX = "/" + Topic.POSE.value
+_STATE_SUFFIX = "/" + Topic.STATE.value
 
 
 def _set_exception(fut: asyncio.Future[None], exc: BaseException) -> None:
@@ -154,6 +156,7 @@ class BusStats:
     bytes_out: int = 0
     malformed: int = 0
     duplicates: int = 0
+    state_repeats: int = 0
     injected_drops: int = 0
     partition_drops: int = 0
     queue_drops: int = 0
@@ -281,6 +284,10 @@ class ZenohBus:
         self._entities: list[Any] = []
         self._publishers: dict[Topic, zenoh.Publisher] = {}
         self._last_payload: dict[str, bytes] = {}
+        # Per state key: (sender, the last decoded state without its seq), valid while the core's record is
+        # the one it was decoded under (see _process).
+        self._last_state: dict[str, tuple[int, bytes]] = {}
+        self._last_state_record: object = None
         self._started = False
         self._held = False
         #: Latest pose of every other drone (for the barriers), with the local wall time it arrived.
@@ -726,6 +733,18 @@ class ZenohBus:
         if self._last_payload.get(key_expr) == payload:
             self.stats.duplicates += 1  # e.g. an unchanged periodic re-publish
             return
+        repeat = bus.state_without_seq(payload) if key_expr.endswith(_STATE_SUFFIX) else None
+        if repeat is not None:
+            if self._last_state_record is not self.core.record:  # merged under another record: decode again
+                self._last_state.clear()
+                self._last_state_record = self.core.record
+            last = self._last_state.get(key_expr)
+            if last is not None and last[1] == repeat[1]:
+                # The sender's state, unchanged since we merged it, re-published (every second once agreed):
+                # merging it again would change nothing, only its publish counter is news.
+                self.stats.state_repeats += 1
+                outputs += self.core.handle(StateRepeat(last[0], repeat[0]), now)
+                return
         try:
             node, msg = bus.decode_sample(self.mission.mission_id, key_expr, payload)
         except BusProtocolError as exc:
@@ -736,6 +755,8 @@ class ZenohBus:
             self.stats.own_echo += 1
             return
         self._last_payload[key_expr] = payload
+        if repeat is not None and isinstance(msg, bus.GossipState):
+            self._last_state[key_expr] = (msg.sender_id, repeat[1])
         outputs += self.core.handle(msg, now)
 
     def _answer(self, query: zenoh.Query) -> None:

@@ -42,6 +42,7 @@ from onboard.bus import (
     key,
     parse_key,
     record_digest,
+    state_without_seq,
 )
 from onboard.instance import Battery, Drone, Instance, Obstacle, Waypoint
 from tests.unit.test_architecture import IO_MODULES, uses
@@ -492,6 +493,29 @@ def test_corrupted_payloads_decode_or_fail_cleanly(msg: bus.BusMessage, data: st
     except BusProtocolError:
         return
     assert encode(back)  # whatever decodes is a valid message again
+
+
+@settings(max_examples=200, deadline=None)
+@given(state=gossip_states(), other=gossip_states(), seq=st.integers(0, 1 << 40))
+def test_a_state_without_its_seq_identifies_re_publishes(state: GossipState, other: GossipState, seq: int) -> None:
+    again = replace(state, seq=seq)
+    first, second = state_without_seq(encode(state)), state_without_seq(encode(again))
+    assert first is not None and second is not None
+    assert (first[0], second[0]) == (state.seq, seq)
+    assert first[1] == second[1]  # only the seq differs
+    third = state_without_seq(encode(other))
+    assert third is not None
+    assert (third[1] == first[1]) == (replace(other, seq=0) == replace(state, seq=0))
+
+
+@settings(max_examples=200, deadline=None)
+@given(msg=messages, data=st.binary(max_size=200))
+def test_state_without_seq_is_none_for_anything_else(msg: bus.BusMessage, data: bytes) -> None:
+    if not isinstance(msg, GossipState):
+        assert state_without_seq(encode(msg)) is None
+    split = state_without_seq(data)  # never raises
+    if split is not None:
+        assert split[0] >= 0 and len(split[1]) < len(data)
 
 
 # ----------------------------------------------------------------------------------------------------

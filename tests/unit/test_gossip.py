@@ -45,6 +45,7 @@ from onboard.gossip import (
     Rejoin,
     ReleaseTasks,
     ReportProgress,
+    StateRepeat,
     better_record,
 )
 from onboard.instance import Battery, Drone, Instance, Waypoint, random_instance
@@ -325,6 +326,20 @@ def test_loss_estimate_follows_the_injected_loss() -> None:
     net.run_until(net.agreed())
     estimates = [n.loss_estimate for n in net.nodes.values()]
     assert all(0.15 < e < 0.45 for e in estimates), estimates
+
+
+def test_a_recognised_repeat_counts_only_its_publish_counter() -> None:
+    net = make_net(inst_of(3, 6, 5), seed=5)
+    net.start_all()
+    net.run_until(net.agreed())
+    node = net.nodes[1]
+    before = (node.record, node.agreement, node.loss_estimate)
+    now = net.now
+    for seq in range(1000, 1040, 2):  # every other re-publish of drone 2 missed
+        assert node.handle(StateRepeat(2, seq), now) == []
+    assert node.handle(StateRepeat(1, 5000), now) == [] and node.handle(StateRepeat(99, 1), now) == []
+    assert (node.record, node.agreement) == before[:2]
+    assert node.loss_estimate > before[2] + 0.2
 
 
 # ----------------------------------------------------------------------------------------------------
