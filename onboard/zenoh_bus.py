@@ -148,7 +148,8 @@ class FaultConfig:
 
 @dataclass(slots=True)
 class BusStats:
-    """Adapter counters (all since open)."""
+    """Adapter counters (all since open). Each is written by one thread only: ``poses``, ``injected_drops``,
+    ``partition_drops`` and ``queue_drops`` by the loop and zenoh's threads, the rest by the gossip worker."""
 
     received: int = 0
     bytes_in: int = 0
@@ -164,6 +165,7 @@ class BusStats:
     own_echo: int = 0
     snapshots_served: int = 0
     snapshot_replies: int = 0
+    poses: int = 0  # other drones' poses taken on the loop (not in ``received``)
 
     def as_dict(self) -> dict[str, int]:
         return {name: getattr(self, name) for name in self.__slots__}
@@ -484,8 +486,8 @@ class ZenohBus:
             try:
                 node, msg = bus.decode_sample(self.mission.mission_id, key_expr, payload)
             except BusProtocolError as exc:
-                self.stats.malformed += 1
                 log.warning("drone %d: bad snapshot from %s: %s", self.drone_id, key_expr, exc)
+                self._to_worker((_Item.SAMPLE, key_expr, payload))  # the worker counts it (one writer per counter)
                 continue
             if node == self.drone_id:
                 continue
@@ -604,20 +606,16 @@ class ZenohBus:
         self._work.append(item)
 
     def _take_pose(self, key_expr: str, payload: bytes) -> None:  # loop thread
-        self.stats.received += 1
-        self.stats.bytes_in += len(payload)
         try:
             node, msg = bus.decode_sample(self.mission.mission_id, key_expr, payload)
-        except BusProtocolError as exc:
-            self.stats.malformed += 1
-            log.debug("drone %d: dropped %s: %s", self.drone_id, key_expr, exc)
+        except BusProtocolError:
+            node, msg = None, None
+        if node is None or node == self.drone_id or not isinstance(msg, bus.Pose):
+            # Bad (or our own echo): the worker decodes it again and counts it, so each counter has one writer.
+            self._work.append((_Item.SAMPLE, key_expr, payload))
             return
-        if node == self.drone_id:
-            self.stats.own_echo += 1
-        elif isinstance(msg, bus.Pose):
-            self.poses[msg.drone_id] = PoseSeen(msg.pos_enu_m, msg.vel_enu_m_s, msg.time_boot_ms, self._clock())
-        else:  # a valid message of another kind cannot come with a pose key (decode_sample checks)
-            self.stats.malformed += 1
+        self.stats.poses += 1
+        self.poses[msg.drone_id] = PoseSeen(msg.pos_enu_m, msg.vel_enu_m_s, msg.time_boot_ms, self._clock())
 
     def _to_worker(self, item: _InboxItem) -> None:  # loop thread
         self._work.append(item)
