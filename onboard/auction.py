@@ -1003,27 +1003,23 @@ def improve_routes(problem: Problem, routes: Sequence[Sequence[int]], max_moves:
         r.set(i, _intra_opt(problem, i, r.seqs[i]))
     limit = 20 * problem.n_waypoints + 100 if max_moves is None else max_moves
     moves = 0
-    # A pair's screen and the source's sorted candidates depend only on the routes involved: keep them
-    # until one of those routes changes (a move touches two routes; re-screening all n² pairs per move
-    # was 95 % of a 20×200 allocation). Same candidates in the same order: the same moves.
+    # A pair's screen depends only on its two routes: keep it until one of them changes (a move touches two
+    # routes; re-screening all n² pairs per move was 95 % of a 20×200 allocation). Same candidates in the
+    # same order: the same moves.
     screens: dict[tuple[int, int], list[tuple[int, int, int, int, int]]] = {}
-    sorted_cands: dict[int, list[tuple[int, int, int, int, int, int]]] = {}
     while moves < limit:
         order = sorted(range(problem.n_drones), key=lambda i: (-r.time[i], problem.drone_ids[i]))
         applied: tuple[int, int] | None = None
         for a in order:
-            cands = sorted_cands.get(a)
-            if cands is None:
-                cands = []
-                for b in range(problem.n_drones):
-                    if b == a:
-                        continue
-                    screened = screens.get((a, b))
-                    if screened is None:
-                        screened = screens[(a, b)] = _screen_pair(problem, r, a, b)
-                    cands.extend((hi, lo, kind, b, i, j) for hi, lo, kind, i, j in screened)
-                cands.sort()
-                sorted_cands[a] = cands
+            cands: list[tuple[int, int, int, int, int, int]] = []
+            for b in range(problem.n_drones):
+                if b == a:
+                    continue
+                screened = screens.get((a, b))
+                if screened is None:
+                    screened = screens[(a, b)] = _screen_pair(problem, r, a, b)
+                cands.extend((hi, lo, kind, b, i, j) for hi, lo, kind, i, j in screened)
+            cands.sort()
             for hi, lo, kind, b, i, j in cands:
                 if _apply_candidate(problem, r, a, b, (hi, lo, kind, i, j)):
                     applied = (a, b)
@@ -1034,7 +1030,6 @@ def improve_routes(problem: Problem, routes: Sequence[Sequence[int]], max_moves:
             break
         changed = set(applied)
         screens = {k: v for k, v in screens.items() if not changed.intersection(k)}
-        sorted_cands = {}  # every source has a pair with a changed route
         moves += 1
     return r.seqs
 
