@@ -175,10 +175,9 @@ class _Item(enum.Enum):
     SAMPLE = 1
     ALIVE = 2
     QUERY = 3
-    COMMAND = 4  # from the application (loop thread): a GossipEvent
+    EVENT = 4  # a GossipEvent for the core: an application command, or a decoded snapshot reply at join
     START = 5
-    MESSAGE = 6  # an already decoded message (snapshot replies at join)
-    BARRIER = 7  # resolves a loop future once everything queued before it is processed
+    BARRIER = 6  # resolves a loop future once everything queued before it is processed
 
 
 _InboxItem = tuple[_Item, str, Any]
@@ -394,7 +393,7 @@ class ZenohBus:
         self._command(Rejoin(pos_enu_m, charge_ah))
 
     def _command(self, event: GossipEvent) -> None:
-        self._to_worker((_Item.COMMAND, "", event))
+        self._to_worker((_Item.EVENT, "", event))
 
     # -- open / close --------------------------------------------------------------------------------
 
@@ -492,7 +491,7 @@ class ZenohBus:
             if node == self.drone_id:
                 continue
             self.stats.snapshot_replies += 1
-            self._to_worker((_Item.MESSAGE, key_expr, msg))
+            self._to_worker((_Item.EVENT, key_expr, msg))
 
     async def _close(self) -> None:
         await self._stop_worker()
@@ -694,16 +693,13 @@ class ZenohBus:
     def _process(self, item: _InboxItem, outputs: list[GossipOutput]) -> None:  # worker thread
         kind, key_expr, value = item
         now = self._clock()
-        if kind is _Item.COMMAND:
+        if kind is _Item.EVENT:
             outputs += self.core.handle(value, now)
             return
         if kind is _Item.START:
             if not self._started:
                 self._started = True
                 outputs += self.core.start(now)
-            return
-        if kind is _Item.MESSAGE:
-            outputs += self.core.handle(value, now)
             return
         if kind is _Item.BARRIER:
             self._to_loop(_set_result, value)
