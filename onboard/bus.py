@@ -101,7 +101,7 @@ __all__ = [
     "validate_mission_id",
 ]
 
-SCHEMA_VERSION = 1
+SCHEMA_VERSION = 2
 """Wire schema version carried as the first element of every payload."""
 
 KEY_PREFIX = "skybid"
@@ -303,12 +303,18 @@ class Snapshot:
 
 @dataclass(frozen=True, slots=True)
 class Pose:
-    """A drone's position and velocity at a vehicle time (20 Hz): what other drones' barriers need."""
+    """A drone's position and velocity at a vehicle time (20 Hz): what other drones' barriers need.
+
+    ``avoiding`` is True while the drone's own barrier filter flies it, so it takes half of every
+    separation; False under its autopilot (take-off, landing), on the ground, or yielded to an operator:
+    the others must then keep the whole separation themselves.
+    """
 
     drone_id: int
     time_boot_ms: int
     pos_enu_m: Point3
     vel_enu_m_s: Point3
+    avoiding: bool = False
 
 
 BusMessage = GossipState | EpochRecord | Progress | TaskAnnounce | Snapshot | Pose
@@ -530,7 +536,7 @@ def _enc_snapshot(s: Snapshot) -> list[object]:
 
 
 def _enc_pose(p: Pose) -> list[object]:
-    return [p.drone_id, p.time_boot_ms, _p(p.pos_enu_m), _p(p.vel_enu_m_s)]
+    return [p.drone_id, p.time_boot_ms, _p(p.pos_enu_m), _p(p.vel_enu_m_s), p.avoiding]
 
 
 def encode(message: BusMessage) -> bytes:
@@ -902,9 +908,10 @@ def _dec_snapshot(value: object, where: str) -> Snapshot:
 
 
 def _dec_pose(value: object, where: str) -> Pose:
-    drone_id, t_ms, pos, vel = _list(value, where, 4)
+    drone_id, t_ms, pos, vel, avoiding = _list(value, where, 5)
     return Pose(_drone_id(drone_id, f"{where}.drone_id"), _int(t_ms, f"{where}.time_boot_ms", 0, _I64_MAX),
-                _point(pos, f"{where}.pos_enu_m"), _point(vel, f"{where}.vel_enu_m_s"))
+                _point(pos, f"{where}.pos_enu_m"), _point(vel, f"{where}.vel_enu_m_s"),
+                _bool(avoiding, f"{where}.avoiding"))
 
 
 _DECODERS: dict[Kind, tuple[str, Callable[[object, str], BusMessage]]] = {

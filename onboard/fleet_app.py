@@ -36,7 +36,7 @@ from onboard.mavtap import open_tap
 from onboard.mission_logic import Phase, ReturnReason, WaypointMission
 from onboard.reference import RouteParams, WaypointRoute
 from onboard.telemetry import Sample
-from onboard.zenoh_bus import ZenohBus, open_bus
+from onboard.zenoh_bus import PoseSeen, ZenohBus, open_bus
 from skybid.scenario import DroneSpec, Scenario
 
 HOLD_REAL_TIME_S = 0.1  # vehicle seconds passing during a hold that show the world is not waiting for us
@@ -44,6 +44,10 @@ AGREE_HOLD_S = 2.0  # wall seconds a tick answer may be held for an epoch to agr
 PROGRESS_PERIOD_S = 0.05  # vehicle seconds between pose/progress reports (20 Hz)
 REPORT_POLL_S = 0.005  # wall seconds between looks at the latest sample during take-off and landing
 NEIGHBOUR_STALE_S = 0.5  # wall seconds after which a neighbour pose is not used
+# ā of a neighbour that does not avoid (autopilot take-off or landing, on the ground, operator): the
+# acceleration it may have towards us, which the barrier keeps margin for (ā/(γ1γ2) ≈ 0.3 m at rest). The
+# simulated autopilot's LAND brakes a 2 m/s drift at about 3.5 m/s², but rarely straight at a neighbour.
+NON_AVOIDING_ACC_M_S2 = 1.5
 FLEET_POLL_S = 0.05  # wall seconds between looks at the liveliness view while waiting for the fleet
 
 
@@ -53,6 +57,18 @@ class _Pose:
     pos_enu_m: tuple[float, float, float]
     vel_enu_m_s: tuple[float, float, float]
     wall_s: float
+
+
+def neighbours_from_poses(poses: Mapping[int, PoseSeen], own_id: int, now_wall_s: float) -> list[Neighbour]:
+    """The other drones as the barrier sees them: fresh poses only. A neighbour whose own filter does not
+    fly it (take-off, landing, ground, operator) takes no half of the separation: we keep all of it, with a
+    margin for its acceleration."""
+    out = []
+    for drone_id, pose in poses.items():
+        if drone_id != own_id and now_wall_s - pose.wall_s < NEIGHBOUR_STALE_S:
+            out.append(Neighbour(pose.pos_enu_m, pose.vel_enu_m_s, drone_id, reciprocal=pose.avoiding,
+                                 acc_bound_m_s2=0.0 if pose.avoiding else NON_AVOIDING_ACC_M_S2))
+    return out
 
 
 def _charge_ah(link: VehicleLink, drone: DroneSpec) -> float:
@@ -93,6 +109,7 @@ class FleetRunner:
         self.epoch_seen = -1
         self.route_flown: tuple[tuple[float, float, float], ...] = ()
         self.last_report_t = -math.inf
+        self.avoiding = False  # the barrier filter is flying the vehicle now (gossiped with the pose)
         self.visit_log: list[dict[str, Any]] = []
         self.soc_log: list[tuple[float, float]] = []
         self.return_positions: list[list[float]] = []
@@ -120,12 +137,7 @@ class FleetRunner:
         return set(self.bus.core.visited) | set(self.logic.visited)
 
     def neighbours(self) -> list[Neighbour]:
-        now = time.monotonic()
-        out = []
-        for drone_id, pose in self.bus.poses.items():
-            if drone_id != self.drone.drone_id and now - pose.wall_s < NEIGHBOUR_STALE_S:
-                out.append(Neighbour(pose.pos_enu_m, pose.vel_enu_m_s, drone_id))
-        return out
+        return neighbours_from_poses(self.bus.poses, self.drone.drone_id, time.monotonic())
 
     async def hold_for_decisions(self) -> None:
         """Lockstep hook: hold this tick's answer while the fleet decides an epoch that concerns us (bounded),
@@ -220,6 +232,7 @@ class FleetRunner:
         self.log("left_fleet", t, reason=reason, released=list(remaining))
 
     def report_yielded(self) -> None:
+        self.avoiding = False  # the operator flies it now
         s = self.in_fleet_frame(self.link.state.sample)
         if s is not None:
             self.report(s.time_boot_ms / 1000.0, s.pos_enu_m, s.vel_enu_m_s)
@@ -278,7 +291,7 @@ class FleetRunner:
             return
         self.last_report_t = t_s
         charge = _charge_ah(self.link, self.drone)
-        self.bus.publish_pose(int(t_s * 1000), pos, vel)
+        self.bus.publish_pose(int(t_s * 1000), pos, vel, self.avoiding)
         done = self.fleet_visited()  # the current target, not the route's first (already visited) waypoint
         target = next((w for w in self.logic.route if w not in done), None)
         self.bus.report_progress(pos, charge, tuple(self.logic.visited), target)
@@ -321,6 +334,20 @@ class FleetRunner:
         await link.start_offboard()
         self.logic.took_off()
         self.route_flown = ()
+        self.avoiding = True
+        try:
+            await self._fly_route()
+        finally:
+            self.avoiding = False
+        async with self._reporting():
+            await link.land(wait_disarmed=True)
+        log("landed", link.state.vehicle_time_s)
+        self.logic.step(link.state.vehicle_time_s or 0.0, self.drone.base_enu_m, _charge_ah(link, self.drone),
+                        self.fleet_visited(), landed=True, all_waypoint_ids=self.all_ids)
+
+    async def _fly_route(self) -> None:
+        """The barrier filter flies the vehicle (OFFBOARD/GUIDED) until the route ends above the base."""
+        link, log = self.link, self.log
         async with contextlib.aclosing(link.samples()) as samples:
             async for raw in samples:
                 sample = self.in_fleet_frame(raw)  # accelerations are the same in both frames
@@ -329,7 +356,7 @@ class FleetRunner:
                 self.take_agreement()
                 state = state_of(sample)
                 step = self.logic.step(t, sample.pos_enu_m, _charge_ah(link, self.drone), self.fleet_visited(),
-                                       landed=False, all_waypoint_ids=self.all_ids)
+                                       landed=False, all_waypoint_ids=self.all_ids, vel_enu_m_s=sample.vel_enu_m_s)
                 for w in step.visited:
                     self.visit_log.append({"id": w, "t_s": round(t, 3), "position": list(sample.pos_enu_m)})
                     log("visited", t, waypoint=w)
@@ -357,11 +384,6 @@ class FleetRunner:
                     self.certs.write(t, sample.time_boot_ms, state, ref, out)
                 if step.land:
                     break
-        async with self._reporting():
-            await link.land(wait_disarmed=True)
-        log("landed", link.state.vehicle_time_s)
-        self.logic.step(link.state.vehicle_time_s or 0.0, self.drone.base_enu_m, _charge_ah(link, self.drone),
-                        self.fleet_visited(), landed=True, all_waypoint_ids=self.all_ids)
 
     async def charge(self) -> None:
         link, log = self.link, self.log

@@ -30,6 +30,10 @@ from onboard.energy import EnergyModel, should_return
 
 Vec3 = tuple[float, float, float]
 
+LAND_RADIUS_M = 0.5  # horizontal distance from the point above the base at which LAND may start
+LAND_SPEED_M_S = 0.5  # and the horizontal speed below which it may: the autopilot's LAND only brakes, so a
+# drone switched to LAND at 2 m/s drifted 0.6 m off its pad, towards a neighbour flying home past it
+
 
 class Phase(enum.Enum):
     PREFLIGHT = "preflight"
@@ -104,7 +108,7 @@ class WaypointMission:
         return tuple(w for w in self.route if w not in fleet_visited and w not in self.visited)
 
     def step(self, t_s: float, pos_enu_m: Vec3, charge_ah: float, fleet_visited: set[int], landed: bool,
-             all_waypoint_ids: set[int]) -> Step:
+             all_waypoint_ids: set[int], vel_enu_m_s: Vec3 = (0.0, 0.0, 0.0)) -> Step:
         done_fleet = all_waypoint_ids <= (fleet_visited | set(self.visited))
         if self.phase is Phase.FLYING:
             return self._flying(t_s, pos_enu_m, charge_ah, fleet_visited, done_fleet)
@@ -115,7 +119,9 @@ class WaypointMission:
                 self.phase = Phase.FLYING
                 return self._flying(t_s, pos_enu_m, charge_ah, fleet_visited, done_fleet)
             home = self.home_enu_m
-            if math.hypot(pos_enu_m[0] - home[0], pos_enu_m[1] - home[1]) < 0.5 and abs(pos_enu_m[2] - home[2]) < 1.0:
+            if (math.hypot(pos_enu_m[0] - home[0], pos_enu_m[1] - home[1]) < LAND_RADIUS_M
+                    and abs(pos_enu_m[2] - home[2]) < 1.0
+                    and math.hypot(vel_enu_m_s[0], vel_enu_m_s[1]) < LAND_SPEED_M_S):
                 self.phase = Phase.LANDING
                 return Step((home,), (), land=True)
             return Step((home,), ())

@@ -86,7 +86,7 @@ from onboard.gossip import (
 from onboard.instance import Point3
 from onboard.zenoh_config import to_zenoh
 
-__all__ = ["BusError", "BusStats", "FaultConfig", "Notification", "ZenohBus", "open_bus"]
+__all__ = ["BusError", "BusStats", "FaultConfig", "Notification", "PoseSeen", "ZenohBus", "open_bus"]
 
 log = logging.getLogger(__name__)
 
@@ -231,6 +231,7 @@ class PoseSeen:
     vel_enu_m_s: Point3
     time_boot_ms: int
     wall_s: float
+    avoiding: bool = False  # its own barrier filter flies it (see `bus.Pose`)
 
 
 class ZenohBus:
@@ -371,12 +372,13 @@ class ZenohBus:
         """Publish own progress (position ENU m, charge Ah, visited waypoints, current target)."""
         self._command(ReportProgress(pos_enu_m, charge_ah, visited, target))
 
-    def publish_pose(self, time_boot_ms: int, pos_enu_m: Point3, vel_enu_m_s: Point3) -> None:
-        """Publish this drone's pose (best effort: a lost pose is replaced by the next one)."""
+    def publish_pose(self, time_boot_ms: int, pos_enu_m: Point3, vel_enu_m_s: Point3, avoiding: bool) -> None:
+        """Publish this drone's pose (best effort: a lost pose is replaced by the next one); ``avoiding``:
+        whether its barrier filter is flying it now (see `bus.Pose`)."""
         pub = self._publishers.get(Topic.POSE)
         if pub is None:
             return
-        pose = bus.Pose(self.drone_id, time_boot_ms, pos_enu_m, vel_enu_m_s)
+        pose = bus.Pose(self.drone_id, time_boot_ms, pos_enu_m, vel_enu_m_s, avoiding)
         with contextlib.suppress(zenoh.ZError):
             pub.put(bus.encode(pose))
 
@@ -614,7 +616,8 @@ class ZenohBus:
             self._work.append((_Item.SAMPLE, key_expr, payload))
             return
         self.stats.poses += 1
-        self.poses[msg.drone_id] = PoseSeen(msg.pos_enu_m, msg.vel_enu_m_s, msg.time_boot_ms, self._clock())
+        self.poses[msg.drone_id] = PoseSeen(msg.pos_enu_m, msg.vel_enu_m_s, msg.time_boot_ms, self._clock(),
+                                             msg.avoiding)
 
     def _to_worker(self, item: _InboxItem) -> None:  # loop thread
         self._work.append(item)

@@ -207,7 +207,7 @@ async def test_malformed_payloads_are_counted_and_do_not_disturb_agreement(tmp_p
         garbage = [
             (bus.key(m, 1, Topic.STATE), b""),
             (bus.key(m, 1, Topic.STATE), b"\xc1\x00garbage"),
-            (bus.key(m, 2, Topic.STATE), bytes([0x93, 0x02, 0x01, 0x00])),  # schema version 2
+            (bus.key(m, 2, Topic.STATE), bytes([0x93, 0x03, 0x01, 0x00])),  # schema version 3
             (bus.key(m, 3, Topic.EPOCH), bytes(range(256))),
             (bus.key(m, 3, Topic.PROGRESS), good),  # drone 2's progress on drone 3's key
             (bus.key(m, 1, Topic.TASKS), good),  # a progress on the tasks topic

@@ -166,7 +166,8 @@ def snapshots(draw: st.DrawFn) -> Snapshot:
     )
 
 
-poses = st.builds(bus.Pose, drone_id=ids, time_boot_ms=nat, pos_enu_m=point, vel_enu_m_s=point)
+poses = st.builds(bus.Pose, drone_id=ids, time_boot_ms=nat, pos_enu_m=point, vel_enu_m_s=point,
+                  avoiding=st.booleans())
 
 messages = st.one_of(gossip_states(), records(), progresses, tasks, snapshots(), poses)
 
@@ -209,21 +210,27 @@ def test_record_digest_depends_on_every_part() -> None:
     assert len(digests) == len(variants) + 1
 
 
-def test_golden_bytes_of_schema_v1() -> None:
+def test_golden_bytes_of_schema_v2() -> None:
     # Contract: changing these bytes is a schema change (bump SCHEMA_VERSION and document it).
     progress = Progress(7, 3, 2, (1.5, -2.0, 10.0), None, (4, 9), (), False, 1, 9)
     assert encode(progress).hex() == (
-        "9c0103070302" + "93cb3ff8000000000000cbc000000000000000cb4024000000000000" + "c0920409" + "90c20109"
+        "9c0203070302" + "93cb3ff8000000000000cbc000000000000000cb4024000000000000" + "c0920409" + "90c20109"
     )
     state = GossipState(
         StateMessage(0, D, 2, (RoundAward(4, (Award(11, 2, 5_000_000, 0),), (3,)),), (), ((2, D),)), 5, 4, 9
     )
     assert encode(state).hex() == (
-        "9b0101" + "00" + "d920" + D.encode().hex() + "02" + "09" + "05" + "04"
+        "9b0201" + "00" + "d920" + D.encode().hex() + "02" + "09" + "05" + "04"
         "91" + "93" + "04" + "91" + "94" + "0b" + "02" + "ce004c4b40" + "00" + "91" + "03"
         "90" + "91" + "92" + "02" + "d920" + D.encode().hex()
     )
-    assert SCHEMA_VERSION == 1
+    # v2: the pose carries whether the drone's own barrier filter flies it (a trailing boolean).
+    pose = bus.Pose(3, 1200, (1.0, 0.0, 0.0), (0.0, 0.0, 0.0), True)
+    zero = "cb" + "00" * 8  # float64 0.0
+    assert encode(pose).hex() == (
+        "97" + "02" + "06" + "03" + "cd04b0" + "93" + "cb3ff0000000000000" + zero * 2 + "93" + zero * 3 + "c3"
+    )
+    assert SCHEMA_VERSION == 2
 
 
 # ----------------------------------------------------------------------------------------------------
@@ -292,6 +299,9 @@ def _state_body(**over: Any) -> list[Any]:
     return list(fields.values())
 
 
+V = SCHEMA_VERSION
+
+
 def _pack(*items: Any) -> bytes:
     out: bytes = msgpack.packb(list(items), use_bin_type=True)
     return out
@@ -330,70 +340,71 @@ MALFORMED: list[tuple[str, bytes, str]] = [
     ("a map", msgpack.packb({"v": 1}), "payload: expected a list [version, kind, ...]"),
     ("a scalar", msgpack.packb(1), "payload: expected a list"),
     ("no kind", _pack(1), "payload: expected a list"),
-    ("newer version", _pack(2, 1, *_state_body()), "payload: unsupported schema version 2 (this build speaks 1)"),
+    ("newer version", _pack(3, 1, *_state_body()), "payload: unsupported schema version 3 (this build speaks 2)"),
+    ("older version", _pack(1, 1, *_state_body()), "payload: unsupported schema version 1 (this build speaks 2)"),
     ("version as text", _pack("1", 1), "payload.version: expected an integer"),
     ("version as bool", _pack(True, 1), "payload.version: expected an integer"),
-    ("unknown kind", _pack(1, 99), "payload.kind: expected one of 1 (state)"),
-    ("kind as bool", _pack(1, True), "payload.kind"),
-    ("ext type", _pack(1, 1, msgpack.ExtType(5, b"x")), "state: expected a list of 9"),
-    ("state: missing field", _pack(1, 1, *_state_body()[:-1]), "state: expected a list of 9"),
-    ("state: extra field", _pack(1, 1, *_state_body(), 0), "state: expected a list of 9"),
-    ("state: bad digest", _pack(1, 1, *_state_body(digest="XYZ")), "state.inputs_digest: expected 32 lowercase hex"),
-    ("state: upper-case digest", _pack(1, 1, *_state_body(digest=D.upper())), "state.inputs_digest"),
-    ("state: digest as bytes", _pack(1, 1, *_state_body(digest=D.encode())), "state.inputs_digest"),
-    ("state: negative epoch", _pack(1, 1, *_state_body(epoch=-1)), "state.epoch: expected an integer in 0.."),
-    ("state: sender too large", _pack(1, 1, *_state_body(sender=2**31)), "state.sender: expected an integer in"),
-    ("state: sender as float", _pack(1, 1, *_state_body(sender=2.0)), "state.sender: expected an integer"),
-    ("state: seq negative", _pack(1, 1, *_state_body(seq=-1)), "state.seq: expected an integer >= 0"),
-    ("state: closed_from after round", _pack(1, 1, *_state_body(closed_from=6)), "state.closed_from: 6 is after"),
-    ("state: round gap", _pack(1, 1, *_state_body(closed_from=3)), "state.closed: expected rounds 3..4, got 1"),
+    ("unknown kind", _pack(V, 99), "payload.kind: expected one of 1 (state)"),
+    ("kind as bool", _pack(V, True), "payload.kind"),
+    ("ext type", _pack(V, 1, msgpack.ExtType(5, b"x")), "state: expected a list of 9"),
+    ("state: missing field", _pack(V, 1, *_state_body()[:-1]), "state: expected a list of 9"),
+    ("state: extra field", _pack(V, 1, *_state_body(), 0), "state: expected a list of 9"),
+    ("state: bad digest", _pack(V, 1, *_state_body(digest="XYZ")), "state.inputs_digest: expected 32 lowercase hex"),
+    ("state: upper-case digest", _pack(V, 1, *_state_body(digest=D.upper())), "state.inputs_digest"),
+    ("state: digest as bytes", _pack(V, 1, *_state_body(digest=D.encode())), "state.inputs_digest"),
+    ("state: negative epoch", _pack(V, 1, *_state_body(epoch=-1)), "state.epoch: expected an integer in 0.."),
+    ("state: sender too large", _pack(V, 1, *_state_body(sender=2**31)), "state.sender: expected an integer in"),
+    ("state: sender as float", _pack(V, 1, *_state_body(sender=2.0)), "state.sender: expected an integer"),
+    ("state: seq negative", _pack(V, 1, *_state_body(seq=-1)), "state.seq: expected an integer >= 0"),
+    ("state: closed_from after round", _pack(V, 1, *_state_body(closed_from=6)), "state.closed_from: 6 is after"),
+    ("state: round gap", _pack(V, 1, *_state_body(closed_from=3)), "state.closed: expected rounds 3..4, got 1"),
     (
         "state: rounds not contiguous",
-        _pack(1, 1, *_state_body(closed_from=3, closed=[[3, [], []], [5, [], []]])),
+        _pack(V, 1, *_state_body(closed_from=3, closed=[[3, [], []], [5, [], []]])),
         "state.closed[1].round: expected 4, got 5",
     ),
     (
         "state: negative cost",
-        _pack(1, 1, *_state_body(closed=[[4, [[11, 2, -5, 0]], []]])),
+        _pack(V, 1, *_state_body(closed=[[4, [[11, 2, -5, 0]], []]])),
         "state.closed[0].awards[0].cost_us: expected an integer >= 0, got -5",
     ),
     (
         "state: award too short",
-        _pack(1, 1, *_state_body(closed=[[4, [[11, 2, 5]], []]])),
+        _pack(V, 1, *_state_body(closed=[[4, [[11, 2, 5]], []]])),
         "state.closed[0].awards[0]: expected a list of 4",
     ),
     (
         "state: passes unsorted",
-        _pack(1, 1, *_state_body(closed=[[4, [], [3, 1]]])),
+        _pack(V, 1, *_state_body(closed=[[4, [], [3, 1]]])),
         "state.closed[0].passes: ids must be strictly increasing",
     ),
     (
         "state: bid for a closed round",
-        _pack(1, 1, *_state_body(bids=[[4, 1, []]])),
+        _pack(V, 1, *_state_body(bids=[[4, 1, []]])),
         "state.bids[0].round: bid for round 4, which the sender has closed",
     ),
     (
         "state: bids unsorted",
-        _pack(1, 1, *_state_body(bids=[[5, 2, []], [5, 1, []]])),
+        _pack(V, 1, *_state_body(bids=[[5, 2, []], [5, 1, []]])),
         "state.bids: (round, drone) must be strictly increasing",
     ),
     (
         "state: duplicate bid",
-        _pack(1, 1, *_state_body(bids=[[5, 1, []], [5, 1, []]])),
+        _pack(V, 1, *_state_body(bids=[[5, 1, []], [5, 1, []]])),
         "state.bids: (round, drone) must be strictly increasing",
     ),
     (
         "state: item with text cost",
-        _pack(1, 1, *_state_body(bids=[[5, 1, [[12, "7", 0]]]])),
+        _pack(V, 1, *_state_body(bids=[[5, 1, [[12, "7", 0]]]])),
         "state.bids[0].items[0].cost_us: expected an integer",
     ),
-    ("state: huge int", _pack(1, 1, *_state_body(bids=[[5, 1, [[12, 2**64 - 1, 0]]]])), "cost_us: expected an integer"),
+    ("state: huge int", _pack(V, 1, *_state_body(bids=[[5, 1, [[12, 2**64 - 1, 0]]]])), "cost_us: expected an integer"),
     (
         "state: duplicate hash",
-        _pack(1, 1, *_state_body(hashes=[[1, D], [1, D]])),
+        _pack(V, 1, *_state_body(hashes=[[1, D], [1, D]])),
         "state.hashes: drone ids must be strictly increasing",
     ),
-    ("state: hash not hex", _pack(1, 1, *_state_body(hashes=[[1, "g" * 32]])), "state.hashes[0][1]: expected 32"),
+    ("state: hash not hex", _pack(V, 1, *_state_body(hashes=[[1, "g" * 32]])), "state.hashes[0][1]: expected 32"),
     ("record: bad allocator", _record_body([2, 6, 0], "cbba"), "epoch.inputs.config[0]: expected 'auction'"),
     ("record: horizon 0", _record_body([2, 6, 2], 0), "epoch.inputs.config[2]: expected an integer in 1.."),
     ("record: unknown reason", _record_body([3], "whim"), "epoch.reason: expected one of start, membership"),
@@ -407,40 +418,42 @@ MALFORMED: list[tuple[str, bytes, str]] = [
     ("record: rtb not bool", _record_body([2, 4], 0), "epoch.inputs.return_to_base: expected true or false"),
     (
         "progress: visited unsorted",
-        _pack(1, 3, 1, 0, 1, [0.0, 0.0, 0.0], None, [3, 2], [], False, 0, None),
+        _pack(V, 3, 1, 0, 1, [0.0, 0.0, 0.0], None, [3, 2], [], False, 0, None),
         "progress.visited: ids must be strictly increasing",
     ),
     (
         "progress: position of 2",
-        _pack(1, 3, 1, 0, 1, [0.0, 0.0], None, [], [], False, 0, None),
+        _pack(V, 3, 1, 0, 1, [0.0, 0.0], None, [], [], False, 0, None),
         "progress.position: expected a list of 3",
     ),
     (
         "progress: charge inf",
-        _pack(1, 3, 1, 0, 1, [0.0, 0.0, 0.0], float("inf"), [], [], False, 0, None),
+        _pack(V, 3, 1, 0, 1, [0.0, 0.0, 0.0], float("inf"), [], [], False, 0, None),
         "progress.charge_ah: expected a finite number",
     ),
     (
         "progress: leaving as int",
-        _pack(1, 3, 1, 0, 1, [0.0, 0.0, 0.0], None, [], [], 1, 0, None),
+        _pack(V, 3, 1, 0, 1, [0.0, 0.0, 0.0], None, [], [], 1, 0, None),
         "progress.leaving: expected true or false",
     ),
-    ("tasks: seq 0", _pack(1, 4, 0, []), "tasks.seq: expected an integer in 1.."),
-    ("pose: missing velocity", _pack(1, 6, 1, 0, [0.0, 0.0, 0.0]), "pose: expected a list of 4"),
+    ("tasks: seq 0", _pack(V, 4, 0, []), "tasks.seq: expected an integer in 1.."),
+    ("pose: missing velocity", _pack(V, 6, 1, 0, [0.0, 0.0, 0.0]), "pose: expected a list of 5"),
+    ("pose: v1 body (no avoiding flag)", _pack(V, 6, 1, 0, [0.0] * 3, [0.0] * 3), "pose: expected a list of 5"),
+    ("pose: avoiding as int", _pack(V, 6, 1, 0, [0.0] * 3, [0.0] * 3, 1), "pose.avoiding: expected true or false"),
     (
         "pose: negative time",
-        _pack(1, 6, 1, -1, [0.0] * 3, [0.0] * 3),
+        _pack(V, 6, 1, -1, [0.0] * 3, [0.0] * 3, False),
         "pose.time_boot_ms: expected an integer >= 0, got -1",
     ),
-    ("pose: NaN velocity", _pack(1, 6, 1, 0, [0.0] * 3, [0.0, float("nan"), 0.0]), "pose.vel_enu_m_s[1]"),
+    ("pose: NaN velocity", _pack(V, 6, 1, 0, [0.0] * 3, [0.0, float("nan"), 0.0], False), "pose.vel_enu_m_s[1]"),
     (
         "tasks: duplicate waypoint",
-        _pack(1, 4, 1, [[1, 0.0, 0.0, 0.0], [1, 1.0, 0.0, 0.0]]),
+        _pack(V, 4, 1, [[1, 0.0, 0.0, 0.0], [1, 1.0, 0.0, 0.0]]),
         "tasks.waypoints: duplicate waypoint id",
     ),
     (
         "snapshot: state of another sender",
-        _pack(1, 5, 3, msgpack.unpackb(GOOD_RECORD)[2:], _state_body(), [], None),
+        _pack(V, 5, 3, msgpack.unpackb(GOOD_RECORD)[2:], _state_body(), [], None),
         "snapshot.state: sender 2 differs from the snapshot's 3",
     ),
 ]
@@ -458,11 +471,11 @@ def test_every_malformed_payload_is_rejected_with_one_clear_message(payload: byt
 
 def test_the_good_variants_of_the_malformed_table_decode() -> None:
     # The table's variants start from valid messages: make sure the base cases really are valid.
-    assert isinstance(decode(_pack(1, 1, *_state_body())), GossipState)
+    assert isinstance(decode(_pack(V, 1, *_state_body())), GossipState)
     assert isinstance(decode(GOOD_RECORD), EpochRecord)
-    assert isinstance(decode(_pack(1, 3, 1, 0, 1, [0.0, 0.0, 0.0], None, [2, 3], [], False, 0, None)), Progress)
+    assert isinstance(decode(_pack(V, 3, 1, 0, 1, [0.0, 0.0, 0.0], None, [2, 3], [], False, 0, None)), Progress)
     # Integral floats may arrive as integers from other encoders; they are accepted as floats.
-    p = decode(_pack(1, 3, 1, 0, 1, [0, 0, 10], 2, [], [], False, 0, None))
+    p = decode(_pack(V, 3, 1, 0, 1, [0, 0, 10], 2, [], [], False, 0, None))
     assert isinstance(p, Progress) and p.pos_enu_m == (0.0, 0.0, 10.0) and isinstance(p.charge_ah, float)
 
 
@@ -524,7 +537,7 @@ def test_state_without_seq_is_none_for_anything_else(msg: bus.BusMessage, data: 
 
 
 def test_decode_sample_checks_topic_sender_and_mission() -> None:
-    st_msg = decode(_pack(1, 1, *_state_body()))
+    st_msg = decode(_pack(V, 1, *_state_body()))
     payload = encode(st_msg)
     assert decode_sample("m", "skybid/m/2/state", payload) == (2, st_msg)
     with pytest.raises(BusProtocolError, match="payload sender 2 differs from the key's node 3"):

@@ -523,6 +523,37 @@ def test_agent_symmetric_swap_without_bypass_is_at_least_safe() -> None:
     assert dmin >= 1.0 - 1e-3
 
 
+def _pass_a_landing_neighbour(reciprocal: bool, acc_bound_m_s2: float) -> float:
+    """Soak seed 1064 in miniature: drone A flies along y = 0 at 10 m; from t = 4 s neighbour B, 1 m off
+    the path, starts an autopilot LAND with a 2.2 m/s drift towards the path, which LAND only brakes
+    (3.5 m/s²), while descending at 0.7 m/s. B never avoids. Returns the closest approach, m."""
+    g = replace(ClbfGains.waypoint(), agent_separation_m=1.5)
+    p0 = (-10.0, 0.0, 10.0)
+    ctrl = ClbfController(g)
+    ctrl.set_mission(0.0, VehicleState(p0), HoldReference((10.0, 0.0, 10.0)))
+    a = LagPlant(list(p0), [0.0] * 3, 0.1)
+    drift_m_s, brake_m_s2, dt = 2.2, 3.5, 0.01
+    dmin = math.inf
+    for k in range(1200):
+        t = k * dt
+        s = max(0.0, t - 4.0)
+        u = min(s, drift_m_s / brake_m_s2)
+        b_pos = (0.0, -1.0 + drift_m_s * u - 0.5 * brake_m_s2 * u * u, 10.0 - 0.7 * s)
+        b_vel = (0.0, drift_m_s - brake_m_s2 * u if s > 0.0 else 0.0, -0.7 if s > 0.0 else 0.0)
+        b = Neighbour(b_pos, b_vel, 2, reciprocal=reciprocal, acc_bound_m_s2=acc_bound_m_s2)
+        a.step(ctrl.step(t, a.state, (), (b,)).acc_enu_m_s2, dt)
+        dmin = min(dmin, math.dist(a.pos, b_pos))
+    assert math.dist(a.pos, (10.0, 0.0, 10.0)) < 0.05  # and it still gets there
+    return dmin
+
+
+def test_a_neighbour_that_does_not_avoid_gets_the_whole_separation() -> None:
+    # Taken for a reciprocal drone, the landing neighbour is expected to do half, does none: 1.30 m.
+    assert _pass_a_landing_neighbour(reciprocal=True, acc_bound_m_s2=0.0) < 1.4
+    # Full responsibility with the margin for its acceleration (fleet_app.NON_AVOIDING_ACC_M_S2).
+    assert _pass_a_landing_neighbour(reciprocal=False, acc_bound_m_s2=1.5) >= 1.5 + 0.2
+
+
 # --------------------------------------------------------------------------------------------------
 # Scenarios S1/S2 on the lagged double integrator (τ = 0.1 s)
 

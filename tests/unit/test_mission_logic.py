@@ -107,3 +107,15 @@ def test_the_mission_ends_on_the_pad_once_the_fleet_has_visited_everything() -> 
     land(m, 10.0, 0.11)
     m.step(11.0, BASE, 0.2, {1, 2, 3}, landed=True, all_waypoint_ids=ALL)
     assert m.phase is Phase.FINISHED
+
+
+def test_landing_starts_only_once_settled_above_the_base() -> None:
+    # The autopilot's LAND only brakes: switched to it at 2 m/s, a drone drifted 0.6 m off its pad towards
+    # a neighbour (soak seed 1064). Above the base but still moving, it keeps flying home.
+    m = mission()
+    m.step(0.0, (30.0, 0.0, 10.0), 1.0, {1, 2}, landed=False, all_waypoint_ids=ALL)
+    above = (0.3, 0.0, 10.0)
+    moving = m.step(1.0, above, 1.0, {1, 2}, landed=False, all_waypoint_ids=ALL, vel_enu_m_s=(-2.0, 0.0, 0.0))
+    assert not moving.land and m.phase is Phase.RETURNING and moving.route_enu_m == (m.home_enu_m,)
+    settled = m.step(2.0, above, 1.0, {1, 2}, landed=False, all_waypoint_ids=ALL, vel_enu_m_s=(0.3, 0.0, -0.6))
+    assert settled.land and m.phase is Phase.LANDING
