@@ -428,6 +428,7 @@ def _waypoint_result(scenario: Scenario, out: Path, obstacles: list[tuple[metric
             "depleted": any(r["depleted"] == "1" for r in by_drone.get(d.drone_id, [])),
         })
     consensus = [doc.get("consensus", {}) for doc in onboard.values()]
+    disagreed = disagreeing_epochs(drone_events)
     last_visit = max((v[1] for v in visits.values()), default=None)
     _waypoint_plots(scenario, out, pos, by_drone, obstacles, onboard, t0, drone_events)
     return {
@@ -435,12 +436,24 @@ def _waypoint_result(scenario: Scenario, out: Path, obstacles: list[tuple[metric
         "completion_time_s": round(last_visit - t0, 3) if all_visited and last_visit is not None else None,
         "all_landed_s": round(max(landed) - t0, 3) if landed else None,
         "min_obstacle_clearance_m": _finite(clear), "min_separation_m": _finite(min_sep),
-        "assignment_agreed": all(c.get("epochs", 0) >= 1 for c in consensus) and bool(consensus),
+        "assignment_agreed": (all(c.get("epochs", 0) >= 1 for c in consensus) and bool(consensus)
+                              and not disagreed),
         "waypoints": waypoints, "drones": drones,
         "consensus": {"epochs": max((c.get("epochs", 0) for c in consensus), default=0),
                       "messages": sum(c.get("published", 0) for c in consensus),
-                      "malformed": sum(c.get("malformed", 0) for c in consensus)},
+                      "malformed": sum(c.get("malformed", 0) for c in consensus),
+                      "disagreed_epochs": disagreed},
     }
+
+
+def disagreeing_epochs(drone_events: Sequence[Mapping[str, Any]]) -> list[int]:
+    """Epochs for which the drones' logged assignment hashes differ (each drone logs the assignment it flies
+    for every epoch it adopts): an agreement is only an agreement if everyone flies the same one."""
+    hashes: dict[int, set[str]] = {}
+    for e in drone_events:
+        if e.get("event") == "assignment" and isinstance(e.get("epoch"), int) and isinstance(e.get("hash"), str):
+            hashes.setdefault(e["epoch"], set()).add(e["hash"])
+    return sorted(epoch for epoch, seen in hashes.items() if len(seen) > 1)
 
 
 def _waypoint_plots(scenario: Scenario, out: Path, pos: Mapping[int, Sequence[metrics.Vec3]],

@@ -183,7 +183,8 @@ class FleetRunner:
                 self.all_ids.add(w.waypoint_id)
         self.logic.assign(tuple(route))
         t = self.link.state.vehicle_time_s
-        self.log("assignment", t, epoch=agreement.epoch, route=list(route), fallback=agreement.fallback)
+        self.log("assignment", t, epoch=agreement.epoch, route=list(route), fallback=agreement.fallback,
+                 hash=agreement.result.assignment_hash)  # the launcher checks that every drone flew the same
         outside = [w for w in route if w not in self.outside_fence_logged
                    and not inside_fence(self.fence, self.waypoints[w])]
         if outside:
