@@ -25,7 +25,7 @@ from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any, ClassVar
 
-from bridge import metrics, plots
+from bridge import metrics
 from skybid.portsfile import PORTS_PREFIX
 from skybid.scenario import ControllerKind, MissionKind, Scenario, load_scenario
 from skybid.signing import write_key, write_run_keys
@@ -465,6 +465,7 @@ def _waypoint_plots(scenario: Scenario, out: Path, pos: Mapping[int, Sequence[me
         battery_returns = [r for r in doc.get("returns", []) if r["reason"] == "battery"]
         if battery_returns and "return_positions" in doc:
             returns[f"return drone {k}"] = [tuple(p) for p in doc["return_positions"]]
+    from bridge import plots  # matplotlib: 0.6 s of import, wanted only once the run is over
     plots.trajectory_plots(out, {f"drone {k}": p for k, p in pos.items()}, obstacles, waypoints=wps,
                            marks=returns, title=scenario.name)
     soc_series = {f"drone {k}": ([float(r["t_s"]) - t0 for r in rows], [float(r["soc_frac"]) for r in rows])
@@ -494,6 +495,7 @@ def _assignment_and_objective_plots(scenario: Scenario, out: Path, by_drone: dic
             first_routes[int(e["drone"])] = [int(w) for w in e.get("route", [])]
     alt = scenario.mission.takeoff_alt_m
     starts = {f"drone {d.drone_id}": (d.base_enu_m[0], d.base_enu_m[1], d.base_enu_m[2] + alt) for d in scenario.drones}
+    from bridge import plots  # matplotlib: 0.6 s of import, wanted only once the run is over
     plots.assignment_plot(out / "assignment.png", starts,
                           {f"drone {k}": [wp[w] for w in r if w in wp] for k, r in first_routes.items()}, wp, obstacles,
                           f"{scenario.name}: agreed assignment (epoch 0) and expected routes")
@@ -528,6 +530,7 @@ def _circle_result(scenario: Scenario, out: Path, obstacles: list[tuple[metrics.
     circle = scenario.mission.circle
     assert circle is not None
     done = t[-1] >= circle.duration_s - 0.02
+    from bridge import plots  # matplotlib: 0.6 s of import, wanted only once the run is over
     plots.trajectory_plots(out, {f"drone {drone}": pos}, obstacles, reference=ref, title=scenario.name)
     plots.time_plot(out / "tracking_error.png", {"|e|": (t, err)}, "tracking error [m]",
                     f"{scenario.name}: tracking error", log_y=True,
