@@ -241,13 +241,17 @@ class FleetRunner:
     # -- the mission ------------------------------------------------------------------------------------
     async def run(self) -> dict[str, Any]:
         link, bus, log = self.link, self.bus, self.log
-        await link.wait_ready()
-        log("ready", link.state.vehicle_time_s)
-        await self.wait_fleet()
-        log("fleet", link.state.vehicle_time_s, peers=self.peers_alive(), needed=self.peers_needed())
-        agreement = await bus.wait_agreed(self.fleet.fleet_timeout_s)
+        # Forming the mesh and agreeing epoch 0 take wall time and no vehicle time: in lockstep the vehicle
+        # clock waits for them (every drone of the world is in this phase or opening zenoh, none needs a tick),
+        # so that the drones of a run find their vehicles ready at the same vehicle time, run after run.
+        with link.holding_clock():
+            await self.wait_fleet()
+            log("fleet", link.state.vehicle_time_s, peers=self.peers_alive(), needed=self.peers_needed())
+            agreement = await bus.wait_agreed(self.fleet.fleet_timeout_s)
         if agreement is None:
             raise RuntimeError("no agreed assignment")
+        await link.wait_ready()
+        log("ready", link.state.vehicle_time_s)
         self.take_agreement()
         try:
             while self.logic.phase is not Phase.FINISHED:
@@ -425,8 +429,12 @@ async def run_fleet_mission(link: VehicleLink, scenario: Scenario, drone: DroneS
     """Fly the mission under `onboard.daemon.supervise` (stop, crash and takeover handling). ``bus_options``:
     extra keyword arguments of `open_bus` (injected faults, `skybid run --inject-faults`)."""
     mission = gossip_mission(scenario, mission_id)
-    async with open_bus(mission, drone.drone_id, zenoh_config, **(bus_options or {})) as bus, \
-            open_tap(link, bus.session, mission_id, drone.drone_id):  # the vehicle's MAVLink for the bridge
+    async with contextlib.AsyncExitStack() as stack:
+        with link.holding_clock():  # opening zenoh is wall time: a lockstep world's clock waits for it
+            bus = await stack.enter_async_context(open_bus(mission, drone.drone_id, zenoh_config,
+                                                           **(bus_options or {})))
+            # the vehicle's MAVLink for the bridge
+            await stack.enter_async_context(open_tap(link, bus.session, mission_id, drone.drone_id))
         runner = FleetRunner(link, bus, scenario, drone, options, log, fleet)
         try:
             outcome = await supervise(runner.run(), link, runner, stop or asyncio.Event(), fleet.on_exit, log)

@@ -37,7 +37,7 @@ import selectors
 import termios
 import time
 from collections import deque
-from collections.abc import AsyncGenerator, AsyncIterator, Callable
+from collections.abc import AsyncGenerator, AsyncIterator, Callable, Iterator
 from pathlib import Path
 from typing import cast
 
@@ -468,6 +468,17 @@ class VehicleLink:
         for msg in msgs:
             core.handle_message(msg, now)
         core.tick(now)
+
+    @contextlib.contextmanager
+    def holding_clock(self) -> Iterator[None]:
+        """Leave the vehicle's samples unanswered for the block (see `LinkCore.hold_clock`): a lockstep world
+        keeps its clock still (up to its grace) while we wait on wall-time things such as the zenoh mesh."""
+        self.core.hold_clock(True)
+        try:
+            yield
+        finally:
+            self.core.hold_clock(False)
+            self._pump()
 
     def set_tap(self, tap: Callable[[list[bytes]], None] | None) -> None:
         """Hand the frames of every datagram (or stream read) received from the vehicle, unchanged, to ``tap``

@@ -484,6 +484,7 @@ class LinkCore:
         # setpoints
         self._app_control = False
         self._quiet = False  # no automatic answers (ArduPilot's GUIDED takeoff)
+        self._clock_held = False  # no automatic answers: the application holds a lockstep world's clock
         self._hold: PositionSetpoint | None = None
         self._last_setpoint: Setpoint | None = None
         self._last_stamp_ms = -1
@@ -763,7 +764,7 @@ class LinkCore:
         self._seen(MSG_LOCAL_POSITION_NED)
         if self._app_control:
             self._events.append(NewSample(sample))
-        elif not self._quiet:
+        elif not (self._quiet or self._clock_held):
             self._send_setpoint(sample.time_boot_ms, self._hold_setpoint(sample))
             self.stats.auto_answers += 1
 
@@ -778,7 +779,8 @@ class LinkCore:
         # sample of its own: re-stamp the last setpoint (a zero-order hold) rather than stall the world. One at a
         # sample's time is left to that sample's answer. The rule looks only at stamps, never at how the bytes
         # were batched, so a lockstep run stays deterministic.
-        if self._sample is None or self._last_setpoint is None or self._sample_interval_ms <= 0 or self._quiet:
+        if (self._sample is None or self._last_setpoint is None or self._sample_interval_ms <= 0 or self._quiet
+                or (self._clock_held and not self._app_control)):
             return
         latest = self._sample.time_boot_ms
         if latest < t < latest + self._sample_interval_ms and t > self._last_stamp_ms:
@@ -981,6 +983,18 @@ class LinkCore:
     # =========================================================================================================
     # setpoints
     # =========================================================================================================
+    def hold_clock(self, held: bool) -> None:
+        """While held, samples nobody answers stay unanswered, so a lockstep world waits (up to its grace)
+        instead of running vehicle time through a wall-time wait of ours (opening zenoh, forming the fleet).
+        Ending the hold answers the newest sample at once. Harmless on the ground against a real autopilot:
+        it only pauses the setpoint stream the link keeps up by itself."""
+        self._clock_held = held
+        s = self._sample
+        if not held and not self._app_control and s is not None and s.time_boot_ms > self._last_stamp_ms \
+                and not self._quiet:
+            self._send_setpoint(s.time_boot_ms, self._hold_setpoint(s))
+            self.stats.auto_answers += 1
+
     def take_control(self) -> None:
         """From the next sample on, the application answers every sample (`NewSample` -> `answer`)."""
         self._app_control = True
@@ -993,7 +1007,7 @@ class LinkCore:
             self._hold = hold
         elif s is not None:
             self._hold = PositionSetpoint(s.pos_enu_m, s.yaw_rad if math.isfinite(s.yaw_rad) else None)
-        if s is not None and s.time_boot_ms > self._last_stamp_ms and not self._quiet:
+        if s is not None and s.time_boot_ms > self._last_stamp_ms and not (self._quiet or self._clock_held):
             self._send_setpoint(s.time_boot_ms, self._hold_setpoint(s))  # the sample nobody answered
             self.stats.auto_answers += 1
 

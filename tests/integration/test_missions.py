@@ -36,6 +36,14 @@ async def test_paper_multi_two_drones_eight_waypoints(tmp_path: Path) -> None:
     for name in ("result.json", "trajectory_3d.png", "trajectory_top.png", "charge.png", "obstacle_distance.png",
                  "vehicle1.tlog", "vehicle2.tlog", "trace.csv"):
         assert (tmp_path / name).exists(), name
+    # Opening zenoh, forming the mesh and agreeing epoch 0 took no vehicle time: both drones are ready when
+    # their vehicles' 2 s pre-arm check passes, and take off together, in every run (they were ready
+    # anywhere between 7.8 and 10 s when the clock ran on, and one took off 1 s before the other in half of the runs).
+    for drone in (1, 2):
+        events = {e["event"]: e["t_s"] for e in reversed(_events(tmp_path, drone))}
+        assert events["fleet"] < 0.1 and events["ready"] < 2.1, events
+    takeoffs = [next(e["t_s"] for e in _events(tmp_path, d) if e["event"] == "takeoff_done") for d in (1, 2)]
+    assert abs(takeoffs[0] - takeoffs[1]) < 0.05, takeoffs
 
 
 def _events(run_dir: Path, drone: int) -> list[dict]:  # type: ignore[type-arg]

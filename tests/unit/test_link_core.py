@@ -645,6 +645,23 @@ def test_lower_control_rate_still_answers_every_position_tick() -> None:
     assert pair.core.stats.refresh_answers > 0
 
 
+def test_a_held_clock_leaves_the_samples_unanswered_until_released() -> None:
+    # The onboard module holds a lockstep world's clock while it opens zenoh and forms the fleet (wall time).
+    pair = Pair(Flavor.PX4)
+    pair.ok(pair.core.wait_ready())
+    pair.run_for(0.5)
+    assert pair.unanswered_at == []  # the link answers the samples itself
+    pair.core.hold_clock(True)
+    pair.run_for(0.5)
+    held = len(pair.unanswered_at)
+    assert held >= 45  # every tick of the half second would have made a lockstep world wait
+    pair.core.hold_clock(False)  # the newest sample is answered at once ...
+    pair._drain()
+    assert pair.server.answered_ms >= pair.server.position_published_ms
+    pair.run_for(0.5)
+    assert len(pair.unanswered_at) == held  # ... and every one after it
+
+
 def test_app_control_hands_back_to_holding() -> None:
     pair = Pair(Flavor.ARDUPILOT)
     pair.fly_to_offboard(4.0)
