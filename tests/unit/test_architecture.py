@@ -29,7 +29,8 @@ EXEMPT = frozenset({"skybid/testing.py"})
 CORES = (
     *(f"simvehicle/{m}.py" for m in ("physics", "params", "parameters", "mission", "autopilot", "guidance", "world",
                                      "mavserver")),
-    *(f"onboard/{m}.py" for m in ("clbf", "reference", "baselines", "geometry", "auction", "routing", "optimal",
+    *(f"onboard/{m}.py" for m in ("clbf", "reference", "baselines", "geometry", "auction", "local_search",
+                                  "routing", "optimal",
                                   "instance", "link_core", "telemetry", "energy", "mission_logic", "fleet", "bus",
                                   "gossip")),
     *(f"skybid/{m}.py" for m in ("frames", "endpoints", "flavors", "mavcodec", "scenario")),
