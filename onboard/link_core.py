@@ -989,11 +989,7 @@ class LinkCore:
         Ending the hold answers the newest sample at once. Harmless on the ground against a real autopilot:
         it only pauses the setpoint stream the link keeps up by itself."""
         self._clock_held = held
-        s = self._sample
-        if not held and not self._app_control and s is not None and s.time_boot_ms > self._last_stamp_ms \
-                and not self._quiet:
-            self._send_setpoint(s.time_boot_ms, self._hold_setpoint(s))
-            self.stats.auto_answers += 1
+        self._answer_unanswered()
 
     def take_control(self) -> None:
         """From the next sample on, the application answers every sample (`NewSample` -> `answer`)."""
@@ -1007,8 +1003,14 @@ class LinkCore:
             self._hold = hold
         elif s is not None:
             self._hold = PositionSetpoint(s.pos_enu_m, s.yaw_rad if math.isfinite(s.yaw_rad) else None)
-        if s is not None and s.time_boot_ms > self._last_stamp_ms and not (self._quiet or self._clock_held):
-            self._send_setpoint(s.time_boot_ms, self._hold_setpoint(s))  # the sample nobody answered
+        self._answer_unanswered()
+
+    def _answer_unanswered(self) -> None:
+        """Answer the newest sample with the hold if nobody has, when automatic answers are on again."""
+        s = self._sample
+        if (s is not None and s.time_boot_ms > self._last_stamp_ms
+                and not (self._app_control or self._quiet or self._clock_held)):
+            self._send_setpoint(s.time_boot_ms, self._hold_setpoint(s))
             self.stats.auto_answers += 1
 
     def answer(self, sample: Sample, setpoint: Setpoint) -> None:
