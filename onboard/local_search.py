@@ -38,60 +38,57 @@ def _limited(problem: Problem, i: int) -> bool:
 
 
 def _intra_opt(problem: Problem, i: int, seq: list[int]) -> list[int]:
-    """2-opt and or-opt (segments of 1–3, both orientations) until no strict length decrease."""
+    """2-opt and or-opt (segments of 1–3, both orientations) until no strict length decrease: each pass
+    takes the first improving feasible 2-opt move, else the first or-opt move, and starts again."""
+    seq = list(seq)
+    while (cand := _first_two_opt(problem, i, seq)) is not None or \
+            (cand := _first_or_opt(problem, i, seq)) is not None:
+        seq = cand
+    return seq
+
+
+def _first_two_opt(problem: Problem, i: int, seq: list[int]) -> list[int] | None:
+    """The first reversal of seq[a..b] that shortens the route and stays feasible, or None."""
     rows = problem.dist_rows
     start, end = problem.anchor[i], problem.end[i]
     limited = _limited(problem, i)
-    seq = list(seq)
-    improved = True
-    while improved:
-        improved = False
-        k = len(seq)
-        # 2-opt: reverse seq[a..b].
-        for a in range(k - 1):
-            prev = start if a == 0 else seq[a - 1]
-            for b in range(a + 1, k):
-                nxt = end if b == k - 1 else seq[b + 1]
-                delta = rows[prev][seq[b]] + rows[seq[a]][nxt] - rows[prev][seq[a]] - rows[seq[b]][nxt]
-                if delta < 0:
-                    cand = seq[:a] + seq[a : b + 1][::-1] + seq[b + 1 :]
-                    if not limited or is_feasible(problem, i, cand):
-                        seq = cand
-                        improved = True
-                        break
-            if improved:
-                break
-        if improved:
-            continue
-        # or-opt: move a segment of 1..3 elsewhere, either orientation.
-        for length in (1, 2, 3):
-            for s in range(k - length + 1):
-                seg = seq[s : s + length]
-                prev = start if s == 0 else seq[s - 1]
-                nxt = end if s + length == k else seq[s + length]
-                gain = rows[prev][seg[0]] + rows[seg[-1]][nxt] - rows[prev][nxt]
-                rest = seq[:s] + seq[s + length :]
-                nodes = [start, *rest, end]
-                for e in range(len(rest) + 1):
-                    if e == s:
-                        continue  # the original place
-                    x, y = nodes[e], nodes[e + 1]
-                    base_cost = rows[x][y]
-                    for piece in (seg, seg[::-1]):
-                        add = rows[x][piece[0]] + rows[piece[-1]][y] - base_cost
-                        if add - gain < 0:
-                            cand = rest[:e] + piece + rest[e:]
-                            if not limited or is_feasible(problem, i, cand):
-                                seq = cand
-                                improved = True
-                                break
-                    if improved:
-                        break
-                if improved:
-                    break
-            if improved:
-                break
-    return seq
+    k = len(seq)
+    for a in range(k - 1):
+        prev = start if a == 0 else seq[a - 1]
+        for b in range(a + 1, k):
+            nxt = end if b == k - 1 else seq[b + 1]
+            if rows[prev][seq[b]] + rows[seq[a]][nxt] - rows[prev][seq[a]] - rows[seq[b]][nxt] < 0:
+                cand = seq[:a] + seq[a : b + 1][::-1] + seq[b + 1 :]
+                if not limited or is_feasible(problem, i, cand):
+                    return cand
+    return None
+
+
+def _first_or_opt(problem: Problem, i: int, seq: list[int]) -> list[int] | None:
+    """The first move of a segment of 1..3 elsewhere (either orientation) that shortens the route and stays
+    feasible, or None."""
+    rows = problem.dist_rows
+    start, end = problem.anchor[i], problem.end[i]
+    limited = _limited(problem, i)
+    k = len(seq)
+    for length in (1, 2, 3):
+        for s in range(k - length + 1):
+            seg = seq[s : s + length]
+            prev = start if s == 0 else seq[s - 1]
+            nxt = end if s + length == k else seq[s + length]
+            gain = rows[prev][seg[0]] + rows[seg[-1]][nxt] - rows[prev][nxt]
+            rest = seq[:s] + seq[s + length :]
+            nodes = [start, *rest, end]
+            for e in range(len(rest) + 1):
+                if e == s:
+                    continue  # the original place
+                x, y = nodes[e], nodes[e + 1]
+                for piece in (seg, seg[::-1]):
+                    if rows[x][piece[0]] + rows[piece[-1]][y] - rows[x][y] - gain < 0:
+                        cand = rest[:e] + piece + rest[e:]
+                        if not limited or is_feasible(problem, i, cand):
+                            return cand
+    return None
 
 
 def cheapest_feasible_insertion(problem: Problem, i: int, seq: list[int], k: int) -> list[int] | None:
