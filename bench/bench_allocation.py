@@ -18,7 +18,7 @@ from dataclasses import dataclass
 
 import numpy as np
 
-from onboard.auction import (
+from onboard.allocation.auction import (
     AllocationNode,
     AllocatorConfig,
     EpochInputs,
@@ -28,9 +28,9 @@ from onboard.auction import (
     allocate,
     centralised_replay,
 )
-from onboard.instance import Instance, random_instance
-from onboard.optimal import solve_min_makespan
-from onboard.routing import Problem, compile_problem
+from onboard.allocation.instance import Instance, random_instance
+from onboard.allocation.optimal import solve_min_makespan
+from onboard.allocation.routing import Problem, compile_problem
 
 CONFIGS: dict[str, AllocatorConfig] = {
     "auction (SSI + local search, default)": AllocatorConfig.auction(),

@@ -3,10 +3,10 @@ the onboard tap costs a drone with and without a bridge listening.
 
 Real parts on loopback: fake vehicles (UDP sockets in this process sending HEARTBEAT at 1 Hz and ATTITUDE at
 ``--rate`` Hz, each ATTITUDE numbered in ``time_boot_ms``), one onboard process holding one real
-`onboard.link.VehicleLink` per vehicle with its `onboard.mavtap.MavTap` on one zenoh peer session, and a real
-``skybid bridge`` process forwarding to a ground-station socket in this process. Latency is from the fake
-vehicle's ``sendto`` to the ground socket's receive, on this process's monotonic clock; the same frames sent
-straight from vehicle socket to ground socket give the loopback baseline.
+`onboard.vehicle.link.VehicleLink` per vehicle with its `onboard.vehicle.mavtap.MavTap` on one zenoh peer
+session, and a real ``skybid bridge`` process forwarding to a ground-station socket in this process. Latency is
+from the fake vehicle's ``sendto`` to the ground socket's receive, on this process's monotonic clock; the same
+frames sent straight from vehicle socket to ground socket give the loopback baseline.
 
     .venv/bin/python bench/bench_bridge.py [--vehicles 20] [--rate 50] [--duration 10] [--quick]
 
@@ -46,10 +46,10 @@ def _free_tcp_port() -> int:
 async def _onboard(ports: list[int], zenoh_port: int, tap: bool) -> dict[str, Any]:
     import zenoh
 
-    from onboard.link import open_link
-    from onboard.link_core import LinkConfig
-    from onboard.mavtap import open_tap
-    from onboard.zenoh_config import loopback_config, to_zenoh
+    from onboard.gossip.zenoh_config import loopback_config, to_zenoh
+    from onboard.vehicle.link import open_link
+    from onboard.vehicle.link_core import LinkConfig
+    from onboard.vehicle.mavtap import open_tap
 
     session = zenoh.open(to_zenoh(loopback_config(listen_port=zenoh_port)))
     try:
@@ -84,7 +84,7 @@ def relay_main(args: argparse.Namespace) -> None:
     """``--role zpub``: UDP in -> zenoh put; ``--role zsub``: zenoh sample -> UDP to the ground (no MAVLink)."""
     import zenoh
 
-    from onboard.zenoh_config import loopback_config, to_zenoh
+    from onboard.gossip.zenoh_config import loopback_config, to_zenoh
 
     if args.role == "zpub":
         session = zenoh.open(to_zenoh(loopback_config(listen_port=args.zenoh_port)))

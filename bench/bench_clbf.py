@@ -1,4 +1,4 @@
-"""Benchmark of one CLBF outer-loop step (onboard/clbf.py) and the design-model scenario numbers.
+"""Benchmark of one CLBF outer-loop step (onboard/control/clbf.py) and the design-model scenario numbers.
 
 Usage (from the repository root)::
 
@@ -28,8 +28,8 @@ import numpy as np
 
 sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
 
-from onboard.baselines import PidBfController, make_controller
-from onboard.clbf import (
+from onboard.control.baselines import PidBfController, make_controller
+from onboard.control.clbf import (
     G_M_S2,
     ClbfGains,
     Controller,
@@ -39,7 +39,7 @@ from onboard.clbf import (
     VehicleState,
     clbf_step,
 )
-from onboard.reference import CircleReference, WaypointRoute
+from onboard.control.reference import CircleReference, WaypointRoute
 
 
 def best_us(fn: Callable[[], object], number: int = 400, repeat: int = 9) -> float:

@@ -1,6 +1,6 @@
 """Gossip over real zenoh on loopback: rounds, messages and wall time until every drone agrees.
 
-One process per drone (``python -m onboard.allocate_cli --drone ...``), peer mode around a seed session,
+One process per drone (``python -m onboard.cli.allocate --drone ...``), peer mode around a seed session,
 multicast off. Each drone process starts, opens its session and waits; once every drone sees every other
 drone's liveliness token, all are sent ``go`` and the clock starts. "Agreement" is the moment the last
 drone has every member's identical assignment hash (``HashesAgreed``); it is checked against
@@ -27,9 +27,9 @@ from pathlib import Path
 
 import numpy as np
 
-from onboard.allocate_cli import instance_document, launch_fleet
-from onboard.auction import AllocatorConfig, AllocatorKind, EpochInputs, centralised_replay
-from onboard.instance import Instance, random_instance
+from onboard.allocation.auction import AllocatorConfig, AllocatorKind, EpochInputs, centralised_replay
+from onboard.allocation.instance import Instance, random_instance
+from onboard.cli.allocate import instance_document, launch_fleet
 
 
 @dataclass(frozen=True)

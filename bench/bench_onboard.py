@@ -32,7 +32,8 @@ def main() -> None:
     ap.add_argument("--controller", default="clbf")
     args = ap.parse_args()
     before = child_cpu_s()
-    subprocess.run([sys.executable, "-c", "import onboard.cli, onboard.app, onboard.link"], check=True)
+    subprocess.run([sys.executable, "-c", "import onboard.cli.daemon, onboard.mission.circle, onboard.vehicle.link"],
+                   check=True)
     startup_cpu = child_cpu_s() - before
     with tempfile.TemporaryDirectory() as tmp:
         ports = Path(tmp) / "ports.json"

@@ -10,7 +10,7 @@ Every finished mission appends one JSON line to ``--out/soak.jsonl`` at once (pa
 ``--resume`` skips seeds already in the file). Reported per mission: completed, collisions, depletions, every
 waypoint visited exactly once, battery returns, flown makespan (first take-off to last landing) and, when at most
 ``--exact-max`` waypoints, the exact min-max optimum of the same mission without a battery limit
-(``onboard/optimal.py``; a lower bound, since recharging only adds time). A failure keeps its run folder and
+(``onboard/allocation/optimal.py``; a lower bound, since recharging only adds time). A failure keeps its run folder and
 prints how to reproduce it::
 
     python bench/bench_soak.py --missions 200 --seed 1000 --out runs/soak      # the soak
@@ -36,11 +36,11 @@ from typing import Any
 
 import numpy as np
 
-from onboard.auction import allocate
-from onboard.fleet import gossip_mission
-from onboard.instance import Instance
-from onboard.optimal import solve_min_makespan
-from onboard.routing import compile_problem
+from onboard.allocation.auction import allocate
+from onboard.allocation.instance import Instance
+from onboard.allocation.optimal import solve_min_makespan
+from onboard.allocation.routing import compile_problem
+from onboard.mission.plan import gossip_mission
 from skybid.scenario import Scenario, load_scenario
 
 SEPARATION_M = 1.5

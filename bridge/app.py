@@ -43,7 +43,7 @@ from bridge.gcs import GcsLink, UdpLink, make_link
 from bridge.gcsauth import GroundAuth, Verdict
 from bridge.mesh import Mesh
 from bridge.recorder import Recorder
-from onboard.bus import BusMessage, EpochRecord, TaskAnnounce
+from onboard.gossip.bus import BusMessage, EpochRecord, TaskAnnounce
 from skybid.endpoints import Endpoint, Scheme
 from skybid.frames import GeoOrigin
 from skybid.mavcodec import (

@@ -79,7 +79,7 @@ def add_bridge_arguments(p: argparse.ArgumentParser) -> None:
 
 
 def zenoh_config_of(args: argparse.Namespace) -> Any:
-    from onboard.zenoh_config import load_config, loopback_config
+    from onboard.gossip.zenoh_config import load_config, loopback_config
 
     if args.zenoh:
         return load_config(args.zenoh)
@@ -103,7 +103,7 @@ def _run(main: Any, args: argparse.Namespace) -> int:
 
 
 def run_bridge_from_args(args: argparse.Namespace) -> int:
-    from onboard.zenoh_config import ZenohConfigError
+    from onboard.gossip.zenoh_config import ZenohConfigError
     from skybid.endpoints import EndpointError
     from skybid.scenario import ScenarioError
 
@@ -119,7 +119,7 @@ def run_bridge_from_args(args: argparse.Namespace) -> int:
 
 async def _bridge_main(args: argparse.Namespace, stop: asyncio.Event) -> int:
     from bridge.app import DEFAULT_GCS, Bridge, BridgeOptions
-    from onboard.bus import validate_mission_id
+    from onboard.gossip.bus import validate_mission_id
     from skybid.frames import GeoOrigin
     from skybid.scenario import load_scenario
     from skybid.signing import load_key
@@ -174,7 +174,7 @@ async def _bridge_main(args: argparse.Namespace, stop: asyncio.Event) -> int:
 
 def _start_fault(fault: BridgeFault | None, bridge: Any) -> asyncio.Task[None] | None:
     """The scenario's bridge crash: SIGKILL at the fleet's vehicle time (the drones' poses carry it)."""
-    from onboard.faults import kill_at
+    from onboard.mission.faults import kill_at
 
     if fault is None:
         return None
@@ -209,7 +209,7 @@ def add_status_arguments(p: argparse.ArgumentParser) -> None:
 
 def run_status_from_args(args: argparse.Namespace) -> int:
     from bridge.status import status_main
-    from onboard.zenoh_config import ZenohConfigError
+    from onboard.gossip.zenoh_config import ZenohConfigError
 
     try:
         return _run(status_main, args)

@@ -162,13 +162,13 @@ def _cmd_compare(args: argparse.Namespace) -> int:
 
 def _cmd_onboard(args: argparse.Namespace) -> int:
     if args.dry_run:
-        from onboard.dryrun import DryRunRequest, main_dry_run
-        from onboard.link import ConnectError, LinkError
+        from onboard.mission.dryrun import DryRunRequest, main_dry_run
+        from onboard.vehicle.link import ConnectError, LinkError
         from skybid.endpoints import EndpointError
 
         zcfg = None
         if not args.no_fleet:
-            from onboard.zenoh_config import load_config, loopback_config
+            from onboard.gossip.zenoh_config import load_config, loopback_config
 
             zcfg = load_config(args.zenoh) if args.zenoh else loopback_config(
                 connect=[int(c) if c.isdigit() else c for c in args.zenoh_connect])
@@ -178,7 +178,7 @@ def _cmd_onboard(args: argparse.Namespace) -> int:
         except (ConnectError, EndpointError, LinkError) as err:
             print(f"skybid onboard: error: {err}", file=sys.stderr)
             return 1 if isinstance(err, LinkError) else 2
-    from onboard import cli as onboard_cli  # without --scenario: the roster and tasks come from the fleet
+    from onboard.cli import daemon as onboard_cli  # without --scenario: the roster and tasks come from the fleet
 
     return onboard_cli.run_from_args(args)
 
@@ -207,7 +207,7 @@ def _build_parser() -> argparse.ArgumentParser:
     sim_cli.add_arguments(sim)
     sim.set_defaults(handler=sim_cli.run_from_args)
 
-    from onboard import allocate_cli
+    from onboard.cli import allocate as allocate_cli
 
     alloc = sub.add_parser("allocate", help="allocate waypoints to drones (centrally, or --over-zenoh between "
                            "drone processes)", description=allocate_cli.DESCRIPTION,
@@ -226,7 +226,7 @@ def _build_parser() -> argparse.ArgumentParser:
     _add_run_arguments(compare)
     compare.set_defaults(handler=_cmd_compare)
 
-    from onboard import cli as onboard_cli
+    from onboard.cli import daemon as onboard_cli
 
     onb = sub.add_parser("onboard", help="the per-drone onboard process (field daemon); --dry-run checks readiness",
                          description=onboard_cli.__doc__)

@@ -11,7 +11,7 @@ Theory of operation
   clear). An uploaded mission is *staged*: its NAV_WAYPOINT items become waypoints in the scenario's ENU frame
   (global frames through the geodetic origin; LOCAL_NED and LOCAL_ENU in metres); other items are kept for
   download but not flown. ``MAV_CMD_MISSION_START`` announces the staged waypoints to the fleet as a
-  cumulative `onboard.bus.TaskAnnounce` (seq + 1): the drones start a new epoch and bid for them. Ground
+  cumulative `onboard.gossip.bus.TaskAnnounce` (seq + 1): the drones start a new epoch and bid for them. Ground
   waypoint ids start at ``first_task_id`` and never repeat, even across bridge restarts (`adopt_tasks`).
   Uploads add waypoints; an announced waypoint cannot be withdrawn (the drones' records are immutable).
 * **Fleet commands** addressed to this system (RTL 20, LAND 21) are re-issued by the bridge to every drone
@@ -28,8 +28,8 @@ import math
 from dataclasses import dataclass
 from typing import Any
 
-from onboard.bus import TaskAnnounce
-from onboard.instance import Waypoint
+from onboard.allocation.instance import Waypoint
+from onboard.gossip.bus import TaskAnnounce
 from skybid.frames import GeoOrigin
 from skybid.mavcodec import MavCodec, MAVLinkMessage, SigningConfig
 from skybid.mavenums import MavResult, Severity

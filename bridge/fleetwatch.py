@@ -12,7 +12,7 @@ from __future__ import annotations
 
 from dataclasses import dataclass, field
 
-from onboard.bus import BusMessage, EpochReason, EpochRecord, GossipState, Pose, Progress, Snapshot, TaskAnnounce
+from onboard.gossip.bus import BusMessage, EpochReason, EpochRecord, GossipState, Pose, Progress, Snapshot, TaskAnnounce
 from skybid.flavors import Flavor, FlightMode, decode_mode, mode_name
 from skybid.mavenums import Severity
 

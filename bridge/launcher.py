@@ -90,7 +90,7 @@ class Progress:
             print(f"[t={self.t_s:7.2f} s] {waypoints}{drones}   <- {line.split('event=', 1)[-1]}", flush=True)
 
 
-LOCKSTEP_GRACE_S = 3.0  # > onboard.fleet_app.AGREE_HOLD_S (2 s)
+LOCKSTEP_GRACE_S = 3.0  # > onboard.mission.runner.AGREE_HOLD_S (2 s)
 LOCKSTEP_FLEET_TIMEOUT_S = 900.0  # wall seconds a lockstep drone waits for the mesh and epoch 0 (default 60 s)
 
 

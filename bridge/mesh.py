@@ -5,7 +5,7 @@ publishers for ground frames and tasks, snapshot queries for resynchronisation.
   (the bridge forwards it to ground stations from there: no event-loop hop on the hot path).
 * Gossip (``skybid/<mission>/**``: progress, poses, epochs, states, tasks) and liveliness
   (``skybid/<mission>/*/alive``, with history) are copied out and handed to the event loop in batches
-  (one ``call_soon_threadsafe`` per burst), decoded there with `onboard.bus.decode_sample`; malformed
+  (one ``call_soon_threadsafe`` per burst), decoded there with `onboard.gossip.bus.decode_sample`; malformed
   payloads are counted and dropped.
 * `Mesh.snapshots` queries every drone's ``snapshot`` queryable: a (re)started bridge learns the adopted
   record, everyone's progress and the latest ground tasks without anything else restarting.
@@ -27,9 +27,9 @@ from typing import Any
 
 import zenoh
 
-from onboard import bus
-from onboard.bus import GROUND, BusMessage, BusProtocolError, MavTopic, Snapshot, TaskAnnounce, Topic
-from onboard.zenoh_config import to_zenoh
+from onboard.gossip import bus
+from onboard.gossip.bus import GROUND, BusMessage, BusProtocolError, MavTopic, Snapshot, TaskAnnounce, Topic
+from onboard.gossip.zenoh_config import to_zenoh
 
 log = logging.getLogger(__name__)
 

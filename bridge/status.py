@@ -17,7 +17,7 @@ from typing import Any
 
 from bridge.fleetwatch import FleetWatch
 from bridge.mesh import Mesh
-from onboard.bus import BusMessage
+from onboard.gossip.bus import BusMessage
 from skybid.mavcodec import MavCodec, frame_ids, split_frames
 
 LINK_STALE_S = 3.0  # no HEARTBEAT for this long: the vehicle link is shown as lost (MAVSDK's timeout)

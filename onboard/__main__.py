@@ -2,6 +2,6 @@
 
 import sys
 
-from onboard.cli import main
+from onboard.cli.daemon import main
 
 sys.exit(main())

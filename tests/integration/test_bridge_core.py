@@ -14,10 +14,19 @@ from bridge.fleet import Announce, CommandAll, FleetSystem, Frame, Staged, waypo
 from bridge.fleetwatch import FleetWatch
 from bridge.recorder import Recorder
 from bridge.status import render, rows
-from onboard import bus
-from onboard.auction import AllocatorConfig, EpochInputs, StateMessage
-from onboard.bus import BusProtocolError, EpochReason, EpochRecord, GossipState, MavTopic, Pose, Progress, TaskAnnounce
-from onboard.instance import Drone, Instance, Waypoint
+from onboard.allocation.auction import AllocatorConfig, EpochInputs, StateMessage
+from onboard.allocation.instance import Drone, Instance, Waypoint
+from onboard.gossip import bus
+from onboard.gossip.bus import (
+    BusProtocolError,
+    EpochReason,
+    EpochRecord,
+    GossipState,
+    MavTopic,
+    Pose,
+    Progress,
+    TaskAnnounce,
+)
 from skybid.frames import GeoOrigin
 from skybid.mavcodec import MavCodec
 from skybid.missionproto import MissionItem

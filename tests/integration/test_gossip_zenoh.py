@@ -16,14 +16,20 @@ from typing import Any
 import numpy as np
 import pytest
 
-from onboard import bus
-from onboard.allocate_cli import Fleet, instance_document, launch_fleet
-from onboard.auction import AllocatorConfig, AllocatorKind, EpochInputs, centralised_replay, reallocation_inputs
-from onboard.bus import EpochReason, EpochRecord, Topic
-from onboard.gossip import GossipConfig, Mission
-from onboard.instance import Instance, random_instance
-from onboard.zenoh_bus import BusError, FaultConfig, open_bus
-from onboard.zenoh_config import (
+from onboard.allocation.auction import (
+    AllocatorConfig,
+    AllocatorKind,
+    EpochInputs,
+    centralised_replay,
+    reallocation_inputs,
+)
+from onboard.allocation.instance import Instance, random_instance
+from onboard.cli.allocate import Fleet, instance_document, launch_fleet
+from onboard.gossip import bus
+from onboard.gossip.bus import EpochReason, EpochRecord, Topic
+from onboard.gossip.consensus import GossipConfig, Mission
+from onboard.gossip.zenoh_bus import BusError, FaultConfig, open_bus
+from onboard.gossip.zenoh_config import (
     ZenohConfigError,
     client_config,
     lan_peer_config,

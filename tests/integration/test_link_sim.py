@@ -17,9 +17,9 @@ from pathlib import Path
 
 import pytest
 
-from onboard.link import ActionError, ConnectError, VehicleLink, open_link, signing_from_key_file
-from onboard.link_core import ActionKind, LinkConfig, OperatorTakeover
-from onboard.telemetry import LandedState, Sample, Vec3
+from onboard.vehicle.link import ActionError, ConnectError, VehicleLink, open_link, signing_from_key_file
+from onboard.vehicle.link_core import ActionKind, LinkConfig, OperatorTakeover
+from onboard.vehicle.telemetry import LandedState, Sample, Vec3
 from simvehicle.mavserver import VehicleServer
 from simvehicle.world import VehicleSpec, World, WorldConfig
 from skybid.endpoints import EndpointError

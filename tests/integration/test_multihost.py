@@ -1,6 +1,6 @@
 """Drones on separate hosts agree over zenoh: network namespaces joined by veth pairs, and a router.
 
-Each drone is a real allocation worker (``python -m onboard.allocate_cli ... --zenoh FILE``, the gossip every
+Each drone is a real allocation worker (``python -m onboard.cli.allocate ... --zenoh FILE``, the gossip every
 onboard process runs) started inside its own network namespace (``ip netns exec``): its own interfaces,
 addresses and loopback, so the only way to its peers is the veth pair into a hub namespace holding a bridge.
 Addresses are 10.250.<run>.<host>/24 with <run> chosen per test run; namespace names carry the test's pid
@@ -8,7 +8,7 @@ and a random tag, so parallel runs never share anything. Every namespace is dele
 veths and the bridge go with them); stale ones of a dead test process are swept first. Without the rights
 to create namespaces (an unprivileged CI runner) the namespace tests skip and say why.
 
-The router test runs on loopback everywhere: ``python -m onboard.zenoh_router`` and drones in client mode.
+The router test runs on loopback everywhere: ``python -m onboard.gossip.zenoh_router`` and drones in client mode.
 """
 
 from __future__ import annotations
@@ -30,10 +30,10 @@ from typing import Any
 import numpy as np
 import pytest
 
-from onboard.allocate_cli import instance_document
-from onboard.auction import centralised_replay
-from onboard.instance import Instance, random_instance
-from onboard.zenoh_config import client_config, lan_peer_config
+from onboard.allocation.auction import centralised_replay
+from onboard.allocation.instance import Instance, random_instance
+from onboard.cli.allocate import instance_document
+from onboard.gossip.zenoh_config import client_config, lan_peer_config
 from skybid.testing import stop_process
 
 pytestmark = [pytest.mark.integration, pytest.mark.timeout(240)]
@@ -168,7 +168,7 @@ async def drones(tmp: Path, instance_file: Path, mission: str, configs: dict[int
             log = tmp / f"drone-{drone}.log"
             with open(log, "wb") as err:
                 proc = await asyncio.create_subprocess_exec(
-                    *prefix(drone), sys.executable, "-m", "onboard.allocate_cli", str(instance_file),
+                    *prefix(drone), sys.executable, "-m", "onboard.cli.allocate", str(instance_file),
                     "--drone", str(drone), "--mission", mission, "--zenoh", str(cfg_file), "--wait-go",
                     "--log-level", "INFO", stdin=asyncio.subprocess.PIPE, stdout=asyncio.subprocess.PIPE,
                     stderr=err, env={**os.environ, "PYTHONUNBUFFERED": "1"})
@@ -262,12 +262,13 @@ async def test_hosts_agree_through_a_router_in_its_own_namespace(tmp_path: Path)
 
 @contextlib.asynccontextmanager
 async def router(tmp: Path, prefix: list[str], listen: str) -> AsyncIterator[list[str]]:
-    """`python -m onboard.zenoh_router` listening on ``listen``; yields the locators it reports."""
+    """`python -m onboard.gossip.zenoh_router` listening on ``listen``; yields the locators it reports."""
     ports = tmp / f"router-{secrets.token_hex(3)}.json"
     log = tmp / "router.log"
     with open(log, "wb") as out:
         proc = await asyncio.create_subprocess_exec(
-            *prefix, sys.executable, "-m", "onboard.zenoh_router", "--listen", listen, "--ports-file", str(ports),
+            *prefix, sys.executable, "-m", "onboard.gossip.zenoh_router", "--listen", listen,
+            "--ports-file", str(ports),
             stdin=asyncio.subprocess.DEVNULL, stdout=out, stderr=out, env={**os.environ, "PYTHONUNBUFFERED": "1"})
     try:
         async with asyncio.timeout(STARTUP_S):
@@ -299,7 +300,7 @@ async def test_router_rejects_bad_configs(tmp_path: Path, args: list[str]) -> No
     cfg = tmp_path / "router.json5"
     cfg.write_text('{ mode: "router", no_such_field: 1 }')
     proc = await asyncio.create_subprocess_exec(
-        sys.executable, "-m", "onboard.zenoh_router", *(a.replace("{CFG}", str(cfg)) for a in args),
+        sys.executable, "-m", "onboard.gossip.zenoh_router", *(a.replace("{CFG}", str(cfg)) for a in args),
         stdin=asyncio.subprocess.DEVNULL, stdout=asyncio.subprocess.PIPE, stderr=asyncio.subprocess.PIPE)
     out, err = await proc.communicate()
     assert proc.returncode == 2 and out == b""

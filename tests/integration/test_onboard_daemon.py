@@ -25,9 +25,9 @@ from typing import Any
 import pytest
 import zenoh
 
-from onboard import bus
-from onboard.instance import Waypoint
-from onboard.zenoh_config import loopback_config, to_zenoh
+from onboard.allocation.instance import Waypoint
+from onboard.gossip import bus
+from onboard.gossip.zenoh_config import loopback_config, to_zenoh
 from skybid.flavors import Flavor, FlightMode, decode_mode
 from skybid.frames import GeoOrigin
 from skybid.testing import WorldHandle, launch_world, stop_process

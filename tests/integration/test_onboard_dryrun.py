@@ -11,7 +11,7 @@ import sys
 import pytest
 import zenoh
 
-from onboard.zenoh_config import loopback_config, to_zenoh
+from onboard.gossip.zenoh_config import loopback_config, to_zenoh
 from skybid.testing import launch_world
 
 pytestmark = [pytest.mark.integration, pytest.mark.timeout(180)]

@@ -1,4 +1,4 @@
-"""`onboard.daemon.supervise` around a mission that crashes, in-process against a real `skybid sim` vehicle:
+"""`onboard.mission.supervisor.supervise` around a mission that crashes, in-process against a real `skybid sim` vehicle:
 the vehicle is handed back (Hold), the tasks are given to the fleet, and the mission's exception comes out."""
 
 from __future__ import annotations
@@ -9,11 +9,11 @@ import io
 
 import pytest
 
-from onboard.daemon import Outcome, supervise
-from onboard.events import EventLog
-from onboard.field import ExitAction
-from onboard.link import VehicleLink, open_link
-from onboard.link_core import LinkConfig
+from onboard.mission.events import EventLog
+from onboard.mission.options import ExitAction
+from onboard.mission.supervisor import Outcome, supervise
+from onboard.vehicle.link import VehicleLink, open_link
+from onboard.vehicle.link_core import LinkConfig
 from skybid.flavors import FlightMode
 from skybid.testing import launch_world
 

@@ -13,13 +13,13 @@ import numpy as np
 import pytest
 import zenoh
 
-from onboard import bus
-from onboard.auction import centralised_replay
-from onboard.bus import Topic
-from onboard.gossip import Mission
-from onboard.instance import random_instance
-from onboard.zenoh_bus import open_bus
-from onboard.zenoh_config import listening_locators, loopback_config, to_zenoh
+from onboard.allocation.auction import centralised_replay
+from onboard.allocation.instance import random_instance
+from onboard.gossip import bus
+from onboard.gossip.bus import Topic
+from onboard.gossip.consensus import Mission
+from onboard.gossip.zenoh_bus import open_bus
+from onboard.gossip.zenoh_config import listening_locators, loopback_config, to_zenoh
 
 pytestmark = [pytest.mark.integration, pytest.mark.timeout(120)]
 

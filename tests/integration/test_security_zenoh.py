@@ -13,9 +13,9 @@ from typing import Any
 import pytest
 import zenoh
 
-from onboard import bus
-from onboard.bus import Topic
-from onboard.zenoh_config import (
+from onboard.gossip import bus
+from onboard.gossip.bus import Topic
+from onboard.gossip.zenoh_config import (
     fleet_acl,
     listening_locators,
     loopback_config,

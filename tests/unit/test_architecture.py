@@ -29,10 +29,11 @@ EXEMPT = frozenset({"skybid/testing.py"})
 CORES = (
     *(f"simvehicle/{m}.py" for m in ("physics", "params", "parameters", "mission", "autopilot", "guidance", "world",
                                      "mavserver")),
-    *(f"onboard/{m}.py" for m in ("clbf", "reference", "baselines", "geometry", "auction", "local_search",
-                                  "routing", "optimal",
-                                  "instance", "link_core", "telemetry", "energy", "mission_logic", "fleet", "bus",
-                                  "gossip")),
+    *(f"onboard/control/{m}.py" for m in ("clbf", "reference", "baselines", "geometry")),
+    *(f"onboard/allocation/{m}.py" for m in ("auction", "local_search", "routing", "optimal", "instance", "energy")),
+    *(f"onboard/gossip/{m}.py" for m in ("bus", "consensus")),
+    *(f"onboard/vehicle/{m}.py" for m in ("link_core", "telemetry")),
+    *(f"onboard/mission/{m}.py" for m in ("phases", "plan")),
     *(f"skybid/{m}.py" for m in ("frames", "endpoints", "flavors", "mavcodec", "scenario")),
     "bridge/metrics.py",
 )
@@ -129,9 +130,9 @@ def test_cores_do_no_io(rel: str) -> None:
 
 # -- the checker itself can fail -----------------------------------------------------------------------
 @pytest.mark.parametrize(("source", "rel", "expected"), [
-    ("from onboard.clbf import x\n", "simvehicle/world.py", ["onboard.clbf"]),
-    ("import bridge.cli\n", "onboard/app.py", ["bridge.cli"]),
-    ("def f():\n    import simvehicle.world\n", "onboard/auction.py", ["simvehicle.world"]),
+    ("from onboard.control.clbf import x\n", "simvehicle/world.py", ["onboard.control.clbf"]),
+    ("import bridge.cli\n", "onboard/mission/circle.py", ["bridge.cli"]),
+    ("def f():\n    import simvehicle.world\n", "onboard/allocation/auction.py", ["simvehicle.world"]),
     ("from typing import TYPE_CHECKING\nif TYPE_CHECKING:\n    from onboard import bus\n", "skybid/frames.py",
      ["onboard"]),
     ("import importlib\nimportlib.import_module('bridge.metrics')\n", "skybid/flavors.py", ["bridge.metrics"]),
@@ -154,9 +155,9 @@ def test_relative_imports_are_resolved(source: str, rel: str, expected: str) -> 
 
 def test_checker_allows_the_exemption_and_own_package() -> None:
     assert dependency_violations("skybid/testing.py", uses("import simvehicle.cli\n", "skybid/testing.py")) == []
-    assert dependency_violations("onboard/app.py", uses("from onboard.bus import X\nimport skybid.mavcodec\n",
-                                                        "onboard/app.py")) == []
-    assert dependency_violations("bridge/cli.py", uses("from onboard.bus import X\n", "bridge/cli.py")) == []
+    rel = "onboard/mission/circle.py"
+    assert dependency_violations(rel, uses("from onboard.gossip.bus import X\nimport skybid.mavcodec\n", rel)) == []
+    assert dependency_violations("bridge/cli.py", uses("from onboard.gossip.bus import X\n", "bridge/cli.py")) == []
 
 
 @pytest.mark.parametrize("source", [

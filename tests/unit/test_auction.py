@@ -12,7 +12,7 @@ import pytest
 from hypothesis import HealthCheck, given, settings
 from hypothesis import strategies as st
 
-from onboard.auction import (
+from onboard.allocation.auction import (
     AllocationDone,
     AllocationNode,
     AllocationResult,
@@ -39,7 +39,7 @@ from onboard.auction import (
     improve_assignment,
     reallocation_inputs,
 )
-from onboard.instance import (
+from onboard.allocation.instance import (
     Battery,
     Drone,
     Instance,
@@ -50,8 +50,8 @@ from onboard.instance import (
     instance_from_json,
     random_instance,
 )
-from onboard.optimal import solve_min_makespan
-from onboard.routing import compile_problem, is_feasible
+from onboard.allocation.optimal import solve_min_makespan
+from onboard.allocation.routing import compile_problem, is_feasible
 
 AUCTION = AllocatorConfig.auction()
 SSI = AllocatorConfig.auction(local_search=False)

@@ -6,7 +6,7 @@ import math
 
 import pytest
 
-from onboard.baselines import (
+from onboard.control.baselines import (
     ControlLaw,
     GridController,
     GridParams,
@@ -17,9 +17,9 @@ from onboard.baselines import (
     pid_bf_nominal,
     plan_grid_path,
 )
-from onboard.clbf import ClbfController, ClbfGains, Sphere, VehicleState
-from onboard.geometry import Vec3, norm
-from onboard.reference import CircleReference, HoldReference, Reference, WaypointRoute
+from onboard.control.clbf import ClbfController, ClbfGains, Sphere, VehicleState
+from onboard.control.geometry import Vec3, norm
+from onboard.control.reference import CircleReference, HoldReference, Reference, WaypointRoute
 from tests.unit.test_clbf import S2_SPHERE, s2_metrics, settle_time, simulate_lagged
 
 

@@ -12,8 +12,7 @@ import pytest
 from hypothesis import given, settings
 from hypothesis import strategies as st
 
-from onboard import bus
-from onboard.auction import (
+from onboard.allocation.auction import (
     AllocatorConfig,
     AllocatorKind,
     Award,
@@ -25,7 +24,9 @@ from onboard.auction import (
     StateMessage,
     inputs_digest,
 )
-from onboard.bus import (
+from onboard.allocation.instance import Battery, Drone, Instance, Obstacle, Waypoint
+from onboard.gossip import bus
+from onboard.gossip.bus import (
     GROUND,
     SCHEMA_VERSION,
     BusProtocolError,
@@ -44,7 +45,6 @@ from onboard.bus import (
     record_digest,
     state_without_seq,
 )
-from onboard.instance import Battery, Drone, Instance, Obstacle, Waypoint
 from tests.unit.test_architecture import IO_MODULES, uses
 
 ROOT = Path(__file__).resolve().parents[2]
@@ -563,9 +563,9 @@ def test_decode_sample_checks_topic_sender_and_mission() -> None:
 
 
 def test_bus_module_is_a_pure_core() -> None:
-    for name in ("bus.py", "gossip.py"):
-        path = ROOT / "onboard" / name
-        found = {u.what for u in uses(path.read_text(), f"onboard/{name}")}
+    for name in ("bus.py", "consensus.py"):
+        path = ROOT / "onboard" / "gossip" / name
+        found = {u.what for u in uses(path.read_text(), f"onboard/gossip/{name}")}
         assert not {m for m in found if m.split(".")[0] in IO_MODULES or m == "print()"}, name
         assert not {m for m in found if m.split(".")[0] in ("bridge", "simvehicle")}, name
     assert AllocatorKind.AUCTION.value == "auction"

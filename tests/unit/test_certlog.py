@@ -6,7 +6,7 @@ import csv
 import io
 import math
 
-from onboard.certlog import columns, row_format
+from onboard.mission.certlog import columns, row_format
 
 
 def test_a_formatted_row_reads_back_column_by_column() -> None:

@@ -20,7 +20,7 @@ import pytest
 from hypothesis import assume, given, settings
 from hypothesis import strategies as st
 
-from onboard.clbf import (
+from onboard.control.clbf import (
     G_M_S2,
     BarrierRow,
     ClbfController,
@@ -41,8 +41,8 @@ from onboard.clbf import (
     solve_qp,
     switch_gain,
 )
-from onboard.geometry import Vec3, dot, norm
-from onboard.reference import CircleReference, HoldReference, Reference
+from onboard.control.geometry import Vec3, dot, norm
+from onboard.control.reference import CircleReference, HoldReference, Reference
 
 # --------------------------------------------------------------------------------------------------
 # Simulators

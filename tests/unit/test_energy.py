@@ -6,7 +6,7 @@ import pytest
 from hypothesis import given, settings
 from hypothesis import strategies as st
 
-from onboard.energy import EnergyModel, charge_needed_ah, should_return
+from onboard.allocation.energy import EnergyModel, charge_needed_ah, should_return
 from skybid.scenario import BatteryModel
 
 MODEL = EnergyModel(capacity_ah=2.0, reserve_frac=0.1, hover_current_a=BatteryModel().hover_current_a(1.0),

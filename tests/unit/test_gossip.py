@@ -17,8 +17,7 @@ import pytest
 from hypothesis import HealthCheck, given, settings
 from hypothesis import strategies as st
 
-from onboard import bus
-from onboard.auction import (
+from onboard.allocation.auction import (
     AllocatorConfig,
     Assignment,
     EpochInputs,
@@ -27,8 +26,10 @@ from onboard.auction import (
     inputs_digest,
     reallocation_inputs,
 )
-from onboard.bus import EpochReason, EpochRecord, GossipState, TaskAnnounce, Topic
-from onboard.gossip import (
+from onboard.allocation.instance import Battery, Drone, Instance, Waypoint, random_instance
+from onboard.gossip import bus
+from onboard.gossip.bus import EpochReason, EpochRecord, GossipState, TaskAnnounce, Topic
+from onboard.gossip.consensus import (
     Agreed,
     Agreement,
     Disagreed,
@@ -48,7 +49,6 @@ from onboard.gossip import (
     StateRepeat,
     better_record,
 )
-from onboard.instance import Battery, Drone, Instance, Waypoint, random_instance
 
 T = TypeVar("T")
 

@@ -6,7 +6,7 @@ import subprocess
 import sys
 
 from bridge.launcher import LOCKSTEP_GRACE_S, disagreeing_epochs
-from onboard.fleet_app import AGREE_HOLD_S
+from onboard.mission.runner import AGREE_HOLD_S
 
 
 def test_the_world_waits_longer_than_a_drone_holds_an_answer() -> None:

@@ -17,7 +17,7 @@ import pytest
 from hypothesis import given, settings
 from hypothesis import strategies as st
 
-from onboard.link_core import (
+from onboard.vehicle.link_core import (
     MASK_ACCELERATION_YAW,
     MASK_POSITION_YAW,
     MASK_VELOCITY_YAW,
@@ -37,7 +37,14 @@ from onboard.link_core import (
     StreamUnavailable,
     VehicleFound,
 )
-from onboard.telemetry import AccelerationSetpoint, LandedState, PositionSetpoint, Sample, Setpoint, VelocitySetpoint
+from onboard.vehicle.telemetry import (
+    AccelerationSetpoint,
+    LandedState,
+    PositionSetpoint,
+    Sample,
+    Setpoint,
+    VelocitySetpoint,
+)
 from simvehicle.mavserver import VehicleServer
 from simvehicle.world import VehicleSpec, World, WorldConfig
 from skybid.flavors import Flavor, FlightMode
@@ -725,7 +732,7 @@ def test_actions_without_a_vehicle_fail_cleanly() -> None:
 
 
 def test_link_core_has_no_io_imports() -> None:
-    root = Path(__file__).resolve().parents[2] / "onboard"
+    root = Path(__file__).resolve().parents[2] / "onboard" / "vehicle"
     for name in ("link_core.py", "telemetry.py"):
         tree = ast.parse((root / name).read_text())
         imported = {alias.name.split(".")[0] for node in ast.walk(tree) if isinstance(node, ast.Import)

@@ -2,8 +2,8 @@
 
 from __future__ import annotations
 
-from onboard.energy import EnergyModel
-from onboard.mission_logic import Phase, ReturnReason, WaypointMission
+from onboard.allocation.energy import EnergyModel
+from onboard.mission.phases import Phase, ReturnReason, WaypointMission
 
 ENERGY = EnergyModel(capacity_ah=1.0, reserve_frac=0.1, hover_current_a=8.0, cruise_speed_m_s=3.0)
 WAYPOINTS = {1: (10.0, 0.0, 10.0), 2: (20.0, 0.0, 10.0), 3: (30.0, 0.0, 10.0)}

@@ -7,11 +7,11 @@ import math
 
 import pytest
 
-from onboard.baselines import make_controller
-from onboard.clbf import ClbfGains, VehicleState
-from onboard.field import ExitAction, exit_mode, inside_fence, route_fence
-from onboard.reference import RouteParams, WaypointRoute
-from onboard.roster import RosterEntry, RosterError, roster_scenario
+from onboard.control.baselines import make_controller
+from onboard.control.clbf import ClbfGains, VehicleState
+from onboard.control.reference import RouteParams, WaypointRoute
+from onboard.gossip.roster import RosterEntry, RosterError, roster_scenario
+from onboard.mission.options import ExitAction, exit_mode, inside_fence, route_fence
 from skybid.flavors import Flavor, encode_mode, mode_name
 from skybid.scenario import MissionSpec
 

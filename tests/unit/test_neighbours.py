@@ -1,9 +1,9 @@
-"""How the flight loop turns gossiped poses into the barrier's neighbours (`onboard.fleet_app`)."""
+"""How the flight loop turns gossiped poses into the barrier's neighbours (`onboard.mission.runner`)."""
 
 from __future__ import annotations
 
-from onboard.fleet_app import NEIGHBOUR_STALE_S, NON_AVOIDING_ACC_M_S2, neighbours_from_poses
-from onboard.zenoh_bus import PoseSeen
+from onboard.gossip.zenoh_bus import PoseSeen
+from onboard.mission.runner import NEIGHBOUR_STALE_S, NON_AVOIDING_ACC_M_S2, neighbours_from_poses
 
 
 def _pose(wall_s: float, avoiding: bool) -> PoseSeen:

@@ -9,10 +9,10 @@ import time
 import numpy as np
 import pytest
 
-from onboard.auction import AllocatorConfig, Assignment, DroneRoute, allocate, evaluate_assignment
-from onboard.instance import Battery, Drone, Instance, random_instance
-from onboard.optimal import MAX_EXACT_WAYPOINTS, solve_min_makespan
-from onboard.routing import Problem, compile_problem, cost_length_mm, is_feasible, time_us
+from onboard.allocation.auction import AllocatorConfig, Assignment, DroneRoute, allocate, evaluate_assignment
+from onboard.allocation.instance import Battery, Drone, Instance, random_instance
+from onboard.allocation.optimal import MAX_EXACT_WAYPOINTS, solve_min_makespan
+from onboard.allocation.routing import Problem, compile_problem, cost_length_mm, is_feasible, time_us
 
 
 def brute_force_us(problem: Problem) -> float:

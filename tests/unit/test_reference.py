@@ -1,4 +1,4 @@
-"""Reference generators: circle, hold, governed waypoint route (onboard/reference.py)."""
+"""Reference generators: circle, hold, governed waypoint route (onboard/control/reference.py)."""
 
 from __future__ import annotations
 
@@ -9,8 +9,8 @@ import pytest
 from hypothesis import given, settings
 from hypothesis import strategies as st
 
-from onboard.geometry import Vec3, dot, norm, sub
-from onboard.reference import (
+from onboard.control.geometry import Vec3, dot, norm, sub
+from onboard.control.reference import (
     CircleReference,
     HoldReference,
     RouteParams,

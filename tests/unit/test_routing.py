@@ -11,8 +11,8 @@ import pytest
 from hypothesis import given, settings
 from hypothesis import strategies as st
 
-from onboard.instance import Battery, Drone, Instance, Obstacle, Point3, Waypoint
-from onboard.routing import (
+from onboard.allocation.instance import Battery, Drone, Instance, Obstacle, Point3, Waypoint
+from onboard.allocation.routing import (
     UNLIMITED_MM,
     closed_length_mm,
     compile_problem,

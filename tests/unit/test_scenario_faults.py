@@ -150,7 +150,7 @@ def test_link_injector_outages_and_latency() -> None:
 
 
 def test_partition_view() -> None:
-    from onboard.faults import PartitionView
+    from onboard.mission.faults import PartitionView
 
     s = scenario_from_dict(with_faults({"partitions": [{"groups": [[1], [2, 3]], "start_s": 10, "heal_s": 20}]}))
     view = PartitionView(1, s.faults.partitions)
