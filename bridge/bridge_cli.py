@@ -6,11 +6,11 @@ import argparse
 import asyncio
 import contextlib
 import json
-import logging
-import signal
 import sys
 from pathlib import Path
 from typing import TYPE_CHECKING, Any
+
+from bridge.cli_common import add_zenoh_arguments, run_until_stopped, zenoh_config_of
 
 if TYPE_CHECKING:
     from skybid.scenario import BridgeFault
@@ -35,18 +35,8 @@ Refreshes once a second; --once prints one snapshot and exits.
 """
 
 
-def _add_zenoh(p: argparse.ArgumentParser) -> None:
-    p.add_argument("--mission", required=True, metavar="ID",
-                   help="mission id on the bus (skybid run writes it to OUT/mesh.json)")
-    p.add_argument("--zenoh", type=Path, metavar="FILE", help="zenoh config (json5); default: a loopback peer")
-    p.add_argument("--zenoh-connect", action="append", default=[], metavar="PORT|LOCATOR",
-                   help="peer to dial (repeatable) when no --zenoh file is given")
-    p.add_argument("--zenoh-listen", type=int, default=0, metavar="PORT", help="loopback port to listen on (0: any)")
-    p.add_argument("--log-level", default="WARNING", choices=["DEBUG", "INFO", "WARNING", "ERROR"])
-
-
 def add_bridge_arguments(p: argparse.ArgumentParser) -> None:
-    _add_zenoh(p)
+    add_zenoh_arguments(p)
     p.add_argument("--scenario", metavar="NAME|FILE",
                    help="the mission's scenario: geodetic origin for mission items, waypoint ids in use")
     p.add_argument("--gcs", action="append", default=[], metavar="URL",
@@ -78,37 +68,13 @@ def add_bridge_arguments(p: argparse.ArgumentParser) -> None:
                         "(skybid run passes it; docs/scenarios.md)")
 
 
-def zenoh_config_of(args: argparse.Namespace) -> Any:
-    from onboard.gossip.zenoh_config import load_config, loopback_config
-
-    if args.zenoh:
-        return load_config(args.zenoh)
-    return loopback_config(listen_port=args.zenoh_listen,
-                           connect=[int(c) if c.isdigit() else c for c in args.zenoh_connect])
-
-
-def _run(main: Any, args: argparse.Namespace) -> int:
-    logging.basicConfig(level=args.log_level, stream=sys.stderr,
-                        format="%(asctime)s %(levelname)s %(name)s: %(message)s")
-    loop = asyncio.new_event_loop()
-    stop = asyncio.Event()
-    for sig in (signal.SIGINT, signal.SIGTERM):
-        with contextlib.suppress(NotImplementedError):
-            loop.add_signal_handler(sig, stop.set)
-    try:
-        code: int = loop.run_until_complete(main(args, stop))
-        return code
-    finally:
-        loop.close()
-
-
 def run_bridge_from_args(args: argparse.Namespace) -> int:
     from onboard.gossip.zenoh_config import ZenohConfigError
     from skybid.endpoints import EndpointError
     from skybid.scenario import ScenarioError
 
     try:
-        return _run(_bridge_main, args)
+        return run_until_stopped(_bridge_main, args)
     except (EndpointError, ScenarioError, ZenohConfigError, ValueError) as err:
         print(f"skybid bridge: error: {err}", file=sys.stderr)
         return 2
@@ -197,7 +163,7 @@ def _write_stats(path: Path | None, bridge: Any) -> None:
 
 
 def add_status_arguments(p: argparse.ArgumentParser) -> None:
-    _add_zenoh(p)
+    add_zenoh_arguments(p)
     p.add_argument("--once", action="store_true", help="print one snapshot and exit")
     p.add_argument("--wait", type=float, default=2.0, metavar="S",
                    help="with --once: listen this long before printing (default 2 s)")
@@ -212,7 +178,7 @@ def run_status_from_args(args: argparse.Namespace) -> int:
     from onboard.gossip.zenoh_config import ZenohConfigError
 
     try:
-        return _run(status_main, args)
+        return run_until_stopped(status_main, args)
     except (ZenohConfigError, ValueError, RuntimeError) as err:
         print(f"skybid status: error: {err}", file=sys.stderr)
         return 2

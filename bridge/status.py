@@ -15,6 +15,7 @@ from collections import deque
 from pathlib import Path
 from typing import Any
 
+from bridge.cli_common import zenoh_config_of
 from bridge.fleetwatch import FleetWatch
 from bridge.mesh import Mesh
 from onboard.gossip.bus import BusMessage
@@ -82,8 +83,6 @@ def render_bridge(links: dict[str, dict[str, Any]]) -> str:
 
 
 async def status_main(args: argparse.Namespace, stop: asyncio.Event) -> int:
-    from bridge.bridge_cli import zenoh_config_of
-
     watch = FleetWatch()
     inbox: deque[tuple[int, bytes]] = deque()
     codecs: dict[int, MavCodec] = {}

@@ -4,8 +4,12 @@ module, so that a violation anywhere in a file (inside a function, behind TYPE_C
 - `simvehicle` imports nothing from `onboard` or `bridge`; `onboard` nothing from `bridge` or `simvehicle`;
   the shared wire package `skybid` none of the three (its process-launching test kit `skybid/testing.py`
   excepted).
+- Inside `onboard`, each concept subpackage imports only what its `__init__` docstring allows
+  (`SUBPACKAGE_RULES`): control and allocation only themselves (and every module there is a pure core),
+  gossip also allocation, vehicle also the gossip schema, mission everything but the command line.
 - Pure cores never import asyncio, socket, threading, time, zenoh or subprocess, and never call print;
   only `skybid/mavcodec.py` may import pymavlink.
+- No import cycles among the project's modules (every import counts, lazy ones inside functions too).
 """
 
 from __future__ import annotations
@@ -26,11 +30,21 @@ FORBIDDEN_PACKAGES: dict[str, frozenset[str]] = {
 }
 EXEMPT = frozenset({"skybid/testing.py"})
 
+# Inside onboard: a subpackage may import only these onboard prefixes (besides skybid and third parties).
+SUBPACKAGE_RULES: dict[str, tuple[str, ...]] = {
+    "onboard.control": ("onboard.control",),
+    "onboard.allocation": ("onboard.allocation",),
+    "onboard.gossip": ("onboard.gossip", "onboard.allocation"),
+    "onboard.vehicle": ("onboard.vehicle", "onboard.gossip"),
+    "onboard.mission": ("onboard.control", "onboard.allocation", "onboard.gossip", "onboard.vehicle",
+                        "onboard.mission"),
+}
+PURE_SUBPACKAGES = ("onboard/control", "onboard/allocation")  # every module in these is a core
+
 CORES = (
+    *sorted(str(p.relative_to(ROOT)) for d in PURE_SUBPACKAGES for p in (ROOT / d).glob("*.py")),
     *(f"simvehicle/{m}.py" for m in ("physics", "params", "parameters", "mission", "autopilot", "guidance", "world",
                                      "mavserver")),
-    *(f"onboard/control/{m}.py" for m in ("clbf", "reference", "baselines", "geometry")),
-    *(f"onboard/allocation/{m}.py" for m in ("auction", "local_search", "routing", "optimal", "instance", "energy")),
     *(f"onboard/gossip/{m}.py" for m in ("bus", "consensus")),
     *(f"onboard/vehicle/{m}.py" for m in ("link_core", "telemetry")),
     *(f"onboard/mission/{m}.py" for m in ("phases", "plan")),
@@ -64,8 +78,8 @@ def uses(source: str, path: str) -> list[Use]:
         elif isinstance(node, ast.ImportFrom):
             base = _resolve(node.module, node.level, path)
             out.append(Use(base, node.lineno))
-            if node.module is None:  # "from . import x": x may be a module
-                out += [Use(f"{base}.{alias.name}", node.lineno) for alias in node.names]
+            # "from pkg import x": x may be a module (a class or function name matches no module: harmless)
+            out += [Use(f"{base}.{alias.name}", node.lineno) for alias in node.names if alias.name != "*"]
         elif isinstance(node, ast.Call):
             f = node.func
             name = f.id if isinstance(f, ast.Name) else f.attr if isinstance(f, ast.Attribute) else ""
@@ -97,6 +111,69 @@ def dependency_violations(rel: str, found: list[Use]) -> list[str]:
     return [f"{rel}:{u.line} imports {u.what}" for u in found if _top(u.what) in banned]
 
 
+def module_name(rel: str) -> str:
+    """onboard/gossip/bus.py -> onboard.gossip.bus; onboard/gossip/__init__.py -> onboard.gossip."""
+    return rel.removesuffix(".py").removesuffix("/__init__").replace("/", ".")
+
+
+def subpackage_violations(rel: str, found: list[Use]) -> list[str]:
+    name = module_name(rel)
+    rule = next((allowed for pkg, allowed in SUBPACKAGE_RULES.items() if name == pkg or name.startswith(pkg + ".")),
+                None)
+    if rule is None:
+        return []
+    bad = []
+    for u in found:
+        if _top(u.what) == "onboard" and u.what != "onboard" \
+                and not any(u.what == a or u.what.startswith(a + ".") for a in rule):
+            bad.append(f"{rel}:{u.line} imports {u.what}")
+    return bad
+
+
+def import_graph(modules: dict[str, list[Use]]) -> dict[str, set[str]]:
+    """Module -> the project modules it imports (a name imported from a module counts as that module)."""
+    known = set(modules)
+    graph: dict[str, set[str]] = {}
+    for name, found in modules.items():
+        graph[name] = {u.what for u in found if u.what in known and u.what != name}
+    return graph
+
+
+def cycles(graph: dict[str, set[str]]) -> list[list[str]]:
+    """The strongly connected components with more than one module (Tarjan), each sorted."""
+    index: dict[str, int] = {}
+    low: dict[str, int] = {}
+    stack: list[str] = []
+    on_stack: set[str] = set()
+    out: list[list[str]] = []
+
+    def visit(v: str) -> None:
+        index[v] = low[v] = len(index)
+        stack.append(v)
+        on_stack.add(v)
+        for w in sorted(graph.get(v, ())):
+            if w not in index:
+                visit(w)
+                low[v] = min(low[v], low[w])
+            elif w in on_stack:
+                low[v] = min(low[v], index[w])
+        if low[v] == index[v]:
+            comp = []
+            while True:
+                w = stack.pop()
+                on_stack.discard(w)
+                comp.append(w)
+                if w == v:
+                    break
+            if len(comp) > 1:
+                out.append(sorted(comp))
+
+    for v in sorted(graph):
+        if v not in index:
+            visit(v)
+    return out
+
+
 def core_violations(rel: str, found: list[Use]) -> list[str]:
     bad = []
     for u in found:
@@ -122,10 +199,50 @@ def test_dependency_rule(rel: str) -> None:
     assert dependency_violations(rel, _uses_of(rel)) == []
 
 
+@pytest.mark.parametrize("rel", [m for m in _modules() if m.startswith("onboard/")])
+def test_subpackage_rule(rel: str) -> None:
+    assert subpackage_violations(rel, _uses_of(rel)) == []
+
+
+def test_no_import_cycles() -> None:
+    graph = import_graph({module_name(rel): _uses_of(rel) for rel in _modules()})
+    assert cycles(graph) == []
+
+
+def test_onboard_is_split_by_concept() -> None:
+    subpackages = {p.parent.name for p in (ROOT / "onboard").glob("*/__init__.py")}
+    assert {"control", "allocation", "gossip", "vehicle", "mission"} <= subpackages
+    for sub in subpackages:
+        assert ast.get_docstring(ast.parse((ROOT / "onboard" / sub / "__init__.py").read_text())), sub
+    assert sorted(p.name for p in (ROOT / "onboard").glob("*.py")) == ["__init__.py", "__main__.py"]
+
+
 @pytest.mark.parametrize("rel", CORES)
 def test_cores_do_no_io(rel: str) -> None:
     assert (ROOT / rel).is_file(), f"{rel} is listed as a core but does not exist"
     assert core_violations(rel, _uses_of(rel)) == []
+
+
+def test_cycle_finder_finds_a_cycle_and_only_cycles() -> None:
+    assert cycles({"a": {"b"}, "b": {"c"}, "c": {"a"}, "d": {"a"}}) == [["a", "b", "c"]]
+    assert cycles({"a": {"b"}, "b": set(), "c": {"a", "b"}}) == []
+    found = {module_name("bridge/x.py"): uses("def f():\n    from bridge import y\n", "bridge/x.py"),
+             module_name("bridge/y.py"): uses("from bridge.x import z\n", "bridge/y.py")}
+    assert cycles(import_graph(found)) == [["bridge.x", "bridge.y"]]
+
+
+@pytest.mark.parametrize(("source", "rel", "bad"), [
+    ("from onboard.mission.events import EventLog\n", "onboard/control/clbf.py", True),
+    ("from onboard.gossip import bus\n", "onboard/allocation/auction.py", True),
+    ("from onboard.vehicle.link import VehicleLink\n", "onboard/gossip/consensus.py", True),
+    ("from onboard.cli.daemon import main\n", "onboard/mission/runner.py", True),
+    ("from onboard.control.geometry import Sphere\n", "onboard/control/clbf.py", False),
+    ("from onboard.allocation.instance import Drone\n", "onboard/gossip/consensus.py", False),
+    ("from onboard.vehicle.link import VehicleLink\n", "onboard/mission/runner.py", False),
+    ("from onboard.mission.runner import x\n", "onboard/cli/daemon.py", False),
+])
+def test_subpackage_checker(source: str, rel: str, bad: bool) -> None:
+    assert bool(subpackage_violations(rel, uses(source, rel))) is bad
 
 
 # -- the checker itself can fail -----------------------------------------------------------------------
