@@ -231,7 +231,7 @@ async def _main_roster(args: argparse.Namespace, shutdown: Shutdown) -> int:
     """Fly without a scenario file: base from HOME_POSITION (or --base), the fleet from the roster exchanged
     over zenoh, the waypoints from the fleet (TaskAnnounce)."""
     from onboard.gossip.roster import RosterEntry, exchange, roster_scenario
-    from onboard.mission.runner import run_fleet_mission
+    from onboard.mission.runner import run_mission
 
     if not 0 <= args.battery_reserve_frac < 1:
         raise ValueError(f"--battery-reserve-frac must be in [0, 1), got {args.battery_reserve_frac}")
@@ -277,7 +277,7 @@ async def _main_roster(args: argparse.Namespace, shutdown: Shutdown) -> int:
                 raise FleetUnreachableError(f"{len(peers)} of the {need} peers needed are reachable")
             scenario = roster_scenario(mission_id, entries, mission_spec)
             drone = scenario.drone(args.drone_id)
-            summary, done = await run_fleet_mission(link, scenario, drone, options, log, zcfg, mission_id,
+            summary, done = await run_mission(link, scenario, drone, options, log, zcfg, mission_id,
                                                     fleet, shutdown.stop)
             if done.outcome is not Outcome.COMPLETED:
                 log("stopped", link.state.vehicle_time_s, reason=done.outcome.value,
@@ -320,11 +320,11 @@ async def _main(args: argparse.Namespace, shutdown: Shutdown) -> int:
                 summary = done.result if isinstance(done.result, dict) else {}
                 outcome = done.outcome
             else:
-                from onboard.mission.runner import run_fleet_mission
+                from onboard.mission.runner import run_mission
 
                 zcfg = _zenoh_config(args)
                 bus_options = fault_bus_options(scenario, args, link) if args.inject_faults else {}
-                summary, done = await run_fleet_mission(link, scenario, drone, options, log, zcfg,
+                summary, done = await run_mission(link, scenario, drone, options, log, zcfg,
                                                         args.mission or scenario.name, fleet, shutdown.stop,
                                                         bus_options=bus_options)
                 outcome = done.outcome

@@ -78,7 +78,9 @@ def _charge_ah(link: VehicleLink, drone: DroneSpec) -> float:
     return b.soc_frac * drone.battery_capacity_ah
 
 
-class FleetRunner:
+class MissionRunner:
+    """The mission runner: one drone's route mission in a fleet, from waiting for tasks to the last landing."""
+
     def __init__(self, link: VehicleLink, bus: ZenohBus, scenario: Scenario, drone: DroneSpec, options: RunOptions,
                  log: EventLog, fleet: FleetOptions = FleetOptions()) -> None:
         self.link = link
@@ -422,7 +424,7 @@ class FleetRunner:
                     return
 
 
-async def run_fleet_mission(link: VehicleLink, scenario: Scenario, drone: DroneSpec, options: RunOptions,
+async def run_mission(link: VehicleLink, scenario: Scenario, drone: DroneSpec, options: RunOptions,
                             log: EventLog, zenoh_config: Any, mission_id: str, fleet: FleetOptions = FleetOptions(),
                             stop: asyncio.Event | None = None,
                             bus_options: Mapping[str, Any] | None = None) -> tuple[dict[str, Any], Supervised]:
@@ -435,7 +437,7 @@ async def run_fleet_mission(link: VehicleLink, scenario: Scenario, drone: DroneS
                                                            **(bus_options or {})))
             # the vehicle's MAVLink for the bridge
             await stack.enter_async_context(open_tap(link, bus.session, mission_id, drone.drone_id))
-        runner = FleetRunner(link, bus, scenario, drone, options, log, fleet)
+        runner = MissionRunner(link, bus, scenario, drone, options, log, fleet)
         try:
             outcome = await supervise(runner.run(), link, runner, stop or asyncio.Event(), fleet.on_exit, log)
         finally:
