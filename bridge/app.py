@@ -184,6 +184,8 @@ class Bridge:
     async def _tick_loop(self) -> None:
         while True:
             now = time.monotonic()
+            ids = self.watch.waypoint_ids
+            self.fleet.idle = bool(ids) and ids <= self.watch.visited  # the fleet's LOITER: nothing left to fly
             self._perform(self.fleet.tick(now))
             if self.fleet.announced is not None and self.fleet.announced.seq >= self._announce_until_seq > 0 \
                     and now >= self._next_tasks_resend:
@@ -291,6 +293,11 @@ class Bridge:
                 continue
             if target != self.fleet.sysid and target not in drones:
                 self.stats.gcs_unroutable += 1
+                continue
+            if target == self.fleet.sysid and msg.get_type() == "FILE_TRANSFER_PROTOCOL":
+                # The fleet serves no files: its NAK changes nothing and tells nothing, so it answers unsigned
+                # requests too (a ground station on a signed-only link would otherwise wait for a time-out).
+                self._perform(self.fleet.handle(msg, mono))
                 continue
             verdict = self.auth.check(msg, target, link.allow_unsigned, unix_s)
             self._count(link, msg, verdict, target)

@@ -8,6 +8,7 @@ from __future__ import annotations
 import argparse
 import asyncio
 import json
+import math
 import signal
 import sys
 from collections.abc import Coroutine
@@ -41,6 +42,16 @@ def _speed(text: str) -> str:
     raise argparse.ArgumentTypeError(f"expected a positive number or 'max', got {text!r}")
 
 
+def _idle(text: str) -> float:
+    try:
+        value = float(text)
+    except ValueError:
+        value = math.nan
+    if not value > 0:  # inf is allowed: until stopped
+        raise argparse.ArgumentTypeError(f"expected a positive number of seconds or inf, got {text!r}")
+    return value
+
+
 def _add_run_arguments(p: argparse.ArgumentParser) -> None:
     from skybid.scenario import ControllerKind
 
@@ -66,6 +77,10 @@ def _add_run_arguments(p: argparse.ArgumentParser) -> None:
                        help="start the ground bridge (skybid bridge) even if the scenario does not ask for it")
         p.add_argument("--bridge-arg", action="append", default=[], metavar="ARG",
                        help="extra argument for skybid bridge (repeatable), e.g. --bridge-arg=--gcs=tcpin://:5790")
+        p.add_argument("--idle-timeout-s", type=_idle, default=None, metavar="S|inf",
+                       help="drones that have visited every waypoint stay landed and take new tasks (a mission "
+                            "uploaded through the bridge) until S wall seconds pass without any (default with "
+                            "--bridge: until you stop the run with Ctrl-C; without: the run ends at once)")
     else:
         p.add_argument("--controllers", action="store_true",
                        help="compare the control laws even for a scenario with charging pads")
@@ -78,14 +93,14 @@ def _cmd_run(args: argparse.Namespace) -> int:
     req = RunRequest(args.scenario, ControllerKind(args.controller) if args.controller else None, args.speed,
                      args.out, dict(args.vehicle), bypass=not args.no_bypass, quiet=args.quiet, flavor=args.flavor,
                      rebid=not args.no_rebid, signing=not args.no_signing, bridge=args.bridge,
-                     bridge_args=tuple(args.bridge_arg))
+                     bridge_args=tuple(args.bridge_arg), idle_timeout_s=args.idle_timeout_s)
     try:
         result = asyncio.run(_cancel_on_sigterm(run(req)))
     except ScenarioError as err:
         print(f"skybid run: error: {err}", file=sys.stderr)
         return 2
     except asyncio.CancelledError:
-        print("skybid run: stopped", file=sys.stderr)
+        print("skybid run: stopped (what was flown is in the run's result.json)", file=sys.stderr)
         return 130
     _print_summary(result)
     return 0 if result["completed"] else 1

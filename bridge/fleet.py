@@ -17,6 +17,17 @@ Theory of operation
 * **Fleet commands** addressed to this system (RTL 20, LAND 21) are re-issued by the bridge to every drone
   (`CommandAll`) with its own ids, signed with that vehicle's key when the bridge holds one (`sign_for`): these
   are the fleet system's own commands. A ground station's frame is never rewritten or re-signed.
+* **Modes.** The fleet reports one of four modes in its HEARTBEAT, numbered as ArduCopter numbers them so
+  that MAVProxy and Mission Planner name them (``MAV_TYPE_QUADROTOR``, ``MAV_AUTOPILOT_GENERIC``,
+  custom mode enabled): ``AUTO`` (3) the fleet bids for and flies its tasks (the default); ``LOITER`` (5) every
+  task is visited and the drones wait at their bases for more; ``RTL`` (6) and ``LAND`` (9) after a fleet RTL
+  or LAND. DO_SET_MODE (176) and SET_MODE to the fleet take these: ``AUTO`` starts a staged mission as
+  MISSION_START does, ``RTL``/``LAND`` are the fleet commands; any other mode is DENIED.
+* **MAVLink FTP.** The fleet serves no files: every FILE_TRANSFER_PROTOCOL request gets its NAK at once
+  (FileNotFound for a path, InvalidSession for a read or write, FileProtected for a create, UnknownCommand
+  otherwise; reset and terminate are ACKed), so MAVProxy and QGroundControl fall back to the plain parameter
+  and mission protocols instead of waiting for a time-out. It has no parameters: PARAM_REQUEST_LIST gets
+  nothing, as from a system without any.
 * Anything else addressed to us gets a COMMAND_ACK UNSUPPORTED at once (MAVSDK/QGC then stop asking).
 
 All times are the adapter's monotonic seconds, passed in.
@@ -24,6 +35,7 @@ All times are the adapter's monotonic seconds, passed in.
 
 from __future__ import annotations
 
+import enum
 import math
 from dataclasses import dataclass
 from typing import Any
@@ -50,9 +62,57 @@ CMD_REQUEST_AUTOPILOT_CAPABILITIES = 520
 MSG_AUTOPILOT_VERSION = 148
 FLEET_COMMANDS = frozenset({CMD_NAV_RTL, CMD_NAV_LAND})
 
-_MAV_TYPE_GENERIC = 0
+_MAV_TYPE_QUADROTOR = 2
 _MAV_AUTOPILOT_GENERIC = 0
 _MAV_STATE_ACTIVE = 4
+_MODE_FLAG_CUSTOM = 1
+_MODE_FLAG_AUTO = 4
+CMD_DO_SET_MODE = 176
+
+
+class FleetMode(enum.IntEnum):
+    """The fleet's modes, as custom modes in ArduCopter's numbering (MAVProxy names them)."""
+
+    AUTO = 3
+    LOITER = 5
+    RTL = 6
+    LAND = 9
+
+
+# MAVLink FTP (https://mavlink.io/en/services/ftp.html): opcodes and error codes the NAKs use.
+FTP_ACK = 128
+FTP_NAK = 129
+_FTP_TERMINATE, _FTP_RESET = 1, 2
+_FTP_PATH_OPS = frozenset({3, 4, 8, 10, 13, 14, 16})  # list, open read-only, remove, rmdir, rename, crc, list+time
+_FTP_SESSION_OPS = frozenset({5, 7, 12, 15})  # read, write, truncate, burst read
+_FTP_CREATE_OPS = frozenset({6, 9, 11})  # create file, mkdir, open write-only
+FTP_ERR_INVALID_SESSION = 4
+FTP_ERR_UNKNOWN_COMMAND = 7
+FTP_ERR_FILE_PROTECTED = 9
+FTP_ERR_FILE_NOT_FOUND = 10
+
+
+def ftp_reply(request: bytes) -> bytes | None:
+    """The FTP payload that answers ``request`` (the 251-byte payload of a FILE_TRANSFER_PROTOCOL) on a
+    system that serves no files; None for a payload too short to be a request, or for a reply (ACK/NAK)."""
+    if len(request) < 12:
+        return None
+    seq = int.from_bytes(request[0:2], "little")
+    session, opcode = request[2], request[3]
+    if opcode in (FTP_ACK, FTP_NAK):
+        return None
+    if opcode in (_FTP_TERMINATE, _FTP_RESET):
+        reply_op, data = FTP_ACK, b""
+    elif opcode in _FTP_PATH_OPS:
+        reply_op, data = FTP_NAK, bytes([FTP_ERR_FILE_NOT_FOUND])
+    elif opcode in _FTP_SESSION_OPS:
+        reply_op, data = FTP_NAK, bytes([FTP_ERR_INVALID_SESSION])
+    elif opcode in _FTP_CREATE_OPS:
+        reply_op, data = FTP_NAK, bytes([FTP_ERR_FILE_PROTECTED])
+    else:
+        reply_op, data = FTP_NAK, bytes([FTP_ERR_UNKNOWN_COMMAND])
+    header = ((seq + 1) & 0xFFFF).to_bytes(2, "little") + bytes([session, reply_op, len(data), opcode, 0, 0])
+    return (header + bytes(4) + data).ljust(251, b"\0")
 _CAP_MISSION_INT = 4
 _CAP_COMMAND_INT = 8
 _CAP_MAVLINK2 = 8192
@@ -126,6 +186,8 @@ class FleetSystem:
         self.next_task_id = first_task_id
         self._next_heartbeat_s = -math.inf
         self._signed: dict[int, MavCodec] = {}  # drone id -> a codec signing with that vehicle's key
+        self.mode = FleetMode.AUTO
+        self.idle = False  # every task visited (the bridge's fleet watch says): LOITER while in AUTO
 
     # -- state from the fleet ----------------------------------------------------------------------------
     def adopt_tasks(self, tasks: TaskAnnounce) -> None:
@@ -163,9 +225,15 @@ class FleetSystem:
         if now >= self._next_heartbeat_s:
             self._next_heartbeat_s = now + HEARTBEAT_PERIOD_S
             out.append(self._frame(self.codec.mav.heartbeat_encode(
-                _MAV_TYPE_GENERIC, _MAV_AUTOPILOT_GENERIC, 0, 0, _MAV_STATE_ACTIVE)))
+                _MAV_TYPE_QUADROTOR, _MAV_AUTOPILOT_GENERIC, _MODE_FLAG_CUSTOM | _MODE_FLAG_AUTO,
+                int(self.shown_mode), _MAV_STATE_ACTIVE)))
         out += self._mission_out(self.missions.tick(now))
         return out
+
+    @property
+    def shown_mode(self) -> FleetMode:
+        """The mode the HEARTBEAT reports: LOITER while the fleet in AUTO has nothing left to fly."""
+        return FleetMode.LOITER if self.mode is FleetMode.AUTO and self.idle else self.mode
 
     # -- input -------------------------------------------------------------------------------------------
     def handle(self, msg: MAVLinkMessage, now: float) -> list[FleetOutput]:
@@ -187,6 +255,13 @@ class FleetSystem:
                                                                   legacy=kind == "MISSION_REQUEST"))
             if kind == "MISSION_CLEAR_ALL":
                 return self._mission_out(self.missions.on_clear(src, msg.mission_type))
+            if kind == "SET_MODE":
+                return self._set_mode(int(msg.custom_mode), src, ack=False)
+            if kind == "FILE_TRANSFER_PROTOCOL":
+                payload = ftp_reply(bytes(msg.payload))
+                if payload is None:
+                    return []
+                return [self._frame(self.codec.mav.file_transfer_protocol_encode(0, src[0], src[1], payload))]
         except (ValueError, TypeError, OverflowError):
             return []
         return []
@@ -198,15 +273,32 @@ class FleetSystem:
         c = int(msg.command)
         if c == CMD_MISSION_START:
             return self._start(src)
+        if c == CMD_DO_SET_MODE:
+            return self._set_mode(int(msg.param2), src, ack=True)
         if c in FLEET_COMMANDS:
             params = (msg.param1, msg.param2, msg.param3, msg.param4, 0.0, 0.0, 0.0)
             if msg.get_type() == "COMMAND_LONG":
                 params = (msg.param1, msg.param2, msg.param3, msg.param4, msg.param5, msg.param6, msg.param7)
+            self.mode = FleetMode.RTL if c == CMD_NAV_RTL else FleetMode.LAND
             return [CommandAll(c, params), self._ack(c, MavResult.ACCEPTED, src)]
         if c == CMD_REQUEST_AUTOPILOT_CAPABILITIES or (c == CMD_REQUEST_MESSAGE and
                                                        int(msg.param1) == MSG_AUTOPILOT_VERSION):
             return [self._ack(c, MavResult.ACCEPTED, src), self._autopilot_version()]
         return [self._ack(c, MavResult.UNSUPPORTED, src)]
+
+    def _set_mode(self, custom_mode: int, src: tuple[int, int], ack: bool) -> list[FleetOutput]:
+        """A mode change of the fleet (DO_SET_MODE, or SET_MODE which has no ACK)."""
+        out: list[FleetOutput]
+        if custom_mode == FleetMode.AUTO:
+            out = [o for o in self._start(src) if not isinstance(o, Frame)]  # MISSION_START without its ACK
+            self.mode = FleetMode.AUTO
+        elif custom_mode in (FleetMode.RTL, FleetMode.LAND):
+            command = CMD_NAV_RTL if custom_mode == FleetMode.RTL else CMD_NAV_LAND
+            self.mode = FleetMode(custom_mode)
+            out = [CommandAll(command, (0.0,) * 7)]
+        else:
+            return [self._ack(CMD_DO_SET_MODE, MavResult.DENIED, src)] if ack else []
+        return [*out, self._ack(CMD_DO_SET_MODE, MavResult.ACCEPTED, src)] if ack else out
 
     def _autopilot_version(self) -> Frame:
         caps = _CAP_MISSION_INT | _CAP_COMMAND_INT | _CAP_MAVLINK2
@@ -224,6 +316,8 @@ class FleetSystem:
         previous = self.announced.waypoints if self.announced is not None else ()
         self.announced = TaskAnnounce((self.announced.seq if self.announced else 0) + 1, (*previous, *waypoints))
         self.staged_announced = True
+        self.mode = FleetMode.AUTO
+        self.idle = False
         return [Announce(self.announced), self._ack(CMD_MISSION_START, MavResult.ACCEPTED, src)]
 
     def _mission_out(self, outputs: list[Any]) -> list[FleetOutput]:

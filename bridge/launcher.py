@@ -50,6 +50,15 @@ class RunRequest:
     signing: bool = True  # MAVLink 2 signing onboard <-> simulated vehicle, a fresh key per vehicle and run
     bridge: bool = False  # start the ground bridge even if the scenario does not ask for it
     bridge_args: tuple[str, ...] = ()  # extra `skybid bridge` arguments (e.g. more --gcs links)
+    idle_timeout_s: float | None = None  # finished drones wait this long for new tasks (default: see stay_s)
+
+    @property
+    def stay_s(self) -> float | None:
+        """How long finished drones stay for new tasks (wall seconds idle): ``idle_timeout_s`` if given, else
+        until the operator stops the run when they attached a bridge (``--bridge``), else not at all."""
+        if self.idle_timeout_s is not None:
+            return self.idle_timeout_s
+        return math.inf if self.bridge else None
 
 
 class Progress:
@@ -58,7 +67,10 @@ class Progress:
     _PHASES: ClassVar[dict[str, str]] = {
         "ready": "ready", "takeoff_done": "flying", "return": "returning", "landed": "landed",
         "charging": "charging", "rejoin": "ready", "finished": "finished", "failed": "FAILED",
-        "fault_kill": "KILLED", "takeover": "yielded"}
+        "fault_kill": "KILLED", "takeover": "yielded", "idle": "idle", "new_tasks": "ready"}
+    _STATUS: ClassVar[dict[str, str]] = {  # onboard.mission.phases.Phase values
+        "preflight": "ready", "flying": "flying", "returning": "returning", "landing": "landing",
+        "charging": "charging", "finished": "idle"}
 
     def __init__(self, scenario: Scenario) -> None:
         self.total = len(scenario.mission.waypoints)
@@ -76,6 +88,8 @@ class Progress:
             print(line, flush=True)
             return
         event = fields.get("event", "")
+        if event == "status":  # the drone's phase and charge, once a second of vehicle time: no line of its own
+            self.phase[drone] = self._STATUS.get(fields.get("phase", ""), self.phase.get(drone, "?"))
         if event == "visited":
             self.visited.add(int(fields.get("waypoint", "-1")))
         if "soc" in fields:
@@ -83,7 +97,8 @@ class Progress:
         if event in self._PHASES and drone in self.phase:
             self.phase[drone] = self._PHASES[event]
         if event in ("visited", "return", "released", "landed", "charging", "rejoin", "finished", "failed",
-                     "takeoff_done", "assignment", "fault_kill", "failsafe_resume", "resumed", "takeover"):
+                     "takeoff_done", "assignment", "fault_kill", "failsafe_resume", "resumed", "takeover", "idle",
+                     "new_tasks"):
             drones = "  ".join(f"drone {d}: {p}{' ' + self.soc[d] if d in self.soc else ''}"
                                for d, p in sorted(self.phase.items()))
             waypoints = f"visited {len(self.visited)}/{self.total}  " if self.total else ""
@@ -145,6 +160,8 @@ async def run(req: RunRequest) -> dict[str, Any]:
     out.mkdir(parents=True, exist_ok=True)
     controller = req.controller or scenario.mission.controller
     wall0 = time.monotonic()
+    codes: dict[int, int] = {}
+    stopped = False  # by the operator
     env = {**os.environ, "PYTHONUNBUFFERED": "1"}
     echo: Callable[[str], None] | None = None if req.quiet else Progress(scenario)
     sim: asyncio.subprocess.Process | None = None
@@ -219,6 +236,8 @@ async def run(req: RunRequest) -> dict[str, Any]:
                 args.append("--no-bypass")
             if not req.rebid:
                 args.append("--no-rebid")
+            if req.stay_s is not None:
+                args += ["--idle-timeout-s", str(req.stay_s)]
             if d.drone_id in keys:
                 args += ["--signing-key", str(keys[d.drone_id])]
             args += fault_args
@@ -231,12 +250,21 @@ async def run(req: RunRequest) -> dict[str, Any]:
         if sim is not None:
             await _wait_file(out / "ports.json", sim, STARTUP_TIMEOUT_S)  # a world that fails to start ends the run
         budget_s = scenario.mission.time_limit_s * (1.0 if req.speed == "max" else 1.0 / float(req.speed)) + 120
-        codes: dict[int, int] = {}
+        budget_s += req.stay_s or 0.0  # inf: until the operator stops the run
         try:
-            async with asyncio.timeout(budget_s):
+            async with asyncio.timeout(None if math.isinf(budget_s) else budget_s):
                 for drone_id, proc in onboards.items():
                     codes[drone_id] = await proc.wait()
         except TimeoutError:
+            for drone_id, proc in onboards.items():
+                codes.setdefault(drone_id, await stop_process(proc))
+        except asyncio.CancelledError:
+            # The operator stopped the run (Ctrl-C, SIGTERM): stop every process as on any exit, then keep
+            # what was flown (result.json) before passing the cancellation on.
+            stopped = True
+            current = asyncio.current_task()
+            if current is not None:
+                current.uncancel()
             for drone_id, proc in onboards.items():
                 codes.setdefault(drone_id, await stop_process(proc))
         for task in pumps:
@@ -255,7 +283,10 @@ async def run(req: RunRequest) -> dict[str, Any]:
             await stop_process(sim)
     wall_s = time.monotonic() - wall0
     result = collect(scenario if req.rebid else scenario.with_mission(rebid=False), out, controller, codes, wall_s)
+    result["stopped_by_operator"] = stopped
     (out / "result.json").write_text(json.dumps(result, indent=2))
+    if stopped:
+        raise asyncio.CancelledError
     return result
 
 
@@ -390,15 +421,24 @@ def _waypoint_result(scenario: Scenario, out: Path, obstacles: list[tuple[metric
         for v in doc.get("visits", []):
             if v["id"] not in visits or v["t_s"] < visits[v["id"]][1]:
                 visits[v["id"]] = (drone_id, v["t_s"])
-    waypoints = [{"id": w.waypoint_id, "position": list(w.pos_enu_m),
+    waypoints: list[dict[str, Any]] = [{"id": w.waypoint_id, "position": list(w.pos_enu_m),
                   "visited_by": visits[w.waypoint_id][0] if w.waypoint_id in visits else None,
                   "visited_at_s": round(visits[w.waypoint_id][1] - t0, 3) if w.waypoint_id in visits else None,
                   # drones that flew through it (more than one: visited twice, e.g. across a partition)
                   "visitors": sorted(k for k, doc in onboard.items()
                                      if any(v["id"] == w.waypoint_id for v in doc.get("visits", [])))}
                  for w in scenario.mission.waypoints]
+    # Waypoints a ground station added through the bridge (ids from 1001): where the drone that visited it was.
+    scenario_ids = {w.waypoint_id for w in scenario.mission.waypoints}
+    for wid in sorted(set(visits) - scenario_ids):
+        by, at = visits[wid]
+        where = next(v["position"] for v in onboard[by].get("visits", []) if v["id"] == wid)
+        waypoints.append({"id": wid, "position": where, "visited_by": by, "visited_at_s": round(at - t0, 3),
+                          "visitors": sorted(k for k, doc in onboard.items()
+                                             if any(v["id"] == wid for v in doc.get("visits", []))),
+                          "source": "ground"})
     all_visited = all(w["visited_by"] is not None for w in waypoints)
-    landed = [e["t_s"] for e in drone_events if e.get("event") == "landed" and e.get("t_s") is not None]
+    landed = _last_landings(drone_events)
     finished = {e["drone"] for e in drone_events if e.get("event") == "finished"}
     # Ground truth from the simulator's trace.
     by_drone: dict[int, list[dict[str, str]]] = {}
@@ -419,11 +459,14 @@ def _waypoint_result(scenario: Scenario, out: Path, obstacles: list[tuple[metric
     for d in scenario.drones:
         doc = onboard.get(d.drone_id, {})
         socs = [float(r["soc_frac"]) for r in by_drone.get(d.drone_id, [])]
-        returns = doc.get("returns", [])
+        returns = [{"at_s": round(r["t_s"] - t0, 3), "soc": round(r["charge_ah"] / d.battery_capacity_ah, 4),
+                    "reason": r["reason"]} for r in doc.get("returns", [])]
+        battery = [r for r in returns if r["reason"] == "battery"]
         drones.append({
             "id": d.drone_id, "visited": doc.get("visited", []),
-            "returns_to_base": sum(1 for r in returns if r["reason"] == "battery"),
-            "soc_at_returns": [round(r["charge_ah"] / d.battery_capacity_ah, 4) for r in returns],
+            # Returns to recharge (the paper's count) and the charge at each; `returns` lists every flight home
+            # (route done too) with its time from the first take-off, as visited_at_s.
+            "returns_to_base": len(battery), "soc_at_returns": [r["soc"] for r in battery], "returns": returns,
             "min_soc": round(min(socs), 4) if socs else None, "final_soc": round(socs[-1], 4) if socs else None,
             "depleted": any(r["depleted"] == "1" for r in by_drone.get(d.drone_id, [])),
         })
@@ -444,6 +487,18 @@ def _waypoint_result(scenario: Scenario, out: Path, obstacles: list[tuple[metric
                       "malformed": sum(c.get("malformed", 0) for c in consensus),
                       "disagreed_epochs": disagreed},
     }
+
+
+def _last_landings(drone_events: Sequence[Mapping[str, Any]]) -> list[float]:
+    """Each drone's last landing, unless it took off again after it (a run stopped with a drone in the air
+    has not "all landed"): an empty list then."""
+    last: dict[int, tuple[str, float]] = {}
+    for e in drone_events:
+        if e.get("event") in ("takeoff_done", "landed") and e.get("t_s") is not None:
+            last[int(e["drone"])] = (str(e["event"]), float(e["t_s"]))
+    if any(kind != "landed" for kind, _ in last.values()):
+        return []
+    return [t for _, t in last.values()]
 
 
 def disagreeing_epochs(drone_events: Sequence[Mapping[str, Any]]) -> list[int]:

@@ -81,6 +81,10 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
                         "(default: every other drone of the mission)")
     p.add_argument("--fleet-timeout-s", type=_positive, default=60.0, metavar="S",
                    help="wall seconds to wait for those peers; then exit 1 without arming (default 60)")
+    p.add_argument("--idle-timeout-s", type=_idle, default=None, metavar="S|inf",
+                   help="when every waypoint is visited, stay landed and take new tasks (a mission uploaded "
+                        "through skybid bridge) until S wall seconds pass without any (inf: until stopped); "
+                        "default: the mission ends then")
     p.add_argument("--max-alt-m", type=_positive, default=None, metavar="M",
                    help="geofence ceiling, metres above the base (a barrier row of the controller)")
     p.add_argument("--fence-radius-m", type=_positive, default=None, metavar="M",
@@ -157,6 +161,10 @@ def _positive(text: str) -> float:
     return value
 
 
+def _idle(text: str) -> float:
+    return math.inf if text.strip().lower() == "inf" else _positive(text)
+
+
 @dataclass(slots=True)
 class Shutdown:
     """Signal state shared by the handlers and the mission (`supervise` waits on ``stop``)."""
@@ -216,7 +224,8 @@ def start_kill(scenario: Scenario, args: argparse.Namespace, link: VehicleLink,
 def fleet_options(args: argparse.Namespace) -> FleetOptions:
     no_fleet = bool(getattr(args, "no_fleet", False))
     return FleetOptions(require_peers=0 if no_fleet else args.require_peers, fleet_timeout_s=args.fleet_timeout_s,
-                        max_alt_m=args.max_alt_m, fence_radius_m=args.fence_radius_m, on_exit=ExitAction(args.on_exit))
+                        max_alt_m=args.max_alt_m, fence_radius_m=args.fence_radius_m, on_exit=ExitAction(args.on_exit),
+                        idle_timeout_s=args.idle_timeout_s)
 
 
 def _zenoh_config(args: argparse.Namespace) -> Any:

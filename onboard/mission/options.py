@@ -43,7 +43,10 @@ class FleetOptions:
     seconds. ``max_alt_m`` (above the base) and ``fence_radius_m`` (horizontal, from the base) become
     barrier rows of the controller's geofence while the route is flown. ``on_exit``: what the autopilot is
     asked to do when the daemon stops or crashes in flight. ``frame_offset_m``: the vehicle's local frame
-    (LOCAL_POSITION_NED, its EKF origin) translated into the fleet's (`frame_offset`).
+    (LOCAL_POSITION_NED, its EKF origin) translated into the fleet's (`frame_offset`). ``idle_timeout_s``:
+    once every waypoint the fleet knows is visited, stay landed at the base and take new tasks (a mission
+    uploaded through the ground bridge) for up to this many wall seconds of idleness (an operator's time, not
+    the simulation's; ``inf``: until stopped); None ends the mission then, as without a bridge.
     """
 
     require_peers: int | None = None
@@ -52,6 +55,7 @@ class FleetOptions:
     fence_radius_m: float | None = None
     on_exit: ExitAction = ExitAction.HOLD
     frame_offset_m: Vec3 = (0.0, 0.0, 0.0)  # fleet frame = vehicle frame + this (`frame_offset`)
+    idle_timeout_s: float | None = None
 
 
 class FleetUnreachableError(RuntimeError):

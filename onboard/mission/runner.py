@@ -42,6 +42,7 @@ from skybid.scenario import DroneSpec, Scenario
 HOLD_REAL_TIME_S = 0.1  # vehicle seconds passing during a hold that show the world is not waiting for us
 AGREE_HOLD_S = 2.0  # wall seconds a tick answer may be held for an epoch to agree
 PROGRESS_PERIOD_S = 0.05  # vehicle seconds between pose/progress reports (20 Hz)
+STATUS_PERIOD_S = 1.0  # vehicle seconds between status event lines (phase and charge, for the progress line)
 REPORT_POLL_S = 0.005  # wall seconds between looks at the latest sample during take-off and landing
 NEIGHBOUR_STALE_S = 0.5  # wall seconds after which a neighbour pose is not used
 # ā of a neighbour that does not avoid (autopilot take-off or landing, on the ground, operator): the
@@ -111,6 +112,7 @@ class MissionRunner:
         self.epoch_seen = -1
         self.route_flown: tuple[tuple[float, float, float], ...] = ()
         self.last_report_t = -math.inf
+        self.last_status_t = -math.inf
         self.avoiding = False  # the barrier filter is flying the vehicle now (gossiped with the pose)
         self.visit_log: list[dict[str, Any]] = []
         self.soc_log: list[tuple[float, float]] = []
@@ -256,7 +258,7 @@ class MissionRunner:
         log("ready", link.state.vehicle_time_s)
         self.take_agreement()
         try:
-            while self.logic.phase is not Phase.FINISHED:
+            while self.logic.phase is not Phase.FINISHED or await self.stay_for_tasks():
                 if self.logic.phase is Phase.PREFLIGHT:
                     if not await self.wait_for_tasks():
                         break
@@ -293,6 +295,36 @@ class MissionRunner:
                     return True
         return False
 
+    async def stay_for_tasks(self) -> bool:
+        """Every known waypoint is visited: with an idle time-out, stay on the pad (still a member of the
+        allocation, so a mission uploaded later is bid for by every drone) until an agreed route gives this
+        drone new waypoints (True: PREFLIGHT again) or the time-out passes idle (False: the mission ends)."""
+        timeout_s = self.fleet.idle_timeout_s
+        if timeout_s is None:
+            return False
+        link = self.link
+        agreement = self.bus.agreement
+        if agreement is None or self.drone.drone_id not in agreement.record.members:
+            # Left the allocation to recharge and found nothing left on return: ask to be a member again.
+            self.request_epoch()
+            self.bus.rejoin(start_position(self.scenario, self.drone), _charge_ah(link, self.drone))
+        self.log("idle", link.state.vehicle_time_s, timeout_s=timeout_s)
+        deadline = time.monotonic() + timeout_s
+        async with contextlib.aclosing(link.samples()) as samples:
+            async for raw in samples:
+                await self.hold_for_decisions()
+                link.send_position(raw, raw.pos_enu_m)  # stay here (the vehicle's frame)
+                sample = self.in_fleet_frame(raw)
+                self.report(sample.time_boot_ms / 1000.0, sample.pos_enu_m, sample.vel_enu_m_s)
+                self.take_agreement()
+                if [w for w in self.logic.route if w not in self.fleet_visited()] and not self.bus.deciding:
+                    self.logic.phase = Phase.PREFLIGHT
+                    self.log("new_tasks", link.state.vehicle_time_s, route=list(self.logic.route))
+                    return True
+                if time.monotonic() >= deadline:
+                    break
+        return False
+
     def report(self, t_s: float, pos: tuple[float, float, float], vel: tuple[float, float, float]) -> None:
         if t_s - self.last_report_t < PROGRESS_PERIOD_S:
             return
@@ -302,7 +334,11 @@ class MissionRunner:
         done = self.fleet_visited()  # the current target, not the route's first (already visited) waypoint
         target = next((w for w in self.logic.route if w not in done), None)
         self.bus.report_progress(pos, charge, tuple(self.logic.visited), target)
-        self.soc_log.append((round(t_s, 2), round(charge / self.drone.battery_capacity_ah, 5)))
+        soc = charge / self.drone.battery_capacity_ah
+        self.soc_log.append((round(t_s, 2), round(soc, 5)))
+        if t_s - self.last_status_t >= STATUS_PERIOD_S:
+            self.last_status_t = t_s
+            self.log("status", t_s, phase=self.logic.phase.value, soc=round(soc, 4))
 
     @contextlib.asynccontextmanager
     async def _reporting(self) -> AsyncIterator[None]:

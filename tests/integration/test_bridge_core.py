@@ -141,6 +141,60 @@ def test_rtl_and_land_go_to_every_drone_and_identity_is_advertised() -> None:
     assert len(text.text) == 50
 
 
+def _ftp(opcode: int, seq: int = 7, session: int = 3) -> Any:
+    header = seq.to_bytes(2, "little") + bytes([session, opcode, 0, 0, 0, 0]) + bytes(4)
+    return decoded(GCS.mav.file_transfer_protocol_encode(0, 251, 1, header.ljust(251, b"\0")))
+
+
+@pytest.mark.parametrize(("opcode", "reply", "error"), [
+    (4, 129, 10),  # OpenFileRO (MAVProxy's "@PARAM/param.pck"): file not found
+    (3, 129, 10),  # ListDirectory
+    (14, 129, 10),  # CalcFileCRC32
+    (5, 129, 4),  # ReadFile without a session
+    (15, 129, 4),  # BurstReadFile
+    (6, 129, 9),  # CreateFile: read-only
+    (2, 128, None),  # ResetSessions: ACK
+    (1, 128, None),  # TerminateSession: ACK
+    (99, 129, 7),  # unknown opcode
+])
+def test_ftp_requests_get_their_answer_at_once(opcode: int, reply: int, error: int | None) -> None:
+    (msg,) = fleet_msgs(FleetSystem().handle(_ftp(opcode), 0.0))
+    assert msg.get_type() == "FILE_TRANSFER_PROTOCOL"
+    assert (msg.target_system, msg.target_component) == (255, 190)
+    p = bytes(msg.payload)
+    assert int.from_bytes(p[0:2], "little") == 8  # request seq + 1: how MAVProxy pairs reply and request
+    assert (p[2], p[3], p[5]) == (3, reply, opcode)  # session, opcode, req_opcode
+    assert p[4] == (0 if error is None else 1) and (error is None or p[12] == error)
+
+
+def test_ftp_replies_and_short_payloads_get_nothing() -> None:
+    fleet = FleetSystem()
+    assert fleet.handle(_ftp(128), 0.0) == [] and fleet.handle(_ftp(129), 0.0) == []
+
+
+def test_the_fleet_mode_is_named_for_mavproxy_and_follows_fleet_commands() -> None:
+    fleet = FleetSystem()
+
+    def heartbeat() -> Any:
+        fleet._next_heartbeat_s = -math.inf
+        (hb,) = [m for m in fleet_msgs(fleet.tick(0.0)) if m.get_type() == "HEARTBEAT"]
+        return hb
+
+    assert mavutil.mode_string_v10(heartbeat()) == "AUTO"
+    fleet.idle = True
+    assert mavutil.mode_string_v10(heartbeat()) == "LOITER"
+    out = fleet.handle(decoded(GCS.mav.command_long_encode(251, 1, 176, 0, 1, 6, 0, 0, 0, 0, 0)), 0.0)
+    assert [o.command for o in out if isinstance(o, CommandAll)] == [20]
+    assert [m.result for m in fleet_msgs(out)] == [0]
+    assert mavutil.mode_string_v10(heartbeat()) == "RTL"
+    fleet.handle(decoded(GCS.mav.set_mode_encode(251, 1, 9)), 0.0)
+    assert mavutil.mode_string_v10(heartbeat()) == "LAND"
+    out = fleet.handle(decoded(GCS.mav.command_long_encode(251, 1, 176, 0, 1, 16, 0, 0, 0, 0, 0)), 0.0)
+    assert [m.result for m in fleet_msgs(out)] == [2]  # POSHOLD: not a fleet mode, DENIED
+    out = fleet.handle(decoded(GCS.mav.command_long_encode(251, 1, 176, 0, 1, 3, 0, 0, 0, 0, 0)), 0.0)
+    assert [m.result for m in fleet_msgs(out)] == [0] and fleet.mode.name == "AUTO"
+
+
 def test_local_ned_items_are_placed_in_enu() -> None:
     item = MissionItem(0, 1, 16, 1, 1, 0, 0, 0, 0, 50_000, 20_000, -7.0)
     assert waypoint_position(item, GeoOrigin()) == pytest.approx((2.0, 5.0, 7.0))

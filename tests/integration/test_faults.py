@@ -14,6 +14,7 @@ from typing import Any
 import pytest
 
 from bridge.launcher import RunRequest, run
+from bridge.resultcheck import inconsistencies
 from skybid.testing import launch_world
 from tests.integration.mavclient import UdpClient
 
@@ -323,3 +324,11 @@ async def test_a_crashed_bridge_neither_stops_nor_changes_the_mission_and_its_su
     # Both recordings are kept: the crashed bridge's and its successor's.
     for name in ("fleet.tlog", "fleet-2.tlog"):
         assert (tmp_path / "run" / name).stat().st_size > 0, name
+
+
+async def test_the_shipped_faults_demo_completes_and_its_result_is_consistent(tmp_path: Path) -> None:
+    result = await run(RunRequest("faults-demo", out_dir=tmp_path / "run", quiet=True))
+    assert result["completed"], result
+    assert inconsistencies(result) == []
+    assert result["collisions"] == 0 and result["assignment_agreed"]
+    assert_each_waypoint_once(result)

@@ -9,6 +9,7 @@ from pathlib import Path
 import pytest
 
 from bridge.launcher import RunRequest, run
+from bridge.resultcheck import inconsistencies
 from skybid.scenario import SCENARIO_DIR, ControllerKind, load_scenario
 
 pytestmark = [pytest.mark.integration, pytest.mark.timeout(400)]
@@ -17,6 +18,7 @@ pytestmark = [pytest.mark.integration, pytest.mark.timeout(400)]
 def _check_safe_and_complete(result: dict, scenario_name: str) -> None:  # type: ignore[type-arg]
     scenario = load_scenario(scenario_name)
     assert result["completed"], result
+    assert inconsistencies(result) == []
     assert result["collisions"] == 0 and result["depleted"] == 0
     assert result["assignment_agreed"]
     assert all(w["visited_by"] is not None for w in result["waypoints"])

@@ -11,6 +11,7 @@ from pathlib import Path
 import pytest
 
 from bridge.launcher import RunRequest, run
+from bridge.resultcheck import inconsistencies
 from skybid.scenario import ControllerKind
 
 pytestmark = [pytest.mark.integration, pytest.mark.timeout(300)]
@@ -22,6 +23,7 @@ async def test_circle_obstacle_clbf_meets_targets(tmp_path: Path, flavor: str) -
                                   flavor=flavor))
     assert result["completed"], result
     assert result["collisions"] == 0
+    assert inconsistencies(result) == []
     # S2 targets: clearance >= 0.2 m (never negative), back on track within 3 s.
     assert result["min_obstacle_clearance_m"] >= 0.2
     assert result["avoidance_duration_s"] is not None and result["avoidance_duration_s"] <= 3.0
@@ -36,6 +38,7 @@ async def test_circle_obstacle_clbf_meets_targets(tmp_path: Path, flavor: str) -
 async def test_circle_s1_converges_and_tracks(tmp_path: Path) -> None:
     result = await run(RunRequest("circle", ControllerKind.CLBF, out_dir=tmp_path, quiet=True))
     assert result["completed"], result
+    assert inconsistencies(result) == []
     assert result["convergence_time_s"] < 8.0
     assert result["tracking_rmse_m"] < 0.01
 

@@ -7,6 +7,7 @@ from pathlib import Path
 
 import pytest
 
+from bridge.resultcheck import inconsistencies
 from skybid.scenario import load_scenario
 from skybid.testing import assert_mission_completed, assert_no_collision, assert_separation_kept, launch_fleet
 
@@ -22,6 +23,7 @@ async def test_builtin_fleet_completes(scenario: str, tmp_path: Path) -> None:
     async with launch_fleet(scenario, tmp_path / scenario) as run:
         result = await run.result(timeout_s=3500.0)
     assert_mission_completed(result)
+    assert inconsistencies(result) == []
     assert_no_collision(result)
     assert result["depleted"] == 0
     # Every waypoint exactly once, by one drone; every drone agreed on the assignment.
