@@ -18,17 +18,10 @@ from dataclasses import dataclass
 
 import numpy as np
 
-from onboard.allocation.auction import (
-    AllocationNode,
-    AllocatorConfig,
-    EpochInputs,
-    HashesAgreed,
-    NodeOutput,
-    StateMessage,
-    allocate,
-    centralised_replay,
-)
+from onboard.allocation.auction import AllocationNode, HashesAgreed, NodeOutput, allocate, centralised_replay
+from onboard.allocation.epoch import AllocatorConfig, EpochInputs
 from onboard.allocation.instance import Instance, random_instance
+from onboard.allocation.messages import StateMessage
 from onboard.allocation.optimal import solve_min_makespan
 from onboard.allocation.routing import Problem, compile_problem
 

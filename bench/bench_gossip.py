@@ -27,7 +27,8 @@ from pathlib import Path
 
 import numpy as np
 
-from onboard.allocation.auction import AllocatorConfig, AllocatorKind, EpochInputs, centralised_replay
+from onboard.allocation.auction import centralised_replay
+from onboard.allocation.epoch import AllocatorConfig, AllocatorKind, EpochInputs
 from onboard.allocation.instance import Instance, random_instance
 from onboard.cli.allocate import instance_document, launch_fleet
 

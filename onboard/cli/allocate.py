@@ -35,8 +35,10 @@ from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any
 
-from onboard.allocation.auction import AllocatorConfig, AllocatorKind, allocate_json, allocation_output
+from onboard.allocation.auction import allocate_json
+from onboard.allocation.epoch import AllocatorConfig, AllocatorKind
 from onboard.allocation.instance import Instance, InstanceError, instance_from_json
+from onboard.allocation.result import allocation_output
 
 __all__ = [
     "DESCRIPTION",

@@ -53,19 +53,9 @@ from typing import NoReturn
 
 import msgpack
 
-from onboard.allocation.auction import (
-    AllocatorConfig,
-    AllocatorKind,
-    Award,
-    Bid,
-    BidItem,
-    EpochInputs,
-    RemoteProtocolError,
-    RoundAward,
-    StateMessage,
-    inputs_digest,
-)
+from onboard.allocation.epoch import AllocatorConfig, AllocatorKind, EpochInputs, inputs_digest
 from onboard.allocation.instance import Battery, Drone, Instance, InstanceError, Obstacle, Point3, Waypoint
+from onboard.allocation.messages import Award, Bid, BidItem, RemoteProtocolError, RoundAward, StateMessage
 
 __all__ = [
     "GROUND",

@@ -64,23 +64,13 @@ from __future__ import annotations
 from collections.abc import Iterable
 from dataclasses import dataclass, field, replace
 
-from onboard.allocation.auction import (
-    AllocationDone,
-    AllocationNode,
-    AllocationResult,
-    AllocatorConfig,
-    Assignment,
-    EpochInputs,
-    HashesAgreed,
-    HashMismatch,
-    LocalProtocolError,
-    NodeOutput,
-    RemoteProtocolError,
-    inputs_digest,
-    reallocation_inputs,
-)
+from onboard.allocation.assignment import Assignment
+from onboard.allocation.auction import AllocationDone, AllocationNode, HashesAgreed, HashMismatch, NodeOutput
 from onboard.allocation.auction import Publish as NodePublish
+from onboard.allocation.epoch import AllocatorConfig, EpochInputs, inputs_digest, reallocation_inputs
 from onboard.allocation.instance import Drone, Instance, Point3, Waypoint
+from onboard.allocation.messages import LocalProtocolError, RemoteProtocolError
+from onboard.allocation.result import AllocationResult
 from onboard.gossip.bus import (
     BusMessage,
     EpochReason,

@@ -3,8 +3,8 @@ drone's energy model. Every drone builds these from the same scenario file, so t
 
 from __future__ import annotations
 
-from onboard.allocation.auction import AllocatorConfig, AllocatorKind
 from onboard.allocation.energy import EnergyModel
+from onboard.allocation.epoch import AllocatorConfig, AllocatorKind
 from onboard.allocation.instance import Battery, Drone, Instance, Obstacle, Waypoint
 from onboard.gossip.consensus import Mission
 from skybid.scenario import DroneSpec, Scenario

@@ -14,8 +14,9 @@ from bridge.fleet import Announce, CommandAll, FleetSystem, Frame, Staged, waypo
 from bridge.fleetwatch import FleetWatch
 from bridge.recorder import Recorder
 from bridge.status import render, rows
-from onboard.allocation.auction import AllocatorConfig, EpochInputs, StateMessage
+from onboard.allocation.epoch import AllocatorConfig, EpochInputs
 from onboard.allocation.instance import Drone, Instance, Waypoint
+from onboard.allocation.messages import StateMessage
 from onboard.gossip import bus
 from onboard.gossip.bus import (
     BusProtocolError,

@@ -16,13 +16,8 @@ from typing import Any
 import numpy as np
 import pytest
 
-from onboard.allocation.auction import (
-    AllocatorConfig,
-    AllocatorKind,
-    EpochInputs,
-    centralised_replay,
-    reallocation_inputs,
-)
+from onboard.allocation.auction import centralised_replay
+from onboard.allocation.epoch import AllocatorConfig, AllocatorKind, EpochInputs, reallocation_inputs
 from onboard.allocation.instance import Instance, random_instance
 from onboard.cli.allocate import Fleet, instance_document, launch_fleet
 from onboard.gossip import bus

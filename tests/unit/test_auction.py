@@ -12,33 +12,21 @@ import pytest
 from hypothesis import HealthCheck, given, settings
 from hypothesis import strategies as st
 
+from onboard.allocation.assignment import Assignment, DroneRoute, assignment_hash
 from onboard.allocation.auction import (
     AllocationDone,
     AllocationNode,
-    AllocationResult,
-    AllocatorConfig,
-    Assignment,
-    AuctionRule,
-    BidItem,
-    ChaosBidRule,
-    DroneRoute,
-    EpochInputs,
     HashesAgreed,
     HashMismatch,
-    LocalProtocolError,
     NodeOutput,
     Publish,
-    RemoteProtocolError,
-    RoundState,
-    StateMessage,
     allocate,
     allocate_json,
-    assignment_hash,
     centralised_replay,
-    evaluate_assignment,
-    improve_assignment,
-    reallocation_inputs,
 )
+from onboard.allocation.auction_rule import AuctionRule
+from onboard.allocation.chaos_bid import ChaosBidRule
+from onboard.allocation.epoch import AllocatorConfig, EpochInputs, reallocation_inputs
 from onboard.allocation.instance import (
     Battery,
     Drone,
@@ -50,7 +38,10 @@ from onboard.allocation.instance import (
     instance_from_json,
     random_instance,
 )
+from onboard.allocation.messages import BidItem, LocalProtocolError, RemoteProtocolError, StateMessage
 from onboard.allocation.optimal import solve_min_makespan
+from onboard.allocation.result import AllocationResult, evaluate_assignment, improve_assignment
+from onboard.allocation.rounds import RoundState
 from onboard.allocation.routing import compile_problem, is_feasible
 
 AUCTION = AllocatorConfig.auction()

@@ -12,19 +12,9 @@ import pytest
 from hypothesis import given, settings
 from hypothesis import strategies as st
 
-from onboard.allocation.auction import (
-    AllocatorConfig,
-    AllocatorKind,
-    Award,
-    Bid,
-    BidItem,
-    EpochInputs,
-    RemoteProtocolError,
-    RoundAward,
-    StateMessage,
-    inputs_digest,
-)
+from onboard.allocation.epoch import AllocatorConfig, AllocatorKind, EpochInputs, inputs_digest
 from onboard.allocation.instance import Battery, Drone, Instance, Obstacle, Waypoint
+from onboard.allocation.messages import Award, Bid, BidItem, RemoteProtocolError, RoundAward, StateMessage
 from onboard.gossip import bus
 from onboard.gossip.bus import (
     GROUND,

@@ -17,16 +17,11 @@ import pytest
 from hypothesis import HealthCheck, given, settings
 from hypothesis import strategies as st
 
-from onboard.allocation.auction import (
-    AllocatorConfig,
-    Assignment,
-    EpochInputs,
-    LocalProtocolError,
-    centralised_replay,
-    inputs_digest,
-    reallocation_inputs,
-)
+from onboard.allocation.assignment import Assignment
+from onboard.allocation.auction import centralised_replay
+from onboard.allocation.epoch import AllocatorConfig, EpochInputs, inputs_digest, reallocation_inputs
 from onboard.allocation.instance import Battery, Drone, Instance, Waypoint, random_instance
+from onboard.allocation.messages import LocalProtocolError
 from onboard.gossip import bus
 from onboard.gossip.bus import EpochReason, EpochRecord, GossipState, TaskAnnounce, Topic
 from onboard.gossip.consensus import (

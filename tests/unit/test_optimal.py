@@ -9,9 +9,12 @@ import time
 import numpy as np
 import pytest
 
-from onboard.allocation.auction import AllocatorConfig, Assignment, DroneRoute, allocate, evaluate_assignment
+from onboard.allocation.assignment import Assignment, DroneRoute
+from onboard.allocation.auction import allocate
+from onboard.allocation.epoch import AllocatorConfig
 from onboard.allocation.instance import Battery, Drone, Instance, random_instance
 from onboard.allocation.optimal import MAX_EXACT_WAYPOINTS, solve_min_makespan
+from onboard.allocation.result import evaluate_assignment
 from onboard.allocation.routing import Problem, compile_problem, cost_length_mm, is_feasible, time_us
 
 
