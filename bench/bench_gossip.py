@@ -29,8 +29,8 @@ import numpy as np
 
 from onboard.allocation.auction import centralised_replay
 from onboard.allocation.epoch import AllocatorConfig, AllocatorKind, EpochInputs
-from onboard.allocation.instance import Instance, random_instance
-from onboard.cli.allocate import instance_document, launch_fleet
+from onboard.allocation.instance import Instance, instance_document, random_instance
+from onboard.cli.allocate_fleet import launch_fleet
 
 
 @dataclass(frozen=True)

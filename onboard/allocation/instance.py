@@ -33,6 +33,7 @@ import json
 import math
 from collections.abc import Mapping, Sequence
 from dataclasses import dataclass, replace
+from typing import Any
 
 import numpy as np
 
@@ -45,6 +46,7 @@ __all__ = [
     "Obstacle",
     "Point3",
     "Waypoint",
+    "instance_document",
     "instance_from_dict",
     "instance_from_json",
     "random_instance",
@@ -376,6 +378,37 @@ def instance_from_dict(data: object) -> Instance:
         return_to_base=return_to_base,
         obstacle_margin_m=margin,
     )
+
+
+def instance_document(instance: Instance) -> dict[str, Any]:
+    """The ``skybid allocate`` input JSON object of ``instance`` (inverse of ``instance_from_dict``)."""
+    drones: list[dict[str, Any]] = []
+    for d in instance.drones:
+        doc: dict[str, Any] = {
+            "id": d.drone_id,
+            "position": list(d.pos_enu_m),
+            "base": list(d.base_enu_m),
+            "speed_m_s": d.speed_m_s,
+        }
+        if d.battery is not None:
+            b = d.battery
+            doc["battery"] = {
+                "capacity_ah": b.capacity_ah,
+                "charge_ah": b.charge_ah,
+                "reserve_ah": b.reserve_ah,
+                "draw_ah_per_m": b.draw_ah_per_m,
+                "draw_ah_per_s": b.draw_ah_per_s,
+                "landing_ah": b.landing_ah,
+            }
+        drones.append(doc)
+    return {
+        "drones": drones,
+        "waypoints": [{"id": w.waypoint_id, "position": list(w.pos_enu_m)} for w in instance.waypoints],
+        "speed_m_s": instance.drones[0].speed_m_s,
+        "return_to_base": instance.return_to_base,
+        "obstacles": [{"center": list(o.center_enu_m), "radius": o.radius_m} for o in instance.obstacles],
+        "obstacle_margin_m": instance.obstacle_margin_m,
+    }
 
 
 def _describe(value: object) -> str:

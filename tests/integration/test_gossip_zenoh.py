@@ -18,8 +18,8 @@ import pytest
 
 from onboard.allocation.auction import centralised_replay
 from onboard.allocation.epoch import AllocatorConfig, AllocatorKind, EpochInputs, reallocation_inputs
-from onboard.allocation.instance import Instance, random_instance
-from onboard.cli.allocate import Fleet, instance_document, launch_fleet
+from onboard.allocation.instance import Instance, instance_document, random_instance
+from onboard.cli.allocate_fleet import Fleet, launch_fleet
 from onboard.gossip import bus
 from onboard.gossip.bus import EpochReason, EpochRecord, Topic
 from onboard.gossip.consensus import GossipConfig, Mission

@@ -31,8 +31,7 @@ import numpy as np
 import pytest
 
 from onboard.allocation.auction import centralised_replay
-from onboard.allocation.instance import Instance, random_instance
-from onboard.cli.allocate import instance_document
+from onboard.allocation.instance import Instance, instance_document, random_instance
 from onboard.gossip.zenoh_config import client_config, lan_peer_config
 from skybid.testing import stop_process
 
