@@ -3,7 +3,7 @@
 Every drone runs it identically on the agreed assignment, so the result is the same on every drone. Moves:
 re-order within a route (``_intra_opt``) and move or swap waypoints between two routes, screened per pair
 of routes with numpy and kept until one of the two routes changes (``improve_routes``). Used by
-`onboard.allocation.auction` after the bidding rounds.
+`onboard.allocation.result` after the bidding rounds.
 """
 
 from __future__ import annotations

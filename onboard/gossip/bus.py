@@ -8,7 +8,7 @@ Theory of operation
   A message's sender is the node of the key it was published on, and the payload must agree.
 * **Payloads.** A msgpack array ``[SCHEMA_VERSION, kind, *fields]`` (:class:`Kind`); nested values are
   positional arrays too (compact: a 10×100 gossip message is mostly integers). Floats travel as IEEE
-  float64, so epoch inputs survive the round trip bit for bit and :func:`onboard.allocation.auction.inputs_digest`
+  float64, so epoch inputs survive the round trip bit for bit and :func:`onboard.allocation.epoch.inputs_digest`
   is the same on every drone. Digests are 32 lowercase hex characters.
 * **Strict decoding.** :func:`decode` checks the version, the kind, every field's type, range and
   array length, and the structural invariants of each message (rounds contiguous, bids sorted and
@@ -156,7 +156,7 @@ class EpochReason(enum.Enum):
 
 @dataclass(frozen=True, slots=True)
 class GossipState:
-    """A drone's gossip for one epoch: its :class:`~onboard.allocation.auction.StateMessage`, possibly trimmed.
+    """A drone's gossip for one epoch: its :class:`~onboard.allocation.messages.StateMessage`, possibly trimmed.
 
     Attributes
     ----------

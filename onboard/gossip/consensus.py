@@ -8,7 +8,7 @@ sleeps or reads a clock (``now`` is the adapter's monotonic wall clock in second
 wall-clock affair even when the vehicle runs lockstep).
 
 * **Epoch records.** An epoch is defined by an :class:`~onboard.gossip.bus.EpochRecord` holding its complete
-  :class:`~onboard.allocation.auction.EpochInputs` (members with their start states, open waypoints, locked
+  :class:`~onboard.allocation.epoch.EpochInputs` (members with their start states, open waypoints, locked
   prefixes, allocator), so every drone that holds the record allocates exactly the same problem. Epoch 0
   is the mission itself and is built locally by every drone from the same :class:`Mission`.
 * **Which record wins.** The highest epoch; within an epoch the lowest
@@ -34,7 +34,7 @@ wall-clock affair even when the vehicle runs lockstep).
     record's ``tasks_seq``.
 
   Only members of ``e`` propose (a non-member only when no member is alive), with
-  :func:`~onboard.allocation.auction.reallocation_inputs` over the unvisited waypoints: every unvisited waypoint is
+  :func:`~onboard.allocation.epoch.reallocation_inputs` over the unvisited waypoints: every unvisited waypoint is
   re-auctioned among the new members from their last reported positions (``rebid``), each keeping its
   current target; the previous assignment is the finished result of ``e`` (none if ``e`` was not
   finished). Concurrent proposals with the same view are identical (same digest); different views are
@@ -132,7 +132,7 @@ class Mission:
     config : AllocatorConfig
         The allocator of every epoch.
     rebid : bool
-        Re-allocation mode of :func:`onboard.allocation.auction.reallocation_inputs` (True: re-auction every
+        Re-allocation mode of :func:`onboard.allocation.epoch.reallocation_inputs` (True: re-auction every
         unvisited waypoint, each member keeping only its current target).
     """
 
