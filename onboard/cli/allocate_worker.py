@@ -31,7 +31,7 @@ from onboard.allocation.epoch import AllocatorConfig
 from onboard.allocation.instance import Instance
 from onboard.allocation.result import allocation_output
 
-__all__ = ["WorkerOptions", "run_worker", "vars_of"]
+__all__ = ["WorkerOptions", "run_worker"]
 
 log = logging.getLogger("skybid.allocate")
 
