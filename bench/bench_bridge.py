@@ -48,7 +48,7 @@ async def _onboard(ports: list[int], zenoh_port: int, tap: bool) -> dict[str, An
 
     from onboard.gossip.zenoh_config import loopback_config, to_zenoh
     from onboard.vehicle.link import open_link
-    from onboard.vehicle.link_core import LinkConfig
+    from onboard.vehicle.link_config import LinkConfig
     from onboard.vehicle.mavtap import open_tap
 
     session = zenoh.open(to_zenoh(loopback_config(listen_port=zenoh_port)))

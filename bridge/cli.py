@@ -163,7 +163,7 @@ def _cmd_compare(args: argparse.Namespace) -> int:
 def _cmd_onboard(args: argparse.Namespace) -> int:
     if args.dry_run:
         from onboard.mission.dryrun import DryRunRequest, main_dry_run
-        from onboard.vehicle.link import ConnectError, LinkError
+        from onboard.vehicle.link_errors import ConnectError, LinkError
         from skybid.endpoints import EndpointError
 
         zcfg = None

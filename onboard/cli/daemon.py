@@ -26,16 +26,10 @@ from onboard.mission.events import EventLog
 from onboard.mission.faults import log_link_events
 from onboard.mission.options import ExitAction, FleetOptions, FleetUnreachableError, frame_offset, route_fence
 from onboard.mission.supervisor import Outcome, supervise
-from onboard.vehicle.link import (
-    ActionError,
-    ConnectError,
-    LinkError,
-    VehicleLink,
-    open_link,
-    signing_from_key_file,
-    spin_loop,
-)
-from onboard.vehicle.link_core import LinkConfig
+from onboard.vehicle.link import VehicleLink, open_link, signing_from_key_file
+from onboard.vehicle.link_config import LinkConfig
+from onboard.vehicle.link_errors import ActionError, ConnectError, LinkError
+from onboard.vehicle.spinloop import spin_loop
 from skybid.endpoints import EndpointError
 from skybid.flavors import Flavor
 from skybid.frames import GeoOrigin

@@ -16,8 +16,9 @@ from pathlib import Path
 from typing import Any
 
 from onboard.gossip import bus
-from onboard.vehicle.link import ActionError, open_link, signing_from_key_file
-from onboard.vehicle.link_core import LinkConfig
+from onboard.vehicle.link import open_link, signing_from_key_file
+from onboard.vehicle.link_config import LinkConfig
+from onboard.vehicle.link_errors import ActionError
 from skybid.flavors import Flavor, FlightMode, decode_mode, encode_mode, mode_name
 
 

@@ -21,7 +21,7 @@ from typing import Any
 from onboard.gossip.zenoh_bus import FaultConfig
 from onboard.mission.events import EventLog
 from onboard.vehicle.link import VehicleLink
-from onboard.vehicle.link_core import ActionFinished, ActionKind, FailsafeResume, LinkLost, LinkRestored
+from onboard.vehicle.link_events import ActionFinished, ActionKind, FailsafeResume, LinkLost, LinkRestored
 from skybid.flavors import Flavor, mode_name
 from skybid.scenario import FailureKind, Faults, Partition
 

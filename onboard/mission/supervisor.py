@@ -28,8 +28,9 @@ from typing import Any, Protocol
 
 from onboard.mission.events import EventLog
 from onboard.mission.options import ExitAction, FleetUnreachableError, exit_mode
-from onboard.vehicle.link import LinkError, VehicleLink
-from onboard.vehicle.link_core import OperatorTakeover
+from onboard.vehicle.link import VehicleLink
+from onboard.vehicle.link_errors import LinkError
+from onboard.vehicle.link_events import OperatorTakeover
 from onboard.vehicle.telemetry import LandedState
 from skybid.flavors import Flavor, FlightMode, mode_name
 

@@ -15,10 +15,8 @@ Usage::
 
 Theory of operation
 -------------------
-Transports only move bytes: a UDP `DatagramProtocol` (``udpout://`` sends to a fixed address, ``udpin://``
-binds and answers whoever sent last), a TCP stream (``tcp://``, a client, as to ArduPilot SITL's 5760) or a
-serial port (``serial:///dev/ttyX:baud``, termios raw mode + ``loop.add_reader``). What arrives is fed to the
-core at once, from the transport's callback, with ``time.monotonic()``; a ticker calls ``core.tick`` every
+The link moves bytes through a transport (`onboard.vehicle.transports`: UDP, TCP or serial). What arrives is
+fed to the core at once, from the transport's callback, with ``time.monotonic()``; a ticker calls ``core.tick`` every
 ``tick_s``. After each step the frames the core produced are written and its events dispatched: action and
 command results resolve futures, samples go to the one `samples` consumer (latest only, so a slow controller
 never works on stale data), everything else to `events` subscribers.
@@ -32,26 +30,22 @@ import asyncio
 import contextlib
 import dataclasses
 import logging
-import os
-import selectors
-import termios
 import time
 from collections import deque
 from collections.abc import AsyncGenerator, AsyncIterator, Callable, Iterator
 from pathlib import Path
-from typing import cast
 
-from onboard.vehicle.link_core import (
+from onboard.vehicle.link_commands import Params7
+from onboard.vehicle.link_config import LinkConfig, LocalProtocolError
+from onboard.vehicle.link_core import LinkCore
+from onboard.vehicle.link_errors import ActionError, ConnectError, LinkClosedError
+from onboard.vehicle.link_events import (
     ActionFinished,
     CommandFinished,
     CommandOutcome,
-    LinkConfig,
-    LinkCore,
     LinkEvent,
     LinkStats,
-    LocalProtocolError,
     NewSample,
-    Params7,
     VehicleFound,
 )
 from onboard.vehicle.telemetry import (
@@ -63,229 +57,19 @@ from onboard.vehicle.telemetry import (
     VehicleState,
     VelocitySetpoint,
 )
-from skybid.endpoints import Endpoint, EndpointError, Scheme, parse_endpoint
+from onboard.vehicle.transports import SerialTransport, TcpTransport, Transport, UdpTransport, check_endpoint
+from skybid.endpoints import Endpoint, Scheme
 from skybid.flavors import Flavor, FlightMode
 from skybid.mavcodec import SigningConfig, raw_frame, signing_timestamp
 from skybid.signing import load_key
 
 log = logging.getLogger(__name__)
-
-SUPPORTED_SCHEMES = (Scheme.UDP_OUT, Scheme.UDP_IN, Scheme.TCP, Scheme.SERIAL)
 _EVENT_QUEUE_LEN = 1024
-
-
-class LinkError(Exception):
-    """Base of the vehicle link's errors."""
-
-
-class ConnectError(LinkError):
-    """The endpoint could not be opened, or no autopilot answered on it."""
-
-
-class LinkClosedError(LinkError):
-    """The transport went away (TCP peer closed, serial device error) or the link was closed."""
-
-
-class ActionError(LinkError):
-    """An action (arm, takeoff, ...) did not succeed; ``result`` says which and why."""
-
-    def __init__(self, result: ActionFinished) -> None:
-        super().__init__(f"{result.kind.value}: {result.detail}")
-        self.result = result
 
 
 def signing_from_key_file(path: Path, *, require_signed: bool = True, link_id: int = 0) -> SigningConfig:
     """A `SigningConfig` with the key from ``path`` (`skybid.signing.load_key` format)."""
     return SigningConfig(load_key(path), link_id=link_id, accept_unsigned=not require_signed)
-
-
-# -- transports ----------------------------------------------------------------------------------------------
-
-class _Transport:
-    """Moves bytes; the link feeds what it receives to ``on_bytes``."""
-
-    def send(self, frames: list[bytes]) -> None:
-        raise NotImplementedError
-
-    def close(self) -> None:
-        raise NotImplementedError
-
-
-class _Udp(_Transport, asyncio.DatagramProtocol):
-    def __init__(self, link: VehicleLink, peer: tuple[str, int] | None) -> None:
-        self.link = link
-        self.peer = peer  # udpout: fixed; udpin: learned from what arrives
-        self.fixed = peer is not None
-        self.transport: asyncio.DatagramTransport | None = None
-        self.unsent = 0
-
-    def connection_made(self, transport: asyncio.BaseTransport) -> None:
-        self.transport = cast(asyncio.DatagramTransport, transport)
-
-    def datagram_received(self, data: bytes, addr: tuple[str, int]) -> None:
-        if not self.fixed:
-            self.peer = addr
-        self.link._feed(data, datagram=True)
-
-    def error_received(self, exc: Exception) -> None:
-        log.debug("udp: %s", exc)  # ICMP port unreachable while the vehicle is not up yet: keep trying
-
-    def send(self, frames: list[bytes]) -> None:
-        t = self.transport
-        if t is None or t.is_closing() or self.peer is None:
-            self.unsent += len(frames)
-            return
-        for frame in frames:
-            if self.fixed:
-                t.sendto(frame)
-            else:
-                t.sendto(frame, self.peer)
-
-    def close(self) -> None:
-        if self.transport is not None:
-            self.transport.close()
-
-
-class _Tcp(_Transport):
-    def __init__(self, link: VehicleLink, reader: asyncio.StreamReader, writer: asyncio.StreamWriter) -> None:
-        self.link = link
-        self.reader = reader
-        self.writer = writer
-
-    async def run(self) -> None:
-        try:
-            while data := await self.reader.read(65536):
-                self.link._feed(data, datagram=False)
-        except (ConnectionError, OSError) as err:
-            self.link._transport_closed(f"tcp: {err}")
-            return
-        self.link._transport_closed("tcp: the vehicle closed the connection")
-
-    def send(self, frames: list[bytes]) -> None:
-        if not self.writer.is_closing():
-            self.writer.write(b"".join(frames))
-
-    def close(self) -> None:
-        self.writer.close()
-
-
-class _Serial(_Transport):
-    """A serial port in raw mode through termios, read with ``loop.add_reader``."""
-
-    def __init__(self, link: VehicleLink, device: str, baud: int) -> None:
-        speed = _baud_constant(baud)
-        self.link = link
-        self.loop = asyncio.get_running_loop()
-        try:
-            self.fd = os.open(device, os.O_RDWR | os.O_NOCTTY | os.O_NONBLOCK)
-        except OSError as err:
-            raise ConnectError(f"cannot open serial device {device}: {err.strerror}") from None
-        try:
-            attrs = termios.tcgetattr(self.fd)
-            attrs[0] = 0  # iflag: no translation, no flow control
-            attrs[1] = 0  # oflag: raw output
-            attrs[2] = termios.CS8 | termios.CREAD | termios.CLOCAL  # cflag: 8N1, no modem control
-            attrs[3] = 0  # lflag: no echo, not canonical, no signals
-            attrs[4] = attrs[5] = speed
-            attrs[6][termios.VMIN] = 0
-            attrs[6][termios.VTIME] = 0
-            termios.tcsetattr(self.fd, termios.TCSANOW, attrs)
-        except termios.error as err:
-            os.close(self.fd)
-            raise ConnectError(f"{device} is not a serial port: {err}") from None
-        self.out = bytearray()
-        self.writing = False
-        self.closed = False
-        self.loop.add_reader(self.fd, self._readable)
-
-    def _readable(self) -> None:
-        try:
-            data = os.read(self.fd, 65536)
-        except BlockingIOError:
-            return
-        except OSError as err:
-            self._fail(f"serial: {err.strerror}")
-            return
-        if data:
-            self.link._feed(data, datagram=False)
-
-    def send(self, frames: list[bytes]) -> None:
-        if self.closed:
-            return
-        self.out += b"".join(frames)
-        self._write()
-
-    def _write(self) -> None:
-        while self.out and not self.closed:
-            try:
-                n = os.write(self.fd, self.out)
-            except BlockingIOError:
-                break
-            except OSError as err:
-                self._fail(f"serial: {err.strerror}")
-                return
-            del self.out[:n]
-        if self.out and not self.writing:
-            self.writing = True
-            self.loop.add_writer(self.fd, self._writable)
-        elif not self.out and self.writing:
-            self.writing = False
-            self.loop.remove_writer(self.fd)
-
-    def _writable(self) -> None:
-        self._write()
-
-    def _fail(self, why: str) -> None:
-        self.close()
-        self.link._transport_closed(why)
-
-    def close(self) -> None:
-        if self.closed:
-            return
-        self.closed = True
-        self.loop.remove_reader(self.fd)
-        if self.writing:
-            self.loop.remove_writer(self.fd)
-        os.close(self.fd)
-
-
-# -- event loop ----------------------------------------------------------------------------------------------
-
-class SpinSelector(selectors.DefaultSelector):
-    """A selector that busy-polls up to ``spin_s`` before it blocks.
-
-    In lockstep with a simulated world the next sample arrives a few hundred microseconds after our answer; a
-    process that sleeps in ``epoll_wait`` in between is woken by an interrupt and then runs its Python code
-    markedly slower (cold caches, a halted vCPU). Spinning costs a core while it lasts, so it only pays when
-    every process of the run can have a core of its own (see `spin_loop`).
-    """
-
-    def __init__(self, spin_s: float) -> None:
-        super().__init__()
-        self.spin_s = spin_s
-
-    def select(self, timeout: float | None = None) -> list[tuple[selectors.SelectorKey, int]]:
-        if (timeout is not None and timeout <= 0) or self.spin_s <= 0:
-            return super().select(timeout)
-        now = time.monotonic()
-        end = now + (self.spin_s if timeout is None else min(self.spin_s, timeout))
-        while True:
-            ready = super().select(0)
-            if ready:
-                return ready
-            left = end - time.monotonic()
-            if left <= 0:
-                break
-        if timeout is not None:
-            timeout = max(0.0, now + timeout - time.monotonic())
-        return super().select(timeout)
-
-
-def spin_loop(spin_s: float) -> asyncio.AbstractEventLoop:
-    """A new event loop; with ``spin_s > 0`` it busy-polls that long before each sleep (`SpinSelector`)."""
-    if spin_s <= 0:
-        return asyncio.new_event_loop()
-    return asyncio.SelectorEventLoop(SpinSelector(spin_s))
 
 
 # -- the link ------------------------------------------------------------------------------------------------
@@ -297,7 +81,7 @@ class VehicleLink:
         self.core = core
         self.endpoint = endpoint
         self.tick_s = tick_s
-        self._transport: _Transport | None = None
+        self._transport: Transport | None = None
         self._failure: Exception | None = None  # raised by the receive task
         self._wake = asyncio.Event()
         self._found = asyncio.Event()
@@ -556,16 +340,16 @@ class VehicleLink:
             if ep.scheme in (Scheme.UDP_OUT, Scheme.UDP_IN):
                 peer = (ep.host, ep.port) if ep.scheme is Scheme.UDP_OUT else None
                 local = None if ep.scheme is Scheme.UDP_OUT else (ep.host, ep.port)
-                _, proto = await loop.create_datagram_endpoint(lambda: _Udp(self, peer), local_addr=local,
+                _, proto = await loop.create_datagram_endpoint(lambda: UdpTransport(self, peer), local_addr=local,
                                                                remote_addr=peer)
                 self._transport = proto
             elif ep.scheme is Scheme.TCP:
                 reader, writer = await asyncio.open_connection(ep.host, ep.port)
-                tcp = _Tcp(self, reader, writer)
+                tcp = TcpTransport(self, reader, writer)
                 self._transport = tcp
                 self._tasks.append(tg.create_task(tcp.run()))
             else:
-                self._transport = _Serial(self, ep.device, ep.baud)
+                self._transport = SerialTransport(self, ep.device, ep.baud)
         except OSError as err:
             raise ConnectError(f"cannot open {ep.url()}: {err.strerror or err}") from None
         self._tasks.append(tg.create_task(self._receive_loop()))
@@ -594,25 +378,6 @@ class VehicleLink:
             raise ConnectError(f"no autopilot heard on {self.endpoint.url()} within {timeout_s:g} s") from None
 
 
-def _baud_constant(baud: int) -> int:
-    speed = getattr(termios, f"B{baud}", None)
-    if not isinstance(speed, int):
-        raise EndpointError(f"serial baud rate {baud} is not supported by this system")
-    return speed
-
-
-def _check_endpoint(url: str) -> Endpoint:
-    ep = parse_endpoint(url)
-    if ep.scheme not in SUPPORTED_SCHEMES:
-        raise EndpointError(f"bad endpoint {url!r}: the vehicle link speaks udpout://host:port, udpin://host:port, "
-                            f"tcp://host:port or serial:///dev/ttyX:baud, not {ep.scheme.value}://")
-    if ep.scheme is Scheme.UDP_OUT and ep.port == 0:
-        raise EndpointError(f"bad endpoint {url!r}: udpout needs the vehicle's port")
-    if ep.scheme is Scheme.SERIAL:
-        _baud_constant(ep.baud)
-    return ep
-
-
 @contextlib.asynccontextmanager
 async def open_link(url: str, config: LinkConfig = LinkConfig(), *, connect_timeout_s: float = 30.0,
                     tick_s: float = 0.01) -> AsyncIterator[VehicleLink]:
@@ -625,7 +390,7 @@ async def open_link(url: str, config: LinkConfig = LinkConfig(), *, connect_time
     ConnectError
         If the endpoint cannot be opened or no autopilot is heard within ``connect_timeout_s`` (wall).
     """
-    endpoint = _check_endpoint(url)
+    endpoint = check_endpoint(url)
     if config.signing is not None and config.signing.initial_timestamp == 0:
         # Signing timestamps guard against replay across runs: they come from the wall clock.
         config = dataclasses.replace(config, signing=dataclasses.replace(

@@ -1,7 +1,8 @@
 """What the vehicle link knows about its vehicle, and what it can ask of it: frozen values in the local ENU frame.
 
 Everything here is in the scenario frame (ENU, metres, z up; yaw from east, counter-clockwise, radians). The
-conversion from MAVLink's NED happens once, in `onboard.vehicle.link_core`, through `skybid.frames`.
+conversion from MAVLink's NED happens once, in `onboard.vehicle.link_receive` (in) and
+`onboard.vehicle.link_setpoints` (out), through `skybid.frames`.
 """
 
 from __future__ import annotations

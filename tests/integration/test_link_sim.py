@@ -17,8 +17,10 @@ from pathlib import Path
 
 import pytest
 
-from onboard.vehicle.link import ActionError, ConnectError, VehicleLink, open_link, signing_from_key_file
-from onboard.vehicle.link_core import ActionKind, LinkConfig, OperatorTakeover
+from onboard.vehicle.link import VehicleLink, open_link, signing_from_key_file
+from onboard.vehicle.link_config import LinkConfig
+from onboard.vehicle.link_errors import ActionError, ConnectError
+from onboard.vehicle.link_events import ActionKind, OperatorTakeover
 from onboard.vehicle.telemetry import LandedState, Sample, Vec3
 from simvehicle.mavserver import VehicleServer
 from simvehicle.world import VehicleSpec, World, WorldConfig

@@ -13,7 +13,7 @@ from onboard.mission.events import EventLog
 from onboard.mission.options import ExitAction
 from onboard.mission.supervisor import Outcome, supervise
 from onboard.vehicle.link import VehicleLink, open_link
-from onboard.vehicle.link_core import LinkConfig
+from onboard.vehicle.link_config import LinkConfig
 from skybid.flavors import FlightMode
 from skybid.testing import launch_world
 

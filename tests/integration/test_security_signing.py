@@ -17,7 +17,7 @@ import pytest
 
 from bridge.launcher import RunRequest, run
 from onboard.vehicle.link import open_link, signing_from_key_file
-from onboard.vehicle.link_core import LinkConfig
+from onboard.vehicle.link_config import LinkConfig
 from skybid.mavcodec import Drop, MavCodec, SigningConfig, signing_timestamp
 from skybid.signing import load_key, write_run_keys
 from skybid.testing import launch_world

@@ -17,26 +17,22 @@ import pytest
 from hypothesis import given, settings
 from hypothesis import strategies as st
 
-from onboard.vehicle.link_core import (
-    MASK_ACCELERATION_YAW,
-    MASK_POSITION_YAW,
-    MASK_VELOCITY_YAW,
+from onboard.vehicle.link_config import LinkConfig, LinkConfigError, LocalProtocolError
+from onboard.vehicle.link_core import LinkCore
+from onboard.vehicle.link_events import (
     ActionFinished,
     ActionKind,
     CommandFinished,
     CommandOutcome,
-    LinkConfig,
-    LinkConfigError,
-    LinkCore,
     LinkEvent,
     LinkLost,
-    LocalProtocolError,
     ModeChanged,
     NewSample,
     OperatorTakeover,
     StreamUnavailable,
     VehicleFound,
 )
+from onboard.vehicle.link_setpoints import MASK_ACCELERATION_YAW, MASK_POSITION_YAW, MASK_VELOCITY_YAW
 from onboard.vehicle.telemetry import (
     AccelerationSetpoint,
     LandedState,
@@ -733,7 +729,8 @@ def test_actions_without_a_vehicle_fail_cleanly() -> None:
 
 def test_link_core_has_no_io_imports() -> None:
     root = Path(__file__).resolve().parents[2] / "onboard" / "vehicle"
-    for name in ("link_core.py", "telemetry.py"):
+    for name in ("link_config.py", "link_events.py", "link_state.py", "link_commands.py", "link_setpoints.py",
+                 "link_actions.py", "link_supervision.py", "link_receive.py", "link_core.py", "telemetry.py"):
         tree = ast.parse((root / name).read_text())
         imported = {alias.name.split(".")[0] for node in ast.walk(tree) if isinstance(node, ast.Import)
                     for alias in node.names}
