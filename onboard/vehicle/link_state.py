@@ -25,6 +25,8 @@ from skybid.mavcodec import MavCodec, MAVLinkMessage
 
 @dataclass(slots=True)
 class Deadline:
+    """A deadline in vehicle time with its wall-clock safety net (``vehicle_s`` None: no vehicle clock yet)."""
+
     vehicle_s: float | None
     wall_s: float
 
