@@ -47,7 +47,8 @@ async def mavproxy(port: int, cwd: Path, commands: list[tuple[float, str]], unti
     ``until`` is printed (then MAVProxy is stopped) or the time-out passes. Returns what MAVProxy printed."""
     proc = await asyncio.create_subprocess_exec(
         # Interactive (commands on stdin, as typed): --non-interactive would not read them.
-        sys.executable, "-m", "MAVProxy.mavproxy", f"--master=udpout:127.0.0.1:{port}", "--no-state", "--source-system=250", "--target-system=251", f"--state-basedir={cwd}",
+        sys.executable, "-m", "MAVProxy.mavproxy", f"--master=udpout:127.0.0.1:{port}", "--no-state",
+        "--source-system=250", "--target-system=251", f"--state-basedir={cwd}",
         stdin=asyncio.subprocess.PIPE, stdout=asyncio.subprocess.PIPE, stderr=asyncio.subprocess.STDOUT, cwd=cwd)
     assert proc.stdin is not None and proc.stdout is not None
     seen = ""
