@@ -563,7 +563,7 @@ def test_decode_sample_checks_topic_sender_and_mission() -> None:
 
 
 def test_bus_module_is_a_pure_core() -> None:
-    for name in ("bus.py", "consensus.py"):
+    for name in sorted(p.name for p in (ROOT / "onboard" / "gossip").glob("bus*.py")) + ["consensus.py"]:
         path = ROOT / "onboard" / "gossip" / name
         found = {u.what for u in uses(path.read_text(), f"onboard/gossip/{name}")}
         assert not {m for m in found if m.split(".")[0] in IO_MODULES or m == "print()"}, name
