@@ -335,7 +335,9 @@ def _stdin_lines(loop: asyncio.AbstractEventLoop, queue: asyncio.Queue[str | Non
 
 async def _worker(args: argparse.Namespace, instance: Instance, config: AllocatorConfig) -> int:
     from onboard.gossip import bus
-    from onboard.gossip.consensus import Agreed, Disagreed, EpochStarted, GossipConfig, Mission
+    from onboard.gossip.events import Agreed, Disagreed, EpochStarted
+    from onboard.gossip.membership import Mission
+    from onboard.gossip.timers import GossipConfig
     from onboard.gossip.zenoh_bus import FaultConfig, open_bus
     from onboard.gossip.zenoh_config import load_config, loopback_config
 

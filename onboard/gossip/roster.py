@@ -1,6 +1,6 @@
 """Flying without a scenario file: the fleet roster, exchanged over zenoh before the mission starts.
 
-Every drone of a mission must build the same epoch 0 (`onboard.gossip.consensus.Mission`: every drone's base, speed and
+Every drone of a mission must build the same epoch 0 (`onboard.gossip.membership.Mission`: every drone's base, speed and
 battery). With a scenario file they read it there; without one, each drone publishes its own entry (base from
 its vehicle's HOME_POSITION or ``--base``, battery from the options and its BATTERY_STATUS) and collects the
 others' until the fleet is complete, then builds the mission from the sorted entries, so every drone that saw

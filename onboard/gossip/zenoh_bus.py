@@ -64,19 +64,17 @@ import zenoh
 from onboard.allocation.instance import Point3
 from onboard.gossip import bus
 from onboard.gossip.bus import BusProtocolError, Topic
-from onboard.gossip.consensus import (
+from onboard.gossip.consensus import GossipNode
+from onboard.gossip.events import (
     Agreed,
     Agreement,
     Disagreed,
     EpochStarted,
-    GossipConfig,
     GossipEvent,
-    GossipNode,
     GossipOutput,
     Leave,
     MemberDown,
     MemberUp,
-    Mission,
     Publish,
     Rejected,
     Rejoin,
@@ -84,6 +82,8 @@ from onboard.gossip.consensus import (
     ReportProgress,
     StateRepeat,
 )
+from onboard.gossip.membership import Mission
+from onboard.gossip.timers import GossipConfig
 from onboard.gossip.zenoh_config import to_zenoh
 
 __all__ = ["BusError", "BusStats", "FaultConfig", "Notification", "PoseSeen", "ZenohBus", "open_bus"]

@@ -6,7 +6,7 @@ from __future__ import annotations
 from onboard.allocation.auction import AllocatorConfig, AllocatorKind
 from onboard.allocation.energy import EnergyModel
 from onboard.allocation.instance import Battery, Drone, Instance, Obstacle, Waypoint
-from onboard.gossip.consensus import Mission
+from onboard.gossip.membership import Mission
 from skybid.scenario import DroneSpec, Scenario
 
 LANDING_TIME_S = 5.0

@@ -27,7 +27,8 @@ from onboard.allocation.instance import Instance, random_instance
 from onboard.cli.allocate import Fleet, instance_document, launch_fleet
 from onboard.gossip import bus
 from onboard.gossip.bus import EpochReason, EpochRecord, Topic
-from onboard.gossip.consensus import GossipConfig, Mission
+from onboard.gossip.membership import Mission
+from onboard.gossip.timers import GossipConfig
 from onboard.gossip.zenoh_bus import BusError, FaultConfig, open_bus
 from onboard.gossip.zenoh_config import (
     ZenohConfigError,

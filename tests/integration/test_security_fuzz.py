@@ -17,7 +17,7 @@ from onboard.allocation.auction import centralised_replay
 from onboard.allocation.instance import random_instance
 from onboard.gossip import bus
 from onboard.gossip.bus import Topic
-from onboard.gossip.consensus import Mission
+from onboard.gossip.membership import Mission
 from onboard.gossip.zenoh_bus import open_bus
 from onboard.gossip.zenoh_config import listening_locators, loopback_config, to_zenoh
 

@@ -32,7 +32,7 @@ CORES = (
     *(f"onboard/control/{m}.py" for m in ("clbf", "reference", "baselines", "geometry")),
     *(f"onboard/allocation/{m}.py" for m in ("auction", "local_search", "routing", "optimal", "instance", "energy")),
     *(f"onboard/gossip/{m}.py" for m in ("bus", "bus_wire", "bus_keys", "bus_records", "bus_states", "bus_progress",
-                                         "bus_poses", "consensus")),
+                                         "bus_poses", "consensus", "events", "membership", "timers")),
     *(f"onboard/vehicle/{m}.py" for m in ("link_core", "telemetry")),
     *(f"onboard/mission/{m}.py" for m in ("phases", "plan")),
     *(f"skybid/{m}.py" for m in ("frames", "endpoints", "flavors", "mavcodec", "scenario")),

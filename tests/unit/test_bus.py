@@ -563,7 +563,8 @@ def test_decode_sample_checks_topic_sender_and_mission() -> None:
 
 
 def test_bus_module_is_a_pure_core() -> None:
-    for name in sorted(p.name for p in (ROOT / "onboard" / "gossip").glob("bus*.py")) + ["consensus.py"]:
+    schema = sorted(p.name for p in (ROOT / "onboard" / "gossip").glob("bus*.py"))
+    for name in [*schema, "consensus.py", "events.py", "membership.py", "timers.py"]:
         path = ROOT / "onboard" / "gossip" / name
         found = {u.what for u in uses(path.read_text(), f"onboard/gossip/{name}")}
         assert not {m for m in found if m.split(".")[0] in IO_MODULES or m == "print()"}, name

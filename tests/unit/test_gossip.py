@@ -29,26 +29,25 @@ from onboard.allocation.auction import (
 from onboard.allocation.instance import Battery, Drone, Instance, Waypoint, random_instance
 from onboard.gossip import bus
 from onboard.gossip.bus import EpochReason, EpochRecord, GossipState, TaskAnnounce, Topic
-from onboard.gossip.consensus import (
+from onboard.gossip.consensus import GossipNode
+from onboard.gossip.events import (
     Agreed,
     Agreement,
     Disagreed,
     EpochStarted,
-    GossipConfig,
-    GossipNode,
     GossipOutput,
     Leave,
     MemberDown,
     MemberUp,
-    Mission,
     Publish,
     Rejected,
     Rejoin,
     ReleaseTasks,
     ReportProgress,
     StateRepeat,
-    better_record,
 )
+from onboard.gossip.membership import Mission, better_record
+from onboard.gossip.timers import GossipConfig
 
 T = TypeVar("T")
 
