@@ -499,8 +499,8 @@ class Fleet:
     async def _open_seed(self) -> None:
         import zenoh
 
-        from onboard.gossip.zenoh_bus import _run_in_daemon
         from onboard.gossip.zenoh_config import listening_locators, loopback_config, to_zenoh
+        from onboard.gossip.zenoh_session import _run_in_daemon
 
         cfg = to_zenoh(loopback_config(adminspace=True))
         loop = asyncio.get_running_loop()
@@ -516,7 +516,7 @@ class Fleet:
         self.seed_endpoint = tcp[0]
 
     async def _close_seed(self) -> None:
-        from onboard.gossip.zenoh_bus import _run_in_daemon
+        from onboard.gossip.zenoh_session import _run_in_daemon
 
         if self._session is None:
             return

@@ -34,6 +34,7 @@ __all__ = [
     "StateRepeat",
 ]
 
+
 @dataclass(frozen=True, slots=True)
 class MemberUp:
     """Liveliness: drone ``drone_id``'s token appeared."""
