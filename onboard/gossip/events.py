@@ -95,8 +95,9 @@ GossipEvent = BusMessage | MemberUp | MemberDown | ReportProgress | ReleaseTasks
 class Publish:
     """Output: publish the latest message of ``topic`` (coalesce: only the latest matters).
 
-    ``state``: :meth:`GossipNode.gossip_message` (``full`` asks for every closed round); ``epoch``:
-    :attr:`GossipNode.record`; ``progress``: :meth:`GossipNode.progress_message`.
+    ``state``: :meth:`~onboard.gossip.consensus.GossipNode.gossip_message` (``full`` asks for every closed
+    round); ``epoch``: :attr:`~onboard.gossip.consensus.GossipNode.record`; ``progress``:
+    :meth:`~onboard.gossip.consensus.GossipNode.progress_message`.
     """
 
     topic: Topic

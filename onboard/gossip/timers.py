@@ -23,10 +23,10 @@ class GossipConfig:
     Attributes
     ----------
     relay_delay_s : float
-        When losses are observed (:attr:`GossipNode.loss_estimate` ≥ ``relay_loss``), a state that only
-        learnt peers' facts (no own round closed, no own bid or hash) is re-published this long later,
-        unless an own publish carried the facts first. Without losses nothing is relayed: in a lossless
-        round every drone publishes exactly once (its award and next bid).
+        When losses are observed (:attr:`~onboard.gossip.consensus.GossipNode.loss_estimate` ≥
+        ``relay_loss``), a state that only learnt peers' facts (no own round closed, no own bid or hash) is
+        re-published this long later, unless an own publish carried the facts first. Without losses
+        nothing is relayed: in a lossless round every drone publishes exactly once (its award and next bid).
     relay_loss : float
         Estimated message loss (from gaps in peers' publish counters) above which relays are sent.
     resend_busy_s : float
