@@ -22,7 +22,8 @@ from onboard.allocation.instance import Instance, instance_document, random_inst
 from onboard.cli.allocate_fleet import Fleet, launch_fleet
 from onboard.gossip import bus
 from onboard.gossip.bus import EpochReason, EpochRecord, Topic
-from onboard.gossip.consensus import GossipConfig, Mission
+from onboard.gossip.membership import Mission
+from onboard.gossip.timers import GossipConfig
 from onboard.gossip.zenoh_bus import BusError, FaultConfig, open_bus
 from onboard.gossip.zenoh_config import (
     ZenohConfigError,
