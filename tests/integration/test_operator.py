@@ -19,7 +19,28 @@ from skybid.testing import launch_fleet
 pytestmark = [pytest.mark.integration, pytest.mark.timeout(240)]
 
 UNSIGNED_GCS = "--bridge-arg=--gcs-allow-unsigned=udpin://127.0.0.1:0"
-NEW_WAYPOINTS_ENU = [(8.0, -8.0, 10.0), (8.0, 8.0, 10.0), (-8.0, -8.0, 10.0), (-8.0, 8.0, 10.0)]
+SCENARIO = """
+name = "operator-square"
+description = "2 drones, 2 short legs; the operator adds 4 more through the bridge"
+
+[[drones]]
+id = 1
+base = [0.0, -2.0, 0.0]
+
+[[drones]]
+id = 2
+base = [0.0, 2.0, 0.0]
+
+[mission]
+kind = "waypoints"
+cruise_speed_m_s = 4.0
+takeoff_alt_m = 5.0
+visit_radius_m = 0.5
+separation_m = 1.0
+return_to_base = true
+waypoints = [{ id = 1, position = [6.0, -4.0, 5.0] }, { id = 2, position = [6.0, 4.0, 5.0] }]
+"""
+NEW_WAYPOINTS_ENU = [(6.0, -6.0, 5.0), (6.0, 6.0, 5.0), (-6.0, -6.0, 5.0), (-6.0, 6.0, 5.0)]
 
 
 async def bridge_port(out: Path, timeout_s: float = 90.0) -> int:
@@ -31,9 +52,9 @@ async def bridge_port(out: Path, timeout_s: float = 90.0) -> int:
     return int(next(g["bound"][1] for g in doc["gcs"] if g["url"].startswith("udpin")))
 
 
-def waypoint_file(path: Path) -> Path:
-    """A QGC WPL 110 file as MAVProxy saves one: home at seq 0, then NAV_WAYPOINTs 10 m above home."""
-    origin = load_scenario("paper-multi").origin
+def waypoint_file(path: Path, scenario: Path) -> Path:
+    """A QGC WPL 110 file as MAVProxy saves one: home at seq 0, then NAV_WAYPOINTs 5 m above home."""
+    origin = load_scenario(str(scenario)).origin
     lines = ["QGC WPL 110", f"0\t1\t0\t16\t0\t0\t0\t0\t{origin.lat_deg:.7f}\t{origin.lon_deg:.7f}\t0\t1"]
     for seq, enu in enumerate(NEW_WAYPOINTS_ENU, start=1):
         lat, lon, _ = origin.to_geodetic(enu)
@@ -42,9 +63,10 @@ def waypoint_file(path: Path) -> Path:
     return path
 
 
-async def mavproxy(port: int, cwd: Path, commands: list[tuple[float, str]], until: str, timeout_s: float) -> str:
-    """A scripted MAVProxy session on the fleet system: each command after its wall delay; the session ends once
-    ``until`` is printed (then MAVProxy is stopped) or the time-out passes. Returns what MAVProxy printed."""
+async def mavproxy(port: int, cwd: Path, script: list[tuple[str, str]], until: str, timeout_s: float) -> str:
+    """A scripted MAVProxy session on the fleet system, as an operator types: each command once MAVProxy has
+    printed the text it waits for; the session ends once ``until`` is printed (then MAVProxy is stopped) or the
+    time-out passes. Returns what MAVProxy printed."""
     proc = await asyncio.create_subprocess_exec(
         # Interactive (commands on stdin, as typed): --non-interactive would not read them.
         sys.executable, "-m", "MAVProxy.mavproxy", f"--master=udpout:127.0.0.1:{port}", "--no-state",
@@ -52,18 +74,13 @@ async def mavproxy(port: int, cwd: Path, commands: list[tuple[float, str]], unti
         stdin=asyncio.subprocess.PIPE, stdout=asyncio.subprocess.PIPE, stderr=asyncio.subprocess.STDOUT, cwd=cwd)
     assert proc.stdin is not None and proc.stdout is not None
     seen = ""
-
-    async def feed() -> None:
-        assert proc.stdin is not None
-        for delay_s, line in commands:
-            await asyncio.sleep(delay_s)  # an operator typing, not a synchronisation
-            proc.stdin.write(line.encode() + b"\n")
-            await proc.stdin.drain()
-
-    feeder = asyncio.create_task(feed())
+    pending = list(script)
     try:
         async with asyncio.timeout(timeout_s):
             while until not in seen:
+                while pending and pending[0][0] in seen:
+                    proc.stdin.write(pending.pop(0)[1].encode() + b"\n")
+                    await proc.stdin.drain()
                 line = await proc.stdout.readline()
                 if not line:
                     break
@@ -71,7 +88,6 @@ async def mavproxy(port: int, cwd: Path, commands: list[tuple[float, str]], unti
     except TimeoutError:
         pass
     finally:
-        feeder.cancel()
         proc.kill()
         await proc.wait()
     return seen
@@ -79,14 +95,17 @@ async def mavproxy(port: int, cwd: Path, commands: list[tuple[float, str]], unti
 
 async def test_mavproxy_session_shared_new_mission_and_the_operators_stop(tmp_path: Path) -> None:
     out = tmp_path / "run"
-    async with launch_fleet("paper-multi", out, speed="max", extra_args=["--bridge", UNSIGNED_GCS]) as fleet:
+    scenario = tmp_path / "operator-square.toml"
+    scenario.write_text(SCENARIO)
+    async with launch_fleet(str(scenario), out, speed="max", extra_args=["--bridge", UNSIGNED_GCS]) as fleet:
         port = await bridge_port(out)
         # The scenario's mission first: every drone lands and stays (the run does not end with it).
         for drone in (1, 2):
             await fleet.wait_for_event("idle", drone=drone, timeout_s=120)
         assert fleet.process.returncode is None
-        wp = waypoint_file(tmp_path / "square.txt")
-        session = await mavproxy(port, tmp_path, [(3.0, f"wp load {wp}"), (3.0, "long MISSION_START")],
+        wp = waypoint_file(tmp_path / "square.txt", scenario)
+        session = await mavproxy(port, tmp_path, [("Detected vehicle 251:1", f"wp load {wp}"),
+                                                  ("MISSION_ACK", "long MISSION_START")],
                                  until="mission complete: 4 waypoints visited", timeout_s=120)
         for drone in (1, 2):
             await fleet.wait_for_event("new_tasks", drone=drone, timeout_s=30)
@@ -105,4 +124,4 @@ async def test_mavproxy_session_shared_new_mission_and_the_operators_stop(tmp_pa
     assert result["stopped_by_operator"] is True
     assert inconsistencies(result) == []
     flown = sorted(w for d in result["drones"] for w in d["visited"])
-    assert flown == sorted([*range(1, 9), *new_ids]), flown
+    assert flown == sorted([1, 2, *new_ids]), flown
