@@ -12,7 +12,7 @@ from typing import Any
 os.environ.setdefault("MAVLINK20", "1")
 os.environ.setdefault("MAVLINK_DIALECT", "ardupilotmega")
 
-from pymavlink import mavutil  # noqa: E402  (the environment above selects MAVLink 2 and the dialect)
+from pymavlink import mavutil  # after the environment above: it selects MAVLink 2 and the dialect
 
 GCS_SYSID, GCS_COMPID = 245, 190  # what MAVSDK's GROUND_STATION configuration uses
 
