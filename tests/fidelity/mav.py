@@ -10,17 +10,39 @@ from collections.abc import Callable
 from typing import Any
 
 os.environ.setdefault("MAVLINK20", "1")
-os.environ.setdefault("MAVLINK_DIALECT", "ardupilotmega")
+os.environ.setdefault("MAVLINK_DIALECT", "all")
 
 from pymavlink import mavutil  # after the environment above: it selects MAVLink 2 and the dialect
 
 GCS_SYSID, GCS_COMPID = 245, 190  # what MAVSDK's GROUND_STATION configuration uses
 
 
+class UnknownMessage:
+    """A MAVLink 2 frame whose id pymavlink's dialect lacks: its id and source, from the header."""
+
+    def __init__(self, frame: bytes) -> None:
+        self.frame = frame
+        ok = len(frame) >= 10 and frame[0] == 0xFD
+        self._src = (frame[5], frame[6]) if ok else (0, 0)
+        self._id = int.from_bytes(frame[7:10], "little") if ok else -1
+
+    def get_type(self) -> str:
+        return f"UNKNOWN_{self._id}"
+
+    def get_msgId(self) -> int:
+        return self._id
+
+    def get_srcSystem(self) -> int:
+        return self._src[0]
+
+    def get_srcComponent(self) -> int:
+        return self._src[1]
+
+
 class MavClient:
     def __init__(self, url: str, target_system: int = 1, target_component: int = 1) -> None:
         self.conn: Any = mavutil.mavlink_connection(url, source_system=GCS_SYSID, source_component=GCS_COMPID,
-                                                    dialect="ardupilotmega", autoreconnect=False)
+                                                    dialect="all", autoreconnect=False)
         self.conn.mav.robust_parsing = True
         self.mav: Any = self.conn.mav
         self.target_system = target_system
@@ -57,9 +79,9 @@ class MavClient:
             kind = msg.get_type()
             if kind == "BAD_DATA":
                 continue
-            if kind.startswith("UNKNOWN_"):
+            if kind.startswith("UNKNOWN_"):  # not in pymavlink's dialect (e.g. PROTOCOL_VERSION): kept by id
+                msg = UnknownMessage(bytes(msg.data))
                 self.unknown_ids.add(msg.get_msgId())
-                continue
             if msg.get_srcSystem() != self.target_system:
                 continue
             return msg

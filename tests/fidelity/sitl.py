@@ -94,9 +94,10 @@ def _px4_bin_dir(workdir: Path) -> Path:
 
 
 @contextlib.contextmanager
-def px4_sih(workdir: Path, speed_factor: float = 1.0, ready_timeout_s: float = 60.0) -> Iterator[RunningSitl]:
+def px4_sih(workdir: Path, speed_factor: float = 1.0, ready_timeout_s: float = 60.0,
+            wait_for: str = "Ready for takeoff!") -> Iterator[RunningSitl]:
     """PX4 SIH (sihsim_quadx), instance 0, from a fresh rootfs (no stored parameters); companion link on
-    ``udpin:127.0.0.1:14540``. Waits for the console's "Ready for takeoff!"."""
+    ``udpin:127.0.0.1:14540``. Waits for ``wait_for`` on the console (default: ready to arm)."""
     bindir = _px4_bin_dir(workdir)
     rootfs = workdir / "px4-rootfs"
     shutil.rmtree(rootfs, ignore_errors=True)
@@ -109,7 +110,7 @@ def px4_sih(workdir: Path, speed_factor: float = 1.0, ready_timeout_s: float = 6
         proc = subprocess.Popen([str(bindir / "px4"), "-i", "0", "-d"], cwd=rootfs, env=env,
                                 stdin=subprocess.DEVNULL, stdout=log, stderr=log)
     try:
-        _wait_for_text(log_path, "Ready for takeoff!", proc, ready_timeout_s)
+        _wait_for_text(log_path, wait_for, proc, ready_timeout_s)
         yield RunningSitl("udpin:127.0.0.1:14540", "px4", speed_factor, log_path)
     finally:
         _stop(proc)
@@ -128,7 +129,7 @@ def arducopter(workdir: Path, speedup: float = 5.0) -> Iterator[RunningSitl]:
     with open(log_path, "wb") as log:
         proc = subprocess.Popen(cmd, cwd=rundir, stdin=subprocess.DEVNULL, stdout=log, stderr=log)
     try:
-        _wait_for_text(log_path, "5760", proc, 30.0)
+        _wait_for_text(log_path, "Waiting for connection", proc, 30.0)
         yield RunningSitl("tcp:127.0.0.1:5760", "arducopter", speedup, log_path)
     finally:
         _stop(proc)
