@@ -29,13 +29,13 @@ class UnknownMessage:
     def get_type(self) -> str:
         return f"UNKNOWN_{self._id}"
 
-    def get_msgId(self) -> int:
+    def get_msgId(self) -> int:  # noqa: N802  (pymavlink's message interface)
         return self._id
 
-    def get_srcSystem(self) -> int:
+    def get_srcSystem(self) -> int:  # noqa: N802
         return self._src[0]
 
-    def get_srcComponent(self) -> int:
+    def get_srcComponent(self) -> int:  # noqa: N802
         return self._src[1]
 
 

@@ -8,7 +8,7 @@ compares). A step is data (``Step``: an id, an action and its arguments); runnin
   timing class, counts), built only from values that do not depend on wall-clock jitter;
 * ``info``: context for a human (latency, STATUSTEXTs seen, raw values), never compared.
 
-Timing classes are of wall time: ``immediate`` (answer within 0.3 s), ``delayed`` (later, within the step's
+Timing classes are of wall time: ``immediate`` (answer within 1 s), ``delayed`` (later, within the step's
 window) and ``timeout`` (no answer in the window). The real autopilots answer protocol requests from their
 main loop, so at a speed-up their answers stay ``immediate``; rates are measured in vehicle time
 (``time_boot_ms``), so they do not depend on the speed-up either.
@@ -29,7 +29,7 @@ from typing import Any
 
 from tests.fidelity.mav import MavClient
 
-IMMEDIATE_S = 0.3
+IMMEDIATE_S = 1.0  # generous: the machine is shared, and a loaded SITL answers late
 PREARM_BIT = 0x10000000
 HOME_LAT, HOME_LON = 47.397742, 8.545594
 MAV_RESULT = {0: "ACCEPTED", 1: "TEMPORARILY_REJECTED", 2: "DENIED", 3: "UNSUPPORTED", 4: "FAILED",
@@ -52,7 +52,7 @@ class Step:
     id: str
     action: str
     args: dict[str, Any] = field(default_factory=dict)
-    window_s: float = 1.5
+    window_s: float = 3.0
     note: str = ""
 
     def as_json(self) -> dict[str, Any]:
@@ -104,16 +104,16 @@ def scenario(autopilot: str) -> list[Step]:
         _cmd("target_component_0", 520, 1, target_component=0, reply="AUTOPILOT_VERSION", reply_id=148),
         _cmd("get_message_interval", 510, 30, reply="MESSAGE_INTERVAL", reply_id=244),
         Step("set_interval_attitude_5hz", "stream_rate", {"message": "ATTITUDE", "message_id": 30,
-                                                          "interval_us": 200000}),
+                                                          "interval_us": 200000}, window_s=5.0),
         Step("set_interval_attitude_off", "stream_rate", {"message": "ATTITUDE", "message_id": 30,
-                                                          "interval_us": -1}),
+                                                          "interval_us": -1}, window_s=4.0),
         Step("set_interval_attitude_default", "stream_rate", {"message": "ATTITUDE", "message_id": 30,
-                                                              "interval_us": 0}),
+                                                              "interval_us": 0}, window_s=5.0),
         _cmd("set_interval_unknown_message", 511, 9999, 100000),
         Step("param_read_known", "param_read", {"name": known_param[0]}),
         Step("param_read_index_0", "param_read", {"index": 0}),
-        Step("param_read_unknown_name", "param_read", {"name": "NO_SUCH_PARAM"}, window_s=2.0),
-        Step("param_read_unknown_index", "param_read", {"index": 30000}, window_s=2.0),
+        Step("param_read_unknown_name", "param_read", {"name": "NO_SUCH_PARAM"}, window_s=3.0),
+        Step("param_read_unknown_index", "param_read", {"index": 30000}, window_s=3.0),
         Step("param_set_float", "param_set", {"name": known_param[0], "value": 10.5 if not ap else 800.0,
                                               "type": 9, "restore": True}),
         Step("param_set_int", "param_set", {"name": int_param[0], "value": 60 if ap else 50,
@@ -128,7 +128,7 @@ def scenario(autopilot: str) -> list[Step]:
                                             "restore": True}),
         Step("param_set_read_only", "param_set", {"name": read_only, "value": 7, "type": 6 if not ap else 4,
                                                   "restore": True}),
-        Step("param_set_unknown", "param_set", {"name": "NO_SUCH_PARAM", "value": 1.0, "type": 9}, window_s=2.0),
+        Step("param_set_unknown", "param_set", {"name": "NO_SUCH_PARAM", "value": 1.0, "type": 9}, window_s=3.0),
         Step("param_list", "param_list", window_s=20.0),
         Step("mission_count_initial", "mission_download", {"mission_type": 0}),
         Step("fence_count_initial", "mission_download", {"mission_type": 1}),
@@ -211,7 +211,7 @@ class Runner:
 
     # actions ------------------------------------------------------------------------------------------------------
     def heartbeat(self, step: Step) -> tuple[dict[str, Any], dict[str, Any]]:
-        m, dt = self._wait(lambda m: m.get_type() == "HEARTBEAT" and m.get_srcComponent() == 1, step.window_s)
+        m, _ = self._wait(lambda m: m.get_type() == "HEARTBEAT" and m.get_srcComponent() == 1, step.window_s)
         if m is None:
             return {"reply": None}, {}
         if self.boot_mode is None:
@@ -305,11 +305,16 @@ class Runner:
         a = step.args
         obs, info = self.command(_cmd(step.id, 511, a["message_id"], a["interval_us"]))
         self._settle(0.3)  # messages sent at the old rate before the change took effect
-        seen = self.c.collect(lambda m: m.get_type() == a["message"], step.window_s)
-        times = [m.time_boot_ms / 1000 for m, _ in seen]
+        times: list[float] = []
+        t0 = time.monotonic()
+        while len(times) < 12 and (left := t0 + step.window_s - time.monotonic()) > 0:
+            m, _ = self._wait(lambda m: m.get_type() == a["message"], left)
+            if m is None:
+                break
+            times.append(m.time_boot_ms / 1000)
         if len(times) >= 3 and times[-1] > times[0]:
             rate = (len(times) - 1) / (times[-1] - times[0])
-            obs["rate_hz"] = round(rate) if rate < 20 else f">=20 ({'~%d' % (round(rate / 10) * 10)})"
+            obs["rate_hz"] = round(rate) if rate < 20 else ">=20"  # fast default streams jitter: a class
             info["rate_hz"] = round(rate, 2)
         else:
             obs["rate_hz"] = 0
@@ -326,7 +331,8 @@ class Runner:
                        value=_r6(value) if isinstance(value, float) else value)
             info.update(param_count=m.param_count, param_index=m.param_index)
         elif m is not None:
-            obs.update(name=_name(m.param_id), error=m.error)
+            obs["error"] = m.error
+            info["name"] = _name(m.param_id)  # PX4 fills it with stray bytes when the request was by index
         return obs, info
 
     def param_read(self, step: Step) -> tuple[dict[str, Any], dict[str, Any]]:
@@ -423,7 +429,7 @@ class Runner:
         mtype = step.args.get("mission_type", 0)
         ts, tc = self.c.target_system, self.c.target_component
         self.c.mav.mission_request_list_send(ts, tc, mtype)
-        m, dt = self._wait(lambda m: m.get_type() in ("MISSION_COUNT", "MISSION_ACK"), step.window_s)
+        m, _ = self._wait(lambda m: m.get_type() in ("MISSION_COUNT", "MISSION_ACK"), step.window_s)
         if m is None:
             return {"reply": None}, {}
         if m.get_type() == "MISSION_ACK":

@@ -1,0 +1,198 @@
+"""Differential suite, raw-pymavlink side (issue #16): skybid's simulated flavour answers the protocol scenario
+step by step like the real autopilot did when its fixture was recorded.
+
+The real side is the fixture (tests/fidelity/fixtures/*_protocol.json, recorded by
+``python -m tests.fidelity.record_protocol``), so this runs without an autopilot binary. The skybid side is a
+real ``skybid sim`` process on free ports, driven by the same blocking pymavlink client. Steps that differ
+today are listed in ``KNOWN_DIFFERENCES`` with the reason and marked xfail(strict=True): fixing one makes its
+test XPASS, i.e. fail, until it is taken off the list. The opt-in autopilot tier re-runs the scenario
+against the real binaries and checks that the fixture still describes them.
+"""
+
+from __future__ import annotations
+
+import asyncio
+import json
+import os
+from collections.abc import Callable, Iterator
+from pathlib import Path
+from typing import Any
+
+import pytest
+
+from skybid.testing import launch_world
+from tests.fidelity.mav import MavClient
+from tests.fidelity.protocol_scenario import run_scenario, scenario
+
+pytestmark = [pytest.mark.integration, pytest.mark.timeout(300)]
+
+FIXTURES = Path(__file__).resolve().parent / "fixtures"
+FIXTURE_FILES = {"px4": "px4_protocol.json", "ardupilot": "arducopter_protocol.json"}
+
+_PX4_CAPS = ("real PX4 1.17 reports capabilities 0xe8ff (FTP, no SET_POSITION_TARGET_GLOBAL_INT) and version 1.17, "
+             "and sends AUTOPILOT_VERSION before the COMMAND_ACK; skybid 0xe9df, 1.15, after the ACK")
+_AP_CAPS = ("real ArduCopter 4.7 reports capabilities 0xfbef (FTP, TERRAIN, COMPASS_CALIBRATION, and no "
+            "PARAM_ENCODE_C_CAST bit) and version 4.7; skybid 0x2e9cf and 4.5")
+_PX4_TABLE = "skybid px4 serves 32 parameters of its own, not the real table of 898 (simvehicle/data/px4_params)"
+_AP_TABLE = ("skybid ardupilot serves 23 parameters of its own, not the real table of 1354 "
+             "(simvehicle/data/arducopter_params)")
+_AP_FRAME = ("real ArduCopter returns mission items uploaded in frame 6 (GLOBAL_RELATIVE_ALT_INT) as frame 3 "
+             "(GLOBAL_RELATIVE_ALT); skybid returns frame 6")
+
+# (flavour, step id) -> why skybid's answer differs from the real autopilot's today (recorded 2026-12-22).
+KNOWN_DIFFERENCES: dict[tuple[str, str], str] = {
+    ("px4", "heartbeat_at_boot"): "real PX4 sends system_status UNINIT (0) until its pre-flight checks pass; "
+                                  "skybid STANDBY (3) from boot",
+    ("px4", "takeoff_disarmed"): "real PX4 ACKs NAV_TAKEOFF while disarmed with ACCEPTED (then denies the arming "
+                                 "it triggers); skybid DENIED",
+    ("px4", "autopilot_version"): _PX4_CAPS,
+    ("px4", "request_autopilot_capabilities"): _PX4_CAPS,
+    ("px4", "target_component_0"): _PX4_CAPS,
+    ("px4", "protocol_version"): "real PX4 answers REQUEST_MESSAGE(PROTOCOL_VERSION) ACCEPTED with the message "
+                                 "(before the ACK); skybid UNSUPPORTED",
+    ("px4", "available_modes"): "real PX4 answers REQUEST_MESSAGE(AVAILABLE_MODES) ACCEPTED with 26 modes; skybid "
+                                "UNSUPPORTED",
+    ("px4", "request_unknown_message"): "real PX4 answers REQUEST_MESSAGE of an unknown id DENIED; skybid "
+                                        "UNSUPPORTED",
+    ("px4", "set_interval_attitude_default"): "interval 0 restores PX4's default ATTITUDE rate on the onboard "
+                                              "link (about 100 Hz); skybid's default is 10 Hz",
+    ("px4", "set_interval_unknown_message"): "real PX4 answers SET_MESSAGE_INTERVAL of an unknown id FAILED; "
+                                             "skybid DENIED",
+    ("px4", "param_read_index_0"): _PX4_TABLE + " (real index 0 is ASPD_SCALE_1)",
+    ("px4", "param_read_unknown_name"): "real PX4 answers an unknown name at once with PARAM_ERROR (345, "
+                                        "DOES_NOT_EXIST); skybid stays silent",
+    ("px4", "param_read_unknown_index"): "real PX4 answers an unknown index at once with PARAM_ERROR; skybid "
+                                         "stays silent",
+    ("px4", "param_set_unknown"): "real PX4 answers PARAM_SET of an unknown name with PARAM_ERROR; skybid stays "
+                                  "silent",
+    ("px4", "param_set_int"): _PX4_TABLE + " (COM_ARM_MAG_ANG is missing)",
+    ("px4", "param_set_int_as_int32"): _PX4_TABLE + " (COM_ARM_MAG_ANG is missing)",
+    ("px4", "param_set_int_as_real32"): "real PX4 rejects a REAL32 write to an INT32 parameter with PARAM_ERROR "
+                                        "TYPE_MISMATCH (7); skybid does not serve COM_ARM_MAG_ANG",
+    ("px4", "param_set_nan"): "real PX4 stores a NaN float; skybid rejects it and echoes the old value",
+    ("px4", "param_list"): _PX4_TABLE,
+    ("px4", "mission_upload_unknown_command"): "real PX4 rejects an item with an unknown command (MISSION_ACK "
+                                               "UNSUPPORTED); skybid accepts it",
+    ("px4", "home_position"): "real PX4 sends HOME_POSITION before the COMMAND_ACK; skybid after",
+    ("px4", "get_home_position"): "real PX4 sends HOME_POSITION before the COMMAND_ACK; skybid after",
+    ("ardupilot", "heartbeat_at_boot"): "real ArduCopter's first heartbeats say system_status BOOT (1); skybid "
+                                        "STANDBY (3) from boot",
+    ("ardupilot", "autopilot_version"): _AP_CAPS,
+    ("ardupilot", "request_autopilot_capabilities"): _AP_CAPS,
+    ("ardupilot", "target_component_0"): _AP_CAPS,
+    ("ardupilot", "protocol_version"): "real ArduCopter answers REQUEST_MESSAGE(PROTOCOL_VERSION) FAILED; skybid "
+                                       "UNSUPPORTED",
+    ("ardupilot", "available_modes"): "real ArduCopter answers REQUEST_MESSAGE(AVAILABLE_MODES) ACCEPTED with 24 "
+                                      "modes; skybid UNSUPPORTED",
+    ("ardupilot", "request_unknown_message"): "real ArduCopter answers REQUEST_MESSAGE of an unknown id FAILED; "
+                                              "skybid UNSUPPORTED",
+    ("ardupilot", "param_read_known"): "WPNAV_SPEED: real 1000 cm/s as booted with copter.parm; skybid 500",
+    ("ardupilot", "param_read_index_0"): _AP_TABLE + " (real index 0 is FORMAT_VERSION)",
+    ("ardupilot", "param_set_float"): "WPNAV_SPEED before the write: real 1000, skybid 500",
+    ("ardupilot", "param_set_out_of_range"): "WPNAV_SPEED before the write: real 1000, skybid 500 (both store "
+                                             "the out-of-range value)",
+    ("ardupilot", "param_set_nan"): "real ArduCopter ignores a NaN write without an answer; skybid echoes the "
+                                    "old value",
+    ("ardupilot", "param_set_read_only"): _AP_TABLE + " (STAT_BOOTCNT is missing; the real one accepts the write "
+                                                      "despite its @ReadOnly documentation)",
+    ("ardupilot", "param_list"): _AP_TABLE,
+    ("ardupilot", "mission_count_initial"): "real ArduCopter reports an empty mission as count 1: home at seq 0; "
+                                            "skybid count 0",
+    ("ardupilot", "mission_upload_good"): "real ArduCopter requests items with legacy MISSION_REQUEST even when "
+                                          "they come as MISSION_ITEM_INT; skybid MISSION_REQUEST_INT",
+    ("ardupilot", "mission_download_good"): _AP_FRAME,
+    ("ardupilot", "mission_upload_unknown_command"): "real ArduCopter rejects an item with an unknown command "
+                                                     "(MISSION_ACK UNSUPPORTED); skybid accepts it",
+    ("ardupilot", "mission_upload_bad_latitude"): "real ArduCopter rejects latitude 123 (MISSION_ACK "
+                                                  "INVALID_PARAM5_X); skybid accepts it",
+    ("ardupilot", "mission_download_after_rejects"): _AP_FRAME + " (and skybid kept the bad-latitude mission)",
+    ("ardupilot", "get_home_position"): "real ArduCopter sends HOME_POSITION before the COMMAND_ACK of "
+                                        "GET_HOME_POSITION; skybid after",
+}
+
+
+def _fixture(flavor: str) -> dict[str, Any]:
+    doc: dict[str, Any] = json.loads((FIXTURES / FIXTURE_FILES[flavor]).read_text())
+    return doc
+
+
+def _cases() -> Iterator[Any]:
+    for flavor in FIXTURE_FILES:
+        for s in _fixture(flavor)["steps"]:
+            sid = s["step"]["id"]
+            reason = KNOWN_DIFFERENCES.get((flavor, sid))
+            marks = [pytest.mark.xfail(reason=reason, strict=True)] if reason else []
+            yield pytest.param(flavor, sid, marks=marks, id=f"{flavor}-{sid}")
+
+
+def _canonical(steps: list[Any]) -> str:
+    return json.dumps(steps, sort_keys=True)  # NaN arguments compare equal as text
+
+
+# The speed-ups the fixtures were recorded at (answers stay immediate; rates are measured in vehicle time).
+SPEED = {"px4": "1", "ardupilot": "5"}
+
+
+async def _run_on_skybid(flavor: str) -> list[dict[str, Any]]:
+    async with launch_world(1, flavor, SPEED[flavor]) as world:
+        ep = world.vehicles[0]
+
+        def go() -> list[dict[str, Any]]:
+            client = MavClient(ep.pymavlink_url, target_system=ep.sysid)
+            try:
+                return run_scenario(client, flavor)
+            finally:
+                client.close()
+
+        return await asyncio.to_thread(go)
+
+
+@pytest.fixture(scope="module")
+def skybid_outcomes() -> Callable[[str], dict[str, dict[str, Any]]]:
+    """The scenario's outcome per step on skybid's flavour (one ``skybid sim`` run per flavour per module)."""
+    cache: dict[str, dict[str, dict[str, Any]]] = {}
+
+    def get(flavor: str) -> dict[str, dict[str, Any]]:
+        if flavor not in cache:
+            cache[flavor] = {r["step"]["id"]: r for r in asyncio.run(_run_on_skybid(flavor))}
+        return cache[flavor]
+
+    return get
+
+
+@pytest.mark.parametrize("flavor", list(FIXTURE_FILES))
+def test_fixture_is_of_this_scenario(flavor: str) -> None:
+    """A changed scenario needs new fixtures (python -m tests.fidelity.record_protocol)."""
+    recorded = [s["step"] for s in _fixture(flavor)["steps"]]
+    assert _canonical(recorded) == _canonical([s.as_json() for s in scenario(flavor)])
+
+
+@pytest.mark.parametrize(("flavor", "step_id"), list(_cases()))
+def test_step_alike(flavor: str, step_id: str, skybid_outcomes: Callable[[str], dict[str, dict[str, Any]]]) -> None:
+    real = next(s for s in _fixture(flavor)["steps"] if s["step"]["id"] == step_id)
+    sim = skybid_outcomes(flavor)[step_id]
+    differ = {k: {"real": real["observed"].get(k), "skybid": sim["observed"].get(k)}
+              for k in sorted(set(real["observed"]) | set(sim["observed"]))
+              if real["observed"].get(k) != sim["observed"].get(k)}
+    assert not differ, f"{flavor} {step_id}: {differ} (real info {real['info']}, skybid info {sim['info']})"
+
+
+# -- opt-in autopilot tier: the fixture still describes the real autopilot ----------------------------------------
+
+@pytest.mark.autopilot
+@pytest.mark.slow
+@pytest.mark.parametrize(("flavor", "env"), [("ardupilot", "SKYBID_ARDUCOPTER"), ("px4", "SKYBID_PX4")])
+def test_real_autopilot_still_matches_fixture(flavor: str, env: str, tmp_path: Path) -> None:
+    if not os.environ.get(env):
+        pytest.skip(f"{env} is not set (path of the real {flavor} SITL binary)")
+    if os.geteuid() != 0:
+        pytest.skip("the recorder needs root (private namespaces for the autopilot's fixed ports)")
+    from tests.fidelity import record_protocol
+
+    which = "arducopter" if flavor == "ardupilot" else "px4"
+    assert record_protocol.main(["--autopilot", which, "--workdir", str(tmp_path), "--out", str(tmp_path)]) == 0
+    live = json.loads((tmp_path / FIXTURE_FILES[flavor]).read_text())["steps"]
+    recorded = _fixture(flavor)["steps"]
+    differ = [(a["step"]["id"], a["observed"], b["observed"]) for a, b in zip(recorded, live, strict=True)
+              if a["observed"] != b["observed"]]
+    assert not differ, f"the real {flavor} now answers differently: {differ}"
