@@ -5,9 +5,14 @@ with the prefix prepended (recursively). Facts only; the real values come from t
 
 from __future__ import annotations
 
+import posixpath
 import re
+import subprocess
+from collections.abc import Callable
 from pathlib import Path
 from typing import Any
+
+Reader = Callable[[str], str | None]  # repository-relative posix path -> file text, None if absent
 
 VEHICLE = "Copter"
 _TAG = re.compile(r"^\s*//\s*@(\w+)(\{([^}]*)\})?:\s?(.*)$")
@@ -41,14 +46,14 @@ def _parse_values(text: str) -> list[int] | None:
     return sorted(set(out)) or None
 
 
-def _parse_file(path: Path, prefix: str, out: dict[str, dict[str, Any]], seen: set[tuple[Path, str]]) -> None:
-    key = (path.resolve(), prefix)
-    if key in seen or not path.exists():
+def _parse_file(read: Reader, path: str, prefix: str, out: dict[str, dict[str, Any]],
+                stack: tuple[str, ...]) -> None:
+    text = None if path in stack else read(path)  # a file that includes itself is read once per chain
+    if text is None:
         return
-    seen.add(key)
     current: dict[str, Any] | None = None
     group: str | None = None
-    for line in path.read_text(errors="replace").splitlines():
+    for line in text.splitlines():
         m = _TAG.match(line)
         if m is None:
             if not line.strip().startswith("//"):
@@ -65,7 +70,8 @@ def _parse_file(path: Path, prefix: str, out: dict[str, dict[str, Any]], seen: s
             group = prefix + value if _applies(vehicles) else None
         elif tag == "Path" and group is not None:
             for rel in value.split(","):
-                _parse_file((path.parent / rel.strip()), group, out, seen)
+                child = posixpath.normpath(posixpath.join(posixpath.dirname(path), rel.strip()))
+                _parse_file(read, child, group, out, (*stack, path))
             group = None
         elif current is not None and _applies(vehicles):
             if tag == "Range" and (r := _parse_range(value)) is not None:
@@ -82,9 +88,25 @@ def _parse_file(path: Path, prefix: str, out: dict[str, dict[str, Any]], seen: s
                 current["desc"] = value
 
 
-def ardupilot_param_docs(src: Path) -> dict[str, dict[str, Any]]:
-    """Full parameter name → documented facts, for ArduCopter, from the source tree at ``src``."""
+def param_docs(read: Reader) -> dict[str, dict[str, Any]]:
+    """Full parameter name -> documented facts, for ArduCopter, reading the tree through ``read``."""
     out: dict[str, dict[str, Any]] = {}
-    seen: set[tuple[Path, str]] = set()
-    _parse_file(src / "ArduCopter" / "Parameters.cpp", "", out, seen)
+    _parse_file(read, "ArduCopter/Parameters.cpp", "", out, ())
     return {k: v for k, v in out.items() if v}
+
+
+def dir_reader(root: Path) -> Reader:
+    def read(path: str) -> str | None:
+        f = root / path
+        return f.read_text(errors="replace") if f.is_file() else None
+
+    return read
+
+
+def git_reader(git_dir: Path, commit: str) -> Reader:
+    """Files of ``commit`` in a (bare) repository, without a checkout."""
+    def read(path: str) -> str | None:
+        r = subprocess.run(["git", "--git-dir", str(git_dir), "show", f"{commit}:{path}"], capture_output=True)
+        return r.stdout.decode(errors="replace") if r.returncode == 0 else None
+
+    return read

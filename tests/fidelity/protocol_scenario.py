@@ -439,8 +439,10 @@ class Runner:
         info_items: list[list[float]] = []
         for seq in range(count):
             self.c.mav.mission_request_int_send(ts, tc, seq, mtype)
-            it, _ = self._wait(lambda m, s=seq: m.get_type() in ("MISSION_ITEM_INT", "MISSION_ACK")
-                               and getattr(m, "seq", s) == s, step.window_s)
+            def is_item(m: Any, s: int = seq) -> bool:
+                return bool(m.get_type() == "MISSION_ACK" or (m.get_type() == "MISSION_ITEM_INT" and m.seq == s))
+
+            it, _ = self._wait(is_item, step.window_s)
             if it is None or it.get_type() == "MISSION_ACK":
                 items.append(["missing"])
                 continue

@@ -7,7 +7,7 @@ units, reboot-required) joined with what a running SIH (sihsim_quadx, fresh root
 PARAM_REQUEST_LIST: the set of names, their index, wire type and value as booted (the airframe changes some
 defaults). ArduCopter: PARAM_REQUEST_LIST from a running SITL (``--model +``, ``--defaults copter.parm``,
 wiped storage): names, wire types, values as booted; ranges/units from the @Param documentation comments in
-the ArduPilot source when a checkout is given (``--ardupilot-src``), else none.
+the ArduPilot source at the SITL's commit (``--ardupilot-src DIR`` or ``--ardupilot-git REPO``), else none.
 
 Runs as root: it re-runs itself in private namespaces (see tests/fidelity/sitl.py).
 """
@@ -26,7 +26,7 @@ from pathlib import Path
 from typing import Any
 
 from tests.fidelity import sitl
-from tests.fidelity.apparams import ardupilot_param_docs
+from tests.fidelity import apparams
 from tests.fidelity.mav import MavClient
 
 REPO = Path(__file__).resolve().parents[2]
@@ -35,6 +35,8 @@ PX4_METADATA = sitl.PX4_BIN.parent.parent / "etc" / "extras" / "parameters.json.
 WIRE_TYPES = {1: "UINT8", 2: "INT8", 3: "UINT16", 4: "INT16", 5: "UINT32", 6: "INT32", 7: "UINT64", 8: "INT64",
               9: "REAL32", 10: "REAL64"}
 PX4_TYPE_TO_WIRE = {"Int32": 6, "Float": 9}
+AP_COMMIT = "90700977c553"  # the commit the ArduCopter SITL was built from (../shared/sitl/README.md)
+DEFAULT_AP_GIT = Path("/work/.mirror/blitzy-public-samples+ardupilot-blitzy/repo")
 
 
 def _param_id(msg: Any) -> str:
@@ -76,7 +78,10 @@ def fetch_param_list(c: MavClient, idle_timeout_s: float = 3.0, rounds: int = 5)
             break
         for index in sorted(set(range(count)) - set(got)):
             c.mav.param_request_read_send(c.target_system, c.target_component, b"", index)
-            msg, _ = c.wait(lambda m, i=index: m.get_type() == "PARAM_VALUE" and m.param_index == i, 1.0)
+            def is_entry(m: Any, i: int = index) -> bool:
+                return bool(m.get_type() == "PARAM_VALUE" and m.param_index == i)
+
+            msg, _ = c.wait(is_entry, 1.0)
             if msg is not None:
                 take(msg)
     if count is None or len(got) != count:
@@ -150,12 +155,12 @@ def record_px4(workdir: Path) -> dict[str, Any]:
             "params": params}
 
 
-def record_arducopter(workdir: Path, ardupilot_src: Path | None) -> dict[str, Any]:
-    docs = ardupilot_param_docs(ardupilot_src) if ardupilot_src is not None else {}
-    with sitl.arducopter(workdir, speedup=5.0) as run:
+def record_arducopter(workdir: Path, read: apparams.Reader | None) -> dict[str, Any]:
+    docs = apparams.param_docs(read) if read is not None else {}
+    with sitl.arducopter(workdir, speedup=1.0) as run:  # at 1x, so SIM_SPEEDUP is served as its default
         c = MavClient(run.url)
         _wait_heartbeat(c, 30)
-        c.drain(3.0)  # 15 s of vehicle time: every subsystem has registered its parameters
+        c.drain(5.0)  # every subsystem has registered its parameters
         version = _version(c)
         served = fetch_param_list(c)
         c.close()
@@ -168,7 +173,7 @@ def record_arducopter(workdir: Path, ardupilot_src: Path | None) -> dict[str, An
     documented = sum(1 for p in params if p["name"] in docs)
     return {"autopilot": "ArduCopter", "version": version, "encoding": "c_cast",
             "source": {"sitl": "arducopter --model + --defaults copter.parm -w, PARAM_REQUEST_LIST",
-                       "docs": "@Param comments of the ArduPilot source (ardupilot-blitzy @ 90700977)"
+                       "docs": f"@Param comments of the ArduPilot source at {AP_COMMIT}"
                        if docs else "none", "documented": documented},
             "params": params}
 
@@ -194,6 +199,8 @@ def main(argv: list[str] | None = None) -> int:
     ap.add_argument("--out", type=Path, default=DATA_DIR)
     ap.add_argument("--ardupilot-src", type=Path, default=None,
                     help="an ArduPilot source tree (for @Param ranges/units)")
+    ap.add_argument("--ardupilot-git", type=Path, default=DEFAULT_AP_GIT,
+                    help=f"or a git repository holding commit {AP_COMMIT} (default: the fetched mirror)")
     args = ap.parse_args(argv)
     if not sitl.in_private_namespace():
         return sitl.reexec_in_private_namespace("tests.fidelity.record_params", sys.argv[1:] if argv is None else argv)
@@ -203,7 +210,9 @@ def main(argv: list[str] | None = None) -> int:
         write_table(doc, args.out / "px4_params.json.gz")
         print(_summary(doc), *doc["source"]["metadata_problems"], sep="\n  ")
     if args.autopilot in ("arducopter", "both"):
-        doc = record_arducopter(args.workdir, args.ardupilot_src)
+        read = (apparams.dir_reader(args.ardupilot_src) if args.ardupilot_src is not None
+                else apparams.git_reader(args.ardupilot_git, AP_COMMIT) if args.ardupilot_git.exists() else None)
+        doc = record_arducopter(args.workdir, read)
         write_table(doc, args.out / "arducopter_params.json.gz")
         print(_summary(doc), f"documented: {doc['source']['documented']}", sep="\n  ")
     return 0
