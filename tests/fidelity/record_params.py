@@ -25,8 +25,7 @@ import time
 from pathlib import Path
 from typing import Any
 
-from tests.fidelity import sitl
-from tests.fidelity import apparams
+from tests.fidelity import apparams, sitl
 from tests.fidelity.mav import MavClient
 
 REPO = Path(__file__).resolve().parents[2]

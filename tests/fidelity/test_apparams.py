@@ -52,4 +52,5 @@ def test_missing_files_and_cycles_are_harmless() -> None:
     loop = {"ArduCopter/Parameters.cpp": "// @Group: A_\n// @Path: Parameters.cpp\n// @Param: X\n// @Units: m\n"}
     docs = param_docs(loop.get)
     assert docs == {"X": {"units": "m"}}  # the self-inclusion is skipped, not followed forever
-    assert param_docs({}.get) == {}
+    empty: dict[str, str] = {}
+    assert param_docs(empty.get) == {}
