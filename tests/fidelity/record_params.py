@@ -201,6 +201,7 @@ def main(argv: list[str] | None = None) -> int:
     ap.add_argument("--ardupilot-git", type=Path, default=DEFAULT_AP_GIT,
                     help=f"or a git repository holding commit {AP_COMMIT} (default: the fetched mirror)")
     args = ap.parse_args(argv)
+    sitl.outside_tmp(args.workdir, args.out)
     if not sitl.in_private_namespace():
         return sitl.reexec_in_private_namespace("tests.fidelity.record_params", sys.argv[1:] if argv is None else argv)
     sitl.setup_private_namespace()

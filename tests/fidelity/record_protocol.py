@@ -49,6 +49,7 @@ def main(argv: list[str] | None = None) -> int:
     ap.add_argument("--workdir", type=Path, default=Path("/var/tmp/skybid-fidelity"))
     ap.add_argument("--out", type=Path, default=FIXTURES)
     args = ap.parse_args(argv)
+    sitl.outside_tmp(args.workdir, args.out)
     if not sitl.in_private_namespace():
         return sitl.reexec_in_private_namespace("tests.fidelity.record_protocol",
                                                 sys.argv[1:] if argv is None else argv)

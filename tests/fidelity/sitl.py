@@ -29,6 +29,14 @@ def in_private_namespace() -> bool:
     return os.environ.get(INSIDE_ENV) == "1"
 
 
+def outside_tmp(*paths: Path) -> None:
+    """The private /tmp hides the real one: directories the recorder writes must live elsewhere."""
+    for p in paths:
+        resolved = p.resolve()
+        if resolved == Path("/tmp") or Path("/tmp") in resolved.parents:
+            raise SystemExit(f"{p} is under /tmp, which the autopilot's private namespace hides; use e.g. /var/tmp")
+
+
 def reexec_in_private_namespace(module: str, argv: Sequence[str]) -> int:
     """Run ``python -m module argv`` again inside new mount/net/pid namespaces; returns its exit code."""
     if os.geteuid() != 0:

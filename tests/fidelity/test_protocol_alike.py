@@ -182,7 +182,7 @@ def test_step_alike(flavor: str, step_id: str, skybid_outcomes: Callable[[str], 
 @pytest.mark.autopilot
 @pytest.mark.slow
 @pytest.mark.parametrize(("flavor", "env"), [("ardupilot", "SKYBID_ARDUCOPTER"), ("px4", "SKYBID_PX4")])
-def test_real_autopilot_still_matches_fixture(flavor: str, env: str, tmp_path: Path) -> None:
+def test_real_autopilot_still_matches_fixture(flavor: str, env: str, var_tmp: Path) -> None:
     if not os.environ.get(env):
         pytest.skip(f"{env} is not set (path of the real {flavor} SITL binary)")
     if os.geteuid() != 0:
@@ -190,8 +190,8 @@ def test_real_autopilot_still_matches_fixture(flavor: str, env: str, tmp_path: P
     from tests.fidelity import record_protocol
 
     which = "arducopter" if flavor == "ardupilot" else "px4"
-    assert record_protocol.main(["--autopilot", which, "--workdir", str(tmp_path), "--out", str(tmp_path)]) == 0
-    live = json.loads((tmp_path / FIXTURE_FILES[flavor]).read_text())["steps"]
+    assert record_protocol.main(["--autopilot", which, "--workdir", str(var_tmp), "--out", str(var_tmp)]) == 0
+    live = json.loads((var_tmp / FIXTURE_FILES[flavor]).read_text())["steps"]
     recorded = _fixture(flavor)["steps"]
     differ = [(a["step"]["id"], a["observed"], b["observed"]) for a, b in zip(recorded, live, strict=True)
               if a["observed"] != b["observed"]]
