@@ -76,6 +76,10 @@ def scenario(autopilot: str) -> list[Step]:
     guided = (1, 4, 0) if ap else (1, 4, 3)  # GUIDED / AUTO.LOITER (Hold): both need a position estimate
     poshold = (1, 5, 0) if ap else (1, 3, 0)  # LOITER / POSCTL
     land = (1, 9, 0) if ap else (1, 4, 6)
+
+    def mode_of(p: tuple[int, int, int]) -> int:  # the HEARTBEAT custom_mode that mode means
+        return p[1] if ap else (p[1] << 16) | (p[2] << 24)
+
     known_param = ("WPNAV_SPEED", 9) if ap else ("MPC_XY_VEL_MAX", 9)
     int_param = ("LAND_SPEED", 4) if ap else ("COM_ARM_MAG_ANG", 6)
     read_only = "STAT_BOOTCNT" if ap else "CAL_ACC0_ID"
@@ -88,11 +92,14 @@ def scenario(autopilot: str) -> list[Step]:
     takeoff_alt = 10.0 if ap else 488.0 + 10.0  # ArduPilot: above home; PX4: AMSL
     steps = [
         Step("heartbeat_at_boot", "heartbeat"),
-        _cmd("arm_not_ready", 400, 1, note="pre-arm checks still failing"),
+        _cmd("arm_not_ready", 400, 1, note="pre-arm checks still failing", expect={"armed": True}),
         _cmd("takeoff_disarmed", 22, *([math.nan] * 4 if not ap else [0.0] * 4), math.nan if not ap else 0.0,
-             math.nan if not ap else 0.0, takeoff_alt, ensure_disarmed=True),
-        _cmd("mode_needs_position_before_position", 176, *guided, ensure_disarmed=True),
-        _cmd("mode_poshold_before_position", 176, *poshold),
+             math.nan if not ap else 0.0, takeoff_alt, ensure_disarmed=True, expect={"armed": True}),
+        _cmd("mode_needs_position_before_position", 176, *guided, ensure_disarmed=True,
+             expect={"custom_mode": mode_of(guided)},
+             note="ArduCopter: before its EKF origin; PX4 SIH has a GPS fix from its first heartbeat, so this "
+                  "is before ready rather than before position"),
+        _cmd("mode_poshold_before_position", 176, *poshold, expect={"custom_mode": mode_of(poshold)}),
         Step("mode_restore", "restore_mode"),
         Step("autopilot_version", "request_message", {"message_id": 148, "reply": "AUTOPILOT_VERSION"}),
         _cmd("request_autopilot_capabilities", 520, 1, reply="AUTOPILOT_VERSION", reply_id=148),
@@ -143,13 +150,13 @@ def scenario(autopilot: str) -> list[Step]:
         Step("wait_ready", "wait_ready", window_s=120.0),
         Step("home_position", "request_message", {"message_id": 242, "reply": "HOME_POSITION"}),
         _cmd("get_home_position", 410, reply="HOME_POSITION", reply_id=242),
-        _cmd("mode_needs_position_after_position", 176, *guided),
-        _cmd("mode_land_disarmed", 176, *land),
+        _cmd("mode_needs_position_after_position", 176, *guided, expect={"custom_mode": mode_of(guided)}),
+        _cmd("mode_land_disarmed", 176, *land, expect={"custom_mode": mode_of(land)}),
         Step("mode_restore_ready", "restore_mode"),
-        _cmd("arm_ready", 400, 1),
-        _cmd("arm_again", 400, 1),
-        _cmd("disarm", 400, 0),
-        _cmd("disarm_again", 400, 0),
+        _cmd("arm_ready", 400, 1, expect={"armed": True}),
+        _cmd("arm_again", 400, 1, expect={"armed": True}),
+        _cmd("disarm", 400, 0, expect={"armed": False}),
+        _cmd("disarm_again", 400, 0, expect={"armed": False}),
         Step("heartbeat_final", "heartbeat"),
     ]
     return steps
@@ -282,7 +289,23 @@ class Runner:
             obs.update(more)
             obs["reply_before_ack"] = bool(early)
         info["latency_s"] = None if dt is None else round(dt, 3)
+        if "expect" in a:
+            obs["state_after"] = self._state_after(a["expect"])
         return obs, info
+
+    def _state_after(self, expect: dict[str, Any]) -> str | dict[str, Any]:
+        """"as expected" once a HEARTBEAT shows the state the command asks for (armed, custom_mode) within
+        3 s; else the state the last HEARTBEAT showed."""
+        last: dict[str, Any] = {}
+
+        def matches(m: Any) -> bool:
+            if m.get_type() != "HEARTBEAT" or m.get_srcComponent() != 1:
+                return False
+            last.update(armed=bool(m.base_mode & 128), custom_mode=int(m.custom_mode))
+            return all(last[k] == v for k, v in expect.items())
+
+        m, _ = self._wait(matches, 3.0)
+        return "as expected" if m is not None else {k: last.get(k) for k in expect}
 
     def request_message(self, step: Step) -> tuple[dict[str, Any], dict[str, Any]]:
         a = step.args
