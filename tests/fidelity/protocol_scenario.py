@@ -134,7 +134,9 @@ def scenario(autopilot: str) -> list[Step]:
         Step("param_set_nan", "param_set", {"name": known_param[0], "value": math.nan, "type": 9,
                                             "restore": True}),
         Step("param_set_read_only", "param_set", {"name": read_only, "value": 7, "type": 6 if not ap else 4,
-                                                  "restore": True}),
+                                                  "restore": True},
+             note="ArduCopter: STAT_BOOTCNT is documented @ReadOnly; PX4 documents no read-only parameter, "
+                  "CAL_ACC0_ID (written by calibration) stands in"),
         Step("param_set_unknown", "param_set", {"name": "NO_SUCH_PARAM", "value": 1.0, "type": 9}, window_s=3.0),
         Step("param_list", "param_list", window_s=20.0),
         Step("mission_count_initial", "mission_download", {"mission_type": 0}),
