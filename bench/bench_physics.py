@@ -1,4 +1,4 @@
-"""Benchmark of the physics kernel `simvehicle.physics.advance`.
+"""Benchmark of the physics kernel `simvehicle.world.physics.advance`.
 
 Prints a table with, for N = 1, 2, 10, 20 vehicles:
 
@@ -37,19 +37,20 @@ STEPS_PER_CALL = 5
 def _make_world(n: int) -> tuple[Any, ...]:
     import numpy as np
 
-    import simvehicle.physics as ph
-    from simvehicle.params import QuadParams, pack_params
+    import simvehicle.world.physics as ph
+    import simvehicle.world.quadrotor as quad
+    from simvehicle.world.params import QuadParams, pack_params
 
     params = [QuadParams() if i % 2 == 0 else QuadParams.paper_battery() for i in range(n)]
-    state = np.array([ph.hover_state(p, (3.0 * i, 0.0, 10.0), 0.1 * i) for i, p in enumerate(params)])
-    filt = np.array([ph.level_filter(0.1 * i) for i in range(n)])
-    cmd = np.array([ph.command_from_acceleration((0.5, -0.3, 0.1), 0.1 * i + 0.2, p) for i, p in enumerate(params)])
+    state = np.array([quad.hover_state(p, (3.0 * i, 0.0, 10.0), 0.1 * i) for i, p in enumerate(params)])
+    filt = np.array([quad.level_filter(0.1 * i) for i in range(n)])
+    cmd = np.array([quad.command_from_acceleration((0.5, -0.3, 0.1), 0.1 * i + 0.2, p) for i, p in enumerate(params)])
     return state, filt, cmd, pack_params(params), np.zeros(n), np.zeros((n, ph.OUT_SIZE))
 
 
 def _time_calls(n: int, n_steps: int, budget_s: float) -> float:
     """Median over batches of the wall time of one advance call [s]."""
-    import simvehicle.physics as ph
+    import simvehicle.world.physics as ph
 
     state, filt, cmd, params, ground, out = _make_world(n)
     ph.advance(state, filt, cmd, params, ground, DT_S, n_steps, out)  # compile / warm up
@@ -77,7 +78,7 @@ def _child_timing(budget_s: float) -> dict[str, Any]:
 
 def _child_compile() -> dict[str, Any]:
     t0 = time.perf_counter()
-    import simvehicle.physics as ph
+    import simvehicle.world.physics as ph
 
     import_s = time.perf_counter() - t0
     state, filt, cmd, params, ground, out = _make_world(1)
@@ -127,7 +128,7 @@ def main(argv: list[str] | None = None) -> int:
         jit = _run_child("timing", cache_env, budget)
     plain = _run_child("timing", {"NUMBA_DISABLE_JIT": "1"}, budget)
 
-    print(f"simvehicle.physics.advance: RK4 dt = {DT_S * 1e3:g} ms, inner loop every step")
+    print(f"simvehicle.world.physics.advance: RK4 dt = {DT_S * 1e3:g} ms, inner loop every step")
     print(
         f"python {sys.version.split()[0]}, numpy {numpy.__version__}, numba {numba.__version__}, {os.cpu_count()} CPUs"
     )
@@ -149,8 +150,8 @@ def main(argv: list[str] | None = None) -> int:
             f"{jit['step_us'][key]:>16.3f} | {plain['step_us'][key]:>16.1f} | {rt:>16.0f}x"
         )
     print()
-    print(f"import simvehicle.physics (numba):      {cached['import_s'] * 1e3:8.1f} ms")
-    print(f"import simvehicle.physics (no JIT):     {plain_import['import_s'] * 1e3:8.1f} ms")
+    print(f"import simvehicle.world.physics (numba):  {cached['import_s'] * 1e3:8.1f} ms")
+    print(f"import simvehicle.world.physics (no JIT): {plain_import['import_s'] * 1e3:8.1f} ms")
     print(f"first advance call, cold compile:       {cold['first_call_s'] * 1e3:8.1f} ms")
     print(f"first advance call, cached on disk:     {cached['first_call_s'] * 1e3:8.1f} ms")
     return 0

@@ -15,12 +15,12 @@ import time
 from pathlib import Path
 
 from simvehicle import faults as sim_faults
-from simvehicle.config import ConfigError, load_world
-from simvehicle.mavserver import VehicleServer
-from simvehicle.params import QuadParams
+from simvehicle.mavlink.server import VehicleServer
 from simvehicle.record import RunRecorder
 from simvehicle.run import SimRunner
-from simvehicle.world import VehicleSpec, World, WorldConfig
+from simvehicle.world.config import ConfigError, load_world
+from simvehicle.world.params import QuadParams
+from simvehicle.world.world import VehicleSpec, World, WorldConfig
 from skybid.flavors import Flavor
 from skybid.frames import GeoOrigin
 from skybid.mavcodec import SigningConfig, signing_timestamp

@@ -13,8 +13,8 @@ import struct
 from pathlib import Path
 from typing import IO, Any
 
-from simvehicle.mavserver import VehicleServer
-from simvehicle.world import Collision, World
+from simvehicle.mavlink.server import VehicleServer
+from simvehicle.world.world import Collision, World
 
 TRACE_COLUMNS = ("t_s", "sysid", "x_m", "y_m", "z_m", "vx_m_s", "vy_m_s", "vz_m_s", "roll_rad", "pitch_rad",
                  "yaw_rad", "soc_frac", "current_a", "armed", "mode", "on_ground", "depleted")

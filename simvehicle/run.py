@@ -31,8 +31,8 @@ from dataclasses import dataclass, field
 from pathlib import Path
 from typing import cast
 
-from simvehicle.mavserver import VehicleServer
-from simvehicle.world import Collision, World
+from simvehicle.mavlink.server import VehicleServer
+from simvehicle.world.world import Collision, World
 
 log = logging.getLogger(__name__)
 

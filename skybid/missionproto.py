@@ -1,6 +1,6 @@
 """Mission storage and the server side of the MAVLink mission protocol, with no I/O.
 
-Shared by the simulated vehicle (`simvehicle.mavserver`) and the ground bridge's fleet system
+Shared by the simulated vehicle (`simvehicle.mavlink.mission`) and the ground bridge's fleet system
 (`bridge.fleet`): both serve uploads and downloads with this state machine; `encode_output` turns its outputs
 into pymavlink messages and `item_from_message` reads MISSION_ITEM / MISSION_ITEM_INT.
 

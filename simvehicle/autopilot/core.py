@@ -10,8 +10,10 @@ MISSION_ITEM_REACHED, mode changes) queues up in ``events``; the server drains i
 
 Modes (common names, see `skybid.flavors`): HOLD/BRAKE hold a point; TAKEOFF climbs then holds (PX4); LAND
 descends and disarms on the ground; RTL climbs, returns, descends and lands; MISSION flies the uploaded items;
-OFFBOARD (PX4 OFFBOARD, ArduPilot GUIDED) follows external setpoints. Flavour differences live here, in
-small ``if self.flavor is ...`` branches, each one named after what the real autopilot does:
+OFFBOARD (PX4 OFFBOARD, ArduPilot GUIDED) follows external setpoints. This module is what both flavours
+share; where they differ it calls a hook of `simvehicle.autopilot.flavor.FlavorRules`, implemented in
+`simvehicle.autopilot.px4` and `simvehicle.autopilot.ardupilot` (`simvehicle.autopilot.factory` picks one),
+each hook named after what the real autopilot does:
 
 * PX4: OFFBOARD needs a fresh setpoint stream (COM_OF_LOSS_T) to enter; losing it falls back per
   COM_OBL_RC_ACT (Hold by default). Takeoff goes through AUTO.TAKEOFF to MIS_TAKEOFF_ALT (param7 is AMSL).
@@ -30,93 +32,30 @@ import math
 from collections import deque
 from dataclasses import dataclass
 
-from simvehicle.guidance import SpeedLimits, Target, horizontal_distance, track
-from simvehicle.mission import MissionItem
-from simvehicle.parameters import ParamTable
-from skybid.flavors import Flavor, FlightMode
+from simvehicle.autopilot.flavor import FlavorRules
+from simvehicle.autopilot.guidance import SpeedLimits, Target, horizontal_distance, track
+from simvehicle.autopilot.interface import (
+    AttitudeTarget,
+    CurrentItemChanged,
+    Event,
+    InnerCommand,
+    ItemReached,
+    LandedState,
+    MavResult,
+    SensedState,
+    Setpoint,
+    Severity,
+    StatusText,
+    Vec3,
+    VehicleOptions,
+)
+from simvehicle.autopilot.parameters import ParamTable
+from skybid.flavors import FlightMode
 from skybid.frames import GeoOrigin, wrap_pi
-from skybid.mavenums import LandedState as LandedState  # re-exported: part of this module's API
-from skybid.mavenums import MavResult as MavResult
-from skybid.mavenums import Severity as Severity
+from skybid.missionproto import MissionItem
 
-Vec3 = tuple[float, float, float]
-G_M_S2 = 9.81
-
-
-@dataclass(frozen=True, slots=True)
-class StatusText:
-    severity: Severity
-    text: str
-
-
-@dataclass(frozen=True, slots=True)
-class ItemReached:
-    seq: int
-
-
-@dataclass(frozen=True, slots=True)
-class CurrentItemChanged:
-    seq: int
-
-
-Event = StatusText | ItemReached | CurrentItemChanged
-
-
-@dataclass(frozen=True, slots=True)
-class Setpoint:
-    """An external setpoint in ENU (converted at the MAVLink edge); None = ignored by the type mask."""
-
-    pos_enu_m: Vec3 | None = None
-    vel_enu_m_s: Vec3 | None = None
-    acc_enu_m_s2: Vec3 | None = None
-    yaw_rad: float | None = None
-    yaw_rate_rad_s: float | None = None
-    type_mask: int = 0
-    time_boot_ms: int = 0
-
-
-@dataclass(frozen=True, slots=True)
-class AttitudeTarget:
-    """SET_ATTITUDE_TARGET in ENU/FLU: ZYX Euler angles and thrust as a fraction of the maximum."""
-
-    roll_rad: float
-    pitch_rad: float
-    yaw_rad: float
-    thrust_frac: float
-    time_boot_ms: int = 0
-
-
-@dataclass(frozen=True, slots=True)
-class SensedState:
-    """What the autopilot's estimator knows (perfect state in the simulator)."""
-
-    pos_enu_m: Vec3
-    vel_enu_m_s: Vec3
-    roll_rad: float
-    pitch_rad: float
-    yaw_rad: float
-    on_ground: bool
-    charge_used_ah: float
-
-
-@dataclass(frozen=True, slots=True)
-class InnerCommand:
-    """For the attitude loop: desired acceleration (or explicit attitude + thrust) and yaw."""
-
-    acc_enu_m_s2: Vec3 = (0.0, 0.0, 0.0)
-    yaw_rad: float = 0.0
-    motors_on: bool = False
-    attitude: AttitudeTarget | None = None
-    idle: bool = False  # armed on the ground: spin at idle, do not lift off
-
-
-@dataclass(frozen=True, slots=True)
-class VehicleOptions:
-    """Behaviour switches of one simulated vehicle that are not autopilot parameters."""
-
-    prearm_delay_s: float = 2.0  # PX4: GPS lock; ArduPilot: the EKF-not-ready period
-    max_thrust_n: float = 27.2
-    mass_kg: float = 0.65
+__all__ = ["AttitudeTarget", "Autopilot", "CurrentItemChanged", "Event", "InnerCommand", "ItemReached",
+           "LandedState", "MavResult", "SensedState", "Setpoint", "Severity", "StatusText", "VehicleOptions"]
 
 
 class _RtlPhase(enum.Enum):
@@ -124,10 +63,6 @@ class _RtlPhase(enum.Enum):
     RETURN = 2
     DESCEND = 3
     LAND = 4
-
-
-_DISARMED_MODES_PX4 = (FlightMode.HOLD, FlightMode.POSCTL, FlightMode.ALTCTL, FlightMode.STABILIZED,
-                       FlightMode.MANUAL, FlightMode.OFFBOARD, FlightMode.MISSION, FlightMode.READY)
 
 
 @dataclass(slots=True)
@@ -146,18 +81,23 @@ class _Mission:
     finished: bool = False
 
 
-class Autopilot:
-    """One vehicle's flight modes, arming, failsafes and guidance."""
+class Autopilot(FlavorRules):
+    """One vehicle's flight modes, arming, failsafes and guidance: the part both flavours share.
 
-    def __init__(self, flavor: Flavor, params: ParamTable, home_enu_m: Vec3, home_yaw_rad: float = 0.0,
+    A flavour (`simvehicle.autopilot.px4.Px4Autopilot`, `simvehicle.autopilot.ardupilot.ArduPilotAutopilot`)
+    fills in the class constants and the hooks of `FlavorRules`; `simvehicle.autopilot.factory.make_autopilot`
+    picks one by `Flavor`. Hooks are called at the points where the flavours differ and nowhere else.
+    """
+
+    def __init__(self, params: ParamTable, home_enu_m: Vec3, home_yaw_rad: float = 0.0,
                  options: VehicleOptions = VehicleOptions(), origin: GeoOrigin = GeoOrigin()) -> None:
-        self.flavor = flavor
+        self.flavor = self.FLAVOR
         self.origin = origin
         self.params = params
         self.options = options
         self.home_enu_m = home_enu_m
         self.home_yaw_rad = home_yaw_rad
-        self.mode = FlightMode.HOLD if flavor is Flavor.PX4 else FlightMode.STABILIZED
+        self.mode = self.INITIAL_MODE
         self.armed = False
         self.landed_state = LandedState.ON_GROUND
         self.events: deque[Event] = deque()
@@ -188,18 +128,13 @@ class Autopilot:
     def prearm_ok(self, now: float) -> bool:
         return now >= self.options.prearm_delay_s
 
-    def position_valid(self, now: float) -> bool:
-        """ArduPilot's EKF has no position (and sends no LOCAL_POSITION_NED) until the pre-arm period ends."""
-        return self.flavor is Flavor.PX4 or self.prearm_ok(now)
-
     def soc_frac(self) -> float:
         used = self._sensed.charge_used_ah if self._sensed else 0.0
         cap = self._param_capacity_ah()
         return max(0.0, 1.0 - used / cap) if cap > 0 else 0.0
 
     def _param_capacity_ah(self) -> float:
-        key = "BAT1_CAPACITY" if self.flavor is Flavor.PX4 else "BATT_CAPACITY"
-        return self.params.get(key) / 1000.0
+        return self.params.get(self.CAPACITY_PARAM) / 1000.0
 
     @property
     def amsl_home_m(self) -> float:
@@ -225,15 +160,8 @@ class Autopilot:
             self._rtl_phase = _RtlPhase.CLIMB
         elif mode is FlightMode.LAND:
             self._hold_point = here
-        elif mode is FlightMode.OFFBOARD and self.flavor is Flavor.ARDUPILOT:
-            # GUIDED starts by holding here; setpoints sent before (outside GUIDED, or in an earlier GUIDED
-            # session) are not acted on, as on ArduPilot.
-            self._hold_point = here
-            self.latest_setpoint = None
-            self.latest_attitude = None
-            self._ap_brake_stopped = False
-            if not self.in_air:
-                self._guided_takeoff_done = False
+        elif mode is FlightMode.OFFBOARD:
+            self._enter_offboard(here)
         elif mode is FlightMode.MISSION:
             self._mission.reached_at_s = None
             self._mission.finished = False
@@ -249,9 +177,9 @@ class Autopilot:
             return MavResult.ACCEPTED
         if not force:
             if not self.prearm_ok(now):
-                self._say(Severity.CRITICAL, "PreArm: Need Position Estimate" if self.flavor is Flavor.ARDUPILOT
-                          else "Arming denied: system not ready")
-                return MavResult.FAILED if self.flavor is Flavor.ARDUPILOT else MavResult.TEMPORARILY_REJECTED
+                text, result = self.PREARM_DENIED
+                self._say(Severity.CRITICAL, text)
+                return result
             if self.soc_frac() <= 0.0:
                 self._say(Severity.CRITICAL, "Arming denied: battery empty")
                 return MavResult.DENIED
@@ -260,13 +188,13 @@ class Autopilot:
             if self.mode in (FlightMode.LAND, FlightMode.RTL, FlightMode.TAKEOFF):
                 self._say(Severity.CRITICAL, f"Arming denied: not in {self.mode.name} mode")
                 return MavResult.DENIED
-            if self.flavor is Flavor.PX4 and self.mode is FlightMode.OFFBOARD and not self._setpoint_fresh(now):
+            if self._arming_blocked_by_mode(now):
                 return MavResult.DENIED
         self.armed = True
         self._armed_at_s = now
         self._has_flown = False
         self._guided_takeoff_done = False
-        self._say(Severity.INFO, "Armed by external command" if self.flavor is Flavor.PX4 else "Arming motors")
+        self._say(Severity.INFO, self.ARMED_TEXT)
         return MavResult.ACCEPTED
 
     def disarm(self, now: float, force: bool = False) -> MavResult:
@@ -281,38 +209,15 @@ class Autopilot:
     def _disarm(self, why: str) -> None:
         self.armed = False
         self._say(Severity.INFO, why)
-        if self.flavor is Flavor.PX4 and self.mode in (FlightMode.LAND, FlightMode.RTL, FlightMode.TAKEOFF):
-            self.mode = FlightMode.HOLD
-            self._hold_point = self._sensed.pos_enu_m if self._sensed else self.home_enu_m
+        self._after_disarm()
 
     def takeoff(self, now: float, alt_param_m: float) -> MavResult:
         """NAV_TAKEOFF. param7 is AMSL on PX4 (NaN -> MIS_TAKEOFF_ALT) and relative to home on ArduPilot."""
         if not self.armed:
             self._say(Severity.CRITICAL, "Takeoff denied: disarmed")
-            return MavResult.FAILED if self.flavor is Flavor.ARDUPILOT else MavResult.DENIED
+            return self.TAKEOFF_DISARMED_RESULT
         here = self._sensed.pos_enu_m if self._sensed else self.home_enu_m
-        if self.flavor is Flavor.PX4:
-            if math.isfinite(alt_param_m) and alt_param_m != 0.0:
-                alt_rel = alt_param_m - self.amsl_home_m
-            else:
-                alt_rel = self.params.get("MIS_TAKEOFF_ALT")
-            self._takeoff_alt_m = self.home_enu_m[2] + max(1.0, alt_rel)
-            self._hold_point = (here[0], here[1], self._takeoff_alt_m)
-            self._set_mode(FlightMode.TAKEOFF, now)
-            self.mode = FlightMode.TAKEOFF
-            return MavResult.ACCEPTED
-        if self.mode is not FlightMode.OFFBOARD:
-            self._say(Severity.CRITICAL, "Takeoff: mode must be GUIDED")
-            return MavResult.FAILED
-        if self.in_air:
-            return MavResult.FAILED
-        alt_rel = alt_param_m if math.isfinite(alt_param_m) and alt_param_m > 0 else max(
-            1.0, self.params.get("PILOT_TKOFF_ALT") / 100.0)
-        self._takeoff_alt_m = self.home_enu_m[2] + alt_rel
-        self._hold_point = (here[0], here[1], self._takeoff_alt_m)
-        self.latest_setpoint = None
-        self._guided_takeoff_done = True
-        return MavResult.ACCEPTED
+        return self._takeoff(now, alt_param_m, here)
 
     @property
     def following_setpoints(self) -> bool:
@@ -320,16 +225,7 @@ class Autopilot:
         ArduPilot in GUIDED idles on the ground and flies its take-off itself until the first setpoint)."""
         if not self.armed or self.mode is not FlightMode.OFFBOARD:
             return False
-        if self.flavor is Flavor.PX4:
-            return True  # PX4 OFFBOARD flies the setpoints from the ground up
-        # ArduCopter GUIDED: on the ground it idles until a take-off command, which then flies itself.
-        return self.in_air and not (self._guided_takeoff_done and self.latest_setpoint is None)
-
-    @property
-    def flying_own_takeoff(self) -> bool:
-        """An ArduPilot GUIDED take-off in progress: the companion must stay quiet (a setpoint cancels it)."""
-        return (self.flavor is Flavor.ARDUPILOT and self.armed and self.mode is FlightMode.OFFBOARD
-                and self._guided_takeoff_done and self.latest_setpoint is None)
+        return self._offboard_follows_setpoints()
 
     def land(self, now: float) -> MavResult:
         if not self.armed and not self.in_air:
@@ -345,12 +241,12 @@ class Autopilot:
     def set_mode(self, now: float, mode: FlightMode) -> MavResult:
         if mode is FlightMode.TAKEOFF:
             return self.takeoff(now, math.nan) if self.armed else MavResult.DENIED
-        if mode is FlightMode.OFFBOARD and self.flavor is Flavor.PX4 and not self._setpoint_fresh(now):
-            self._say(Severity.CRITICAL, "Switching to Offboard is currently not available")
-            return MavResult.TEMPORARILY_REJECTED
+        refused = self._refuse_mode(now, mode)
+        if refused is not None:
+            return refused
         if mode is FlightMode.MISSION and not self._flyable_items():
             self._say(Severity.CRITICAL, "Mission rejected: no mission available")
-            return MavResult.DENIED if self.flavor is Flavor.PX4 else MavResult.FAILED
+            return self.NO_MISSION_RESULT
         if mode is FlightMode.MISSION and self.mode is not FlightMode.MISSION:
             restart = self._first_flown_seq()  # a finished mission starts over (ArduPilot: at item 1)
             self._mission = _Mission(current=self._mission.current if not self._mission.finished else restart)
@@ -361,11 +257,7 @@ class Autopilot:
         """DO_REPOSITION: PX4 flies there in Hold, ArduPilot in GUIDED."""
         if not self.armed or not self.in_air:
             return MavResult.DENIED
-        if self.flavor is Flavor.PX4:
-            self._set_mode(FlightMode.HOLD, now)
-        else:
-            self._set_mode(FlightMode.OFFBOARD, now)
-            self.latest_setpoint = None
+        self._enter_reposition(now)
         self._hold_point = pos_enu_m
         return MavResult.ACCEPTED
 
@@ -394,7 +286,7 @@ class Autopilot:
     def _first_flown_seq(self) -> int:
         # ArduPilot keeps home in item 0 and starts AUTO at item 1; a mission of only item 0 is no mission
         # (MAVSDK's clear_mission() uploads exactly that).
-        return 1 if self.flavor is Flavor.ARDUPILOT else 0
+        return self.FIRST_MISSION_SEQ
 
     def _flyable_items(self) -> bool:
         return len(self.mission_items) > self._first_flown_seq()
@@ -405,12 +297,7 @@ class Autopilot:
         self.latest_setpoint_s = now
         self.latest_attitude = None
         self._ap_brake_stopped = False
-        if (self.flavor is Flavor.ARDUPILOT and self.mode is FlightMode.OFFBOARD and self._guided_takeoff_done
-                and not self.in_air):
-            # ArduCopter: a setpoint in GUIDED leaves the takeoff sub-mode (set_destination); a copter still
-            # on the ground stays at ground idle instead of climbing.
-            self._guided_takeoff_done = False
-            self._say(Severity.WARNING, "Takeoff cancelled by a GUIDED setpoint")
+        self._after_setpoint()
 
     def attitude_target(self, now: float, att: AttitudeTarget) -> None:
         self.latest_attitude = att
@@ -419,9 +306,6 @@ class Autopilot:
     def gcs_heartbeat(self, now: float) -> None:
         self.last_gcs_heartbeat_s = now
         self._dll_done = False
-
-    def _setpoint_fresh(self, now: float) -> bool:
-        return now - self.latest_setpoint_s <= self.params.get("COM_OF_LOSS_T")
 
     # -- the control tick ---------------------------------------------------------------------------
     def update(self, now: float, s: SensedState) -> InnerCommand:
@@ -461,11 +345,6 @@ class Autopilot:
             else:
                 self.landed_state = LandedState.IN_AIR
 
-    def _disarm_delay_s(self) -> float:
-        if self.flavor is Flavor.PX4:
-            return self.params.get("COM_DISARM_LAND" if self._has_flown else "COM_DISARM_PRFLT")
-        return self.params.get("DISARM_DELAY")
-
     def _wants_climb(self, now: float, s: SensedState) -> bool:
         """Does the current mode ask an armed vehicle on the ground to lift off?"""
         if self.mode is FlightMode.TAKEOFF:
@@ -474,14 +353,7 @@ class Autopilot:
             # A mission that has ended (its LAND item done) does not lift off again: the vehicle idles on the
             # ground and auto-disarms, as both autopilots do.
             return not self._mission.finished
-        if self.mode is FlightMode.OFFBOARD:
-            if self.flavor is Flavor.ARDUPILOT:
-                return self._guided_takeoff_done
-            target = self._offboard_target(now, s)
-            return target is not None and self._offboard_climbs(target, s)
-        if self.mode in (FlightMode.HOLD, FlightMode.POSCTL) and self.flavor is Flavor.PX4:
-            return self._hold_point[2] > s.pos_enu_m[2] + 0.3
-        return False
+        return self._wants_climb_in_mode(now, s)
 
     @staticmethod
     def _offboard_climbs(t: Target, s: SensedState) -> bool:
@@ -490,22 +362,6 @@ class Autopilot:
         if t.vel_enu_m_s is not None and t.vel_enu_m_s[2] > 0.05:
             return True
         return t.pos_enu_m is not None and t.pos_enu_m[2] > s.pos_enu_m[2] + 0.1
-
-    def _limits(self) -> SpeedLimits:
-        p = self.params
-        if self.flavor is Flavor.PX4:
-            return SpeedLimits(p.get("MPC_XY_CRUISE"), p.get("MPC_Z_VEL_MAX_UP"), p.get("MPC_Z_VEL_MAX_DN"))
-        return SpeedLimits(p.get("WPNAV_SPEED") / 100, p.get("WPNAV_SPEED_UP") / 100, p.get("WPNAV_SPEED_DN") / 100)
-
-    def _offboard_limits(self) -> SpeedLimits:
-        if self.flavor is Flavor.PX4:
-            p = self.params
-            return SpeedLimits(p.get("MPC_XY_VEL_MAX"), p.get("MPC_Z_VEL_MAX_UP"), p.get("MPC_Z_VEL_MAX_DN"))
-        return self._limits()
-
-    def _land_speed(self) -> float:
-        return (self.params.get("MPC_LAND_SPEED") if self.flavor is Flavor.PX4
-                else self.params.get("LAND_SPEED") / 100.0)
 
     def _guide(self, now: float, s: SensedState) -> InnerCommand:
         limits = self._limits()
@@ -523,7 +379,7 @@ class Autopilot:
                 target = off
                 limits = self._offboard_limits()
             yaw = self.target_yaw_rad
-        elif mode is FlightMode.TAKEOFF:
+        elif mode is FlightMode.TAKEOFF:  # only PX4 has a TAKEOFF mode (ArduPilot takes off in GUIDED)
             up = self.params.get("MPC_TKO_SPEED")
             limits = SpeedLimits(limits.xy_m_s, up, limits.down_m_s)
             target = Target(pos_enu_m=self._hold_point)
@@ -539,11 +395,7 @@ class Autopilot:
             target = self._mission_target(now, s)
         else:  # HOLD, BRAKE, POSCTL, ALTCTL, STABILIZED, MANUAL: hold a point (no RC in the simulator)
             manual = mode in (FlightMode.ALTCTL, FlightMode.STABILIZED, FlightMode.MANUAL)
-            if manual and self.flavor is Flavor.ARDUPILOT:
-                # ArduPilot ALT_HOLD/LOITER without RC: throttle at zero -> the vehicle descends.
-                target = Target(vel_enu_m_s=(0.0, 0.0, -2.5))
-            else:
-                target = Target(pos_enu_m=self._hold_point)
+            target = self._manual_target() if manual else Target(pos_enu_m=self._hold_point)
         self.target = target
         acc = track(s.pos_enu_m, s.vel_enu_m_s, target, limits)
         return InnerCommand(acc_enu_m_s2=acc, yaw_rad=yaw, motors_on=True)
@@ -552,23 +404,14 @@ class Autopilot:
         return now - self.latest_setpoint_s <= self._offboard_timeout_s()
 
     def _offboard_timeout_s(self) -> float:
-        return self.params.get("COM_OF_LOSS_T" if self.flavor is Flavor.PX4 else "GUID_TIMEOUT")
+        return self.params.get(self.OFFBOARD_TIMEOUT_PARAM)
 
     def _offboard_target(self, now: float, s: SensedState) -> Target | None:
         """The target a fresh external setpoint asks for, or None."""
         sp = self.latest_setpoint
         if sp is None:
             return None
-        if self.flavor is Flavor.ARDUPILOT:
-            if not self._guided_takeoff_done and not self.in_air:
-                return None
-            # Position targets persist; velocity/acceleration targets expire after GUID_TIMEOUT (brake).
-            if sp.pos_enu_m is None and now - self.latest_setpoint_s > self.params.get("GUID_TIMEOUT"):
-                if not self._ap_brake_stopped:
-                    self._ap_brake_stopped = True
-                    self._hold_point = self._braking_point(s.pos_enu_m, s.vel_enu_m_s)
-                return None
-        elif now - self.latest_setpoint_s > self.params.get("COM_OF_LOSS_T"):
+        if not self._setpoint_usable(now, s, sp):
             return None
         if sp.yaw_rad is not None:
             self.target_yaw_rad = sp.yaw_rad
@@ -588,11 +431,6 @@ class Autopilot:
     def _land_target(self, s: SensedState) -> Target:
         p = self._hold_point
         return Target(pos_enu_m=(p[0], p[1], s.pos_enu_m[2]), vel_enu_m_s=(0.0, 0.0, -self._land_speed()))
-
-    def _rtl_alt_m(self) -> float:
-        if self.flavor is Flavor.PX4:
-            return self.home_enu_m[2] + self.params.get("RTL_RETURN_ALT")
-        return self.home_enu_m[2] + self.params.get("RTL_ALT") / 100.0
 
     def _rtl_target(self, now: float, s: SensedState) -> Target:
         home = self.home_enu_m
@@ -615,7 +453,7 @@ class Autopilot:
                 self._rtl_phase = _RtlPhase.DESCEND
             return Target(pos_enu_m=target)
         if self._rtl_phase is _RtlPhase.DESCEND:
-            final = home[2] + (self.params.get("RTL_DESCEND_ALT") if self.flavor is Flavor.PX4 else 2.0)
+            final = home[2] + self._rtl_final_above_home_m()
             if s.pos_enu_m[2] <= final + 0.3:
                 self._rtl_phase = _RtlPhase.LAND
             return Target(pos_enu_m=(home[0], home[1], min(final, s.pos_enu_m[2])))
@@ -646,8 +484,7 @@ class Autopilot:
         if m.current >= len(items):
             if not m.finished:
                 m.finished = True
-                done = "Mission finished, loitering" if self.flavor is Flavor.PX4 else "Mission complete"
-                self._say(Severity.INFO, done)
+                self._say(Severity.INFO, self.MISSION_DONE_TEXT)
                 self._hold_point = s.pos_enu_m
             return Target(pos_enu_m=self._hold_point)
         item = items[m.current]
@@ -677,8 +514,7 @@ class Autopilot:
             return self._land_target(s)
         # NAV_WAYPOINT: fly to it, wait param1 seconds inside the acceptance radius.
         dest = self._item_position(item, s)
-        radius = item.param2 if item.param2 > 0 else (
-            self.params.get("NAV_ACC_RAD") if self.flavor is Flavor.PX4 else self.params.get("WPNAV_RADIUS") / 100)
+        radius = item.param2 if item.param2 > 0 else self._acceptance_radius_m()
         if math.dist(s.pos_enu_m, dest) <= radius:
             if m.reached_at_s is None:
                 m.reached_at_s = now
@@ -706,81 +542,17 @@ class Autopilot:
         self._datalink_loss(now)
         self._battery(now)
 
-    def _offboard_loss(self, now: float) -> None:
-        if self.flavor is not Flavor.PX4 or self.mode is not FlightMode.OFFBOARD:
-            return
-        if now - self.latest_setpoint_s <= self.params.get("COM_OF_LOSS_T"):
-            return
-        self._say(Severity.WARNING, "Failsafe: offboard control lost")
-        action = int(self.params.get("COM_OBL_RC_ACT"))
-        if not self.armed or not self.in_air:
-            self._set_mode(FlightMode.HOLD, now)
-        elif action == 3:
-            self._set_mode(FlightMode.RTL, now)
-        elif action == 4:
-            self._set_mode(FlightMode.LAND, now)
-        else:
-            self._set_mode(FlightMode.HOLD, now)
-
     def _datalink_loss(self, now: float) -> None:
         if self.last_gcs_heartbeat_s is None or self._dll_done or not self.armed or not self.in_air:
             return
-        if self.flavor is Flavor.PX4:
-            action, timeout = int(self.params.get("NAV_DLL_ACT")), self.params.get("COM_DL_LOSS_T")
-            mode = {1: FlightMode.HOLD, 2: FlightMode.RTL, 3: FlightMode.LAND}.get(action)
-        else:
-            action, timeout = int(self.params.get("FS_GCS_ENABLE")), self.params.get("FS_GCS_TIMEOUT")
-            # 3 SmartRTL-or-RTL, 4 SmartRTL-or-Land, 6 DO_LAND_START-or-RTL: no SmartRTL or landing
-            # sequence is simulated, so these take their fallbacks.
-            mode = {1: FlightMode.RTL, 2: FlightMode.RTL, 3: FlightMode.RTL, 4: FlightMode.LAND,
-                    5: FlightMode.LAND, 6: FlightMode.RTL}.get(action)
-            if action == 2 and self.mode is FlightMode.MISSION:
-                mode = None
+        timeout, mode = self._datalink_loss_action()
         if now - self.last_gcs_heartbeat_s < timeout:
             return
         self._dll_done = True
         if mode is None:
             return
-        self._say(Severity.CRITICAL, "Failsafe: GCS connection lost" if self.flavor is Flavor.PX4
-                  else "GCS Failsafe")
+        self._say(Severity.CRITICAL, self.GCS_LOST_TEXT)
         self._set_mode(mode, now)
-
-    def _battery(self, now: float) -> None:
-        soc = self.soc_frac()
-        b = self._batt
-        p = self.params
-        if self.flavor is Flavor.PX4:
-            low, crit, emerg = p.get("BAT_LOW_THR"), p.get("BAT_CRIT_THR"), p.get("BAT_EMERGEN_THR")
-            action = int(p.get("COM_LOW_BAT_ACT"))
-            if soc <= low and not b.low_done:
-                b.low_done = True
-                self._say(Severity.WARNING, f"Low battery level! ({soc * 100:.0f}% remaining)")
-            if soc <= crit and not b.crit_done:
-                b.crit_done = True
-                self._say(Severity.CRITICAL, "Critical battery level!")
-                if self.in_air and action == 2:
-                    self._set_mode(FlightMode.LAND, now)
-                elif self.in_air and action == 3:
-                    self._set_mode(FlightMode.RTL, now)
-            if soc <= emerg and not b.emerg_done:
-                b.emerg_done = True
-                self._say(Severity.EMERGENCY, "Emergency battery level! Landing")
-                if self.in_air and action >= 2:
-                    self._set_mode(FlightMode.LAND, now)
-            return
-        remaining_mah = soc * p.get("BATT_CAPACITY")
-        for threshold, act_name, attr in (("BATT_LOW_MAH", "BATT_FS_LOW_ACT", "low_done"),
-                                          ("BATT_CRT_MAH", "BATT_FS_CRT_ACT", "crit_done")):
-            if remaining_mah <= p.get(threshold) and not getattr(b, attr):
-                setattr(b, attr, True)
-                self._say(Severity.CRITICAL, f"Battery 1 is {'low' if attr == 'low_done' else 'critical'} "
-                          f"{remaining_mah:.0f}mAh")
-                act = int(p.get(act_name))
-                # BATT_FS_*_ACT: 1 Land, 2 RTL, 3 SmartRTL-or-RTL, 4 SmartRTL-or-Land, 6 DO_LAND_START-or-RTL.
-                mode = {1: FlightMode.LAND, 2: FlightMode.RTL, 3: FlightMode.RTL, 4: FlightMode.LAND,
-                        6: FlightMode.RTL}.get(act)
-                if self.in_air and mode is not None:
-                    self._set_mode(mode, now)
 
     def reset_battery(self) -> None:
         """After a recharge or battery swap: the failsafe levels re-arm."""

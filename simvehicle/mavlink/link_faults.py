@@ -1,9 +1,10 @@
 """Injected faults on a simulated vehicle's MAVLink link, with no I/O: seeded, on vehicle time, lockstep-safe.
 
 The vehicle's server asks `LinkFaultInjector` about every frame it sends and every message it receives
-(`simvehicle.mavserver.VehicleServer.link_fault`). Decisions are a hash of the seed, the vehicle, the
-direction and the frame's vehicle time (never a shared random stream, whose draws would depend on how
-messages interleave), so a lockstep run replays the same losses at the same ticks.
+(`simvehicle.mavlink.server.VehicleServer.link_fault`; `simvehicle.faults.install` puts it there). Decisions
+are a hash of the seed, the vehicle, the direction and the frame's vehicle time (never a shared random
+stream, whose draws would depend on how messages interleave), so a lockstep run replays the same losses at
+the same ticks.
 
 Lockstep stays exact: a position sample the vehicle drops is never waited for (it is not "published"), and
 a setpoint answer lost on the way in still counts as answered for the clock (the drone did answer; the radio
@@ -14,19 +15,10 @@ for the answer to the sample that actually left.
 
 from __future__ import annotations
 
-import logging
 from collections import deque
-from collections.abc import Callable, Sequence
 from dataclasses import dataclass
-from typing import TYPE_CHECKING, Any, Protocol
 
-from skybid.scenario import FailureKind, Faults, LinkFaults
-
-if TYPE_CHECKING:
-    from simvehicle.mavserver import VehicleServer
-    from simvehicle.world import Collision, World
-
-log = logging.getLogger(__name__)
+from skybid.scenario import LinkFaults
 
 _MASK64 = (1 << 64) - 1
 OUT, IN = 0, 1
@@ -137,53 +129,3 @@ class LinkFaultInjector:
         if lost:
             self.stats.dropped_in += 1
         return lost
-
-
-class _Recorder(Protocol):
-    def event(self, name: str, /, **fields: Any) -> None: ...
-
-
-TickHook = Callable[[list["Collision"]], None]
-
-
-def install(faults: Faults, world: World, servers: Sequence[VehicleServer], recorder: _Recorder | None,
-            chained: TickHook | None) -> TickHook:
-    """Apply a scenario's faults to a world: link faults on the servers, and a tick hook (returned; it calls
-    ``chained`` after its own work) that stops the motors of ``motors_off`` failures at their time."""
-    for server in servers:
-        spec = faults.link_of(server.sysid)
-        if spec is not None and spec.active:
-            server.link_fault = LinkFaultInjector(spec, faults.seed)
-    pending = sorted((f.at_s, f.drone_id) for f in faults.failures
-                     if f.kind is FailureKind.MOTORS_OFF and f.drone_id in world.by_sysid)
-
-    def on_tick(collisions: list[Collision]) -> None:
-        while pending and world.t_s >= pending[0][0] - 1e-9:
-            _, sysid = pending.pop(0)
-            world.kill_motors(sysid)
-            # What a failure detector does (PX4 flight termination): the motors stay off and the vehicle
-            # reports itself disarmed, so its companion sees an uncommanded disarm and gives up its tasks.
-            world.by_sysid[sysid].autopilot.disarm(world.t_s, force=True)
-            log.warning("fault: vehicle %d motors off at t=%.2f s", sysid, world.t_s)
-            if recorder is not None:
-                recorder.event("motors_off", sysid=sysid)
-        if chained is not None:
-            chained(collisions)
-
-    return on_tick
-
-
-def link_stats(servers: Sequence[VehicleServer]) -> dict[str, dict[str, int]]:
-    return {str(s.sysid): s.link_fault.stats.as_dict() for s in servers if s.link_fault is not None}
-
-
-def codec_stats(servers: Sequence[VehicleServer]) -> dict[str, dict[str, int]]:
-    """Per vehicle, its codecs' counters summed over channels (frames ok/sent, drops by cause)."""
-    out: dict[str, dict[str, int]] = {}
-    for s in servers:
-        total: dict[str, int] = {}
-        for ch in s.channels.values():
-            for k, v in ch.codec.stats.as_dict().items():
-                total[k] = total.get(k, 0) + v
-        out[str(s.sysid)] = total
-    return out

@@ -9,8 +9,8 @@ from __future__ import annotations
 import math
 from pathlib import Path
 
-from simvehicle.params import QuadParams
-from simvehicle.world import Obstacle, VehicleSpec, WorldConfig
+from simvehicle.world.params import QuadParams
+from simvehicle.world.world import Obstacle, VehicleSpec, WorldConfig
 from skybid.scenario import Scenario, ScenarioError, load_scenario
 
 ConfigError = ScenarioError

@@ -13,7 +13,7 @@ import math
 import numpy as np
 import numpy.typing as npt
 
-from simvehicle.physics import _jit
+from simvehicle.world.physics import _jit
 
 # Row layout of the output: kind, vehicle index, other index (obstacle index, vehicle index, or -1), value.
 KIND_OBSTACLE, KIND_GROUND, KIND_VEHICLE = 0.0, 1.0, 2.0

@@ -1,8 +1,9 @@
 """Physical and inner-loop parameters of the simulated X quadrotor (control.md §1.2-§1.5, §4).
 
 `QuadParams` is the one frozen value type; `QuadParams.to_array` packs it into the float64 row that the numba
-kernel in `simvehicle.physics` reads. The row layout is fixed by the ``P_*`` index constants below, so the
-kernel never depends on field order.
+kernel in `simvehicle.world.physics` reads. The row layout is fixed by the ``P_*`` index constants below, so the
+kernel never depends on field order. The kernel compiles them in as constants and numba's disk cache does not
+notice a change here: after changing the layout, delete ``simvehicle/world/__pycache__``.
 
 Defaults are the paper's vehicle (m = 0.65 kg, l = 0.23 m) with the rotor and current model fitted from the
 paper's Table 2 (control.md §1.3): b = 6.205e-6 N s^2, d = 1.49e-7 N m s^2, I = 0.611 T^1.385 per motor.

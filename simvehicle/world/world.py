@@ -19,10 +19,11 @@ from dataclasses import dataclass, field
 
 import numpy as np
 
-from simvehicle import contacts, physics
-from simvehicle.autopilot import Autopilot, InnerCommand, SensedState, Severity, StatusText, VehicleOptions
-from simvehicle.parameters import ParamTable
-from simvehicle.params import QuadParams, pack_params
+from simvehicle.autopilot.factory import autopilot_class
+from simvehicle.autopilot.interface import InnerCommand, SensedState, Severity, StatusText, VehicleOptions
+from simvehicle.autopilot.parameters import ParamTable
+from simvehicle.world import contacts, physics, quadrotor
+from simvehicle.world.params import QuadParams, pack_params
 from skybid.flavors import Flavor
 from skybid.frames import GeoOrigin
 
@@ -145,20 +146,17 @@ class SimVehicle:
     def __init__(self, index: int, spec: VehicleSpec, origin: GeoOrigin) -> None:
         self.index = index
         self.spec = spec
+        flavor = autopilot_class(spec.flavor)
         # The autopilot is told the battery it flies with (as a user sets BAT1_CAPACITY / BATT_CAPACITY); an
         # explicit parameter override still wins.
-        capacity_param = "BAT1_CAPACITY" if spec.flavor is Flavor.PX4 else "BATT_CAPACITY"
-        mah = spec.battery_capacity_ah * 1000.0
-        params: dict[str, float] = {capacity_param: round(mah)}
-        if spec.flavor is Flavor.ARDUPILOT:  # thresholds in mAh: keep them at PX4's fractions of this battery
-            params |= {"BATT_LOW_MAH": round(0.15 * mah), "BATT_CRT_MAH": round(0.07 * mah)}
+        params = flavor.battery_params(spec.battery_capacity_ah * 1000.0)
         params |= dict(spec.param_overrides)
         self.params = ParamTable(spec.flavor, spec.sysid, params)
         prearm = spec.prearm_delay_s
         if prearm is None:
-            prearm = 2.0 if spec.flavor is Flavor.PX4 else 8.0
-        self.autopilot = Autopilot(spec.flavor, self.params, spec.home_enu_m, spec.yaw_rad,
-                                   VehicleOptions(prearm, spec.quad.max_thrust_n, spec.quad.mass_kg), origin)
+            prearm = flavor.DEFAULT_PREARM_S
+        self.autopilot = flavor(self.params, spec.home_enu_m, spec.yaw_rad,
+                                VehicleOptions(prearm, spec.quad.max_thrust_n, spec.quad.mass_kg), origin)
         self.charge_used_ah = (1.0 - spec.initial_soc_frac) * spec.battery_capacity_ah
         self.depleted = False
         self.telemetry: Telemetry | None = None
@@ -185,8 +183,9 @@ class World:
         self._out = np.zeros((n, physics.OUT_SIZE))
         self._ground = np.array([v.spec.home_enu_m[2] for v in self.vehicles], dtype=np.float64)
         for i, v in enumerate(self.vehicles):
-            self._state[i] = physics.make_state(v.spec.home_enu_m, q_wxyz=physics.quat_from_euler(0, 0, v.spec.yaw_rad))
-            self._filt[i] = physics.level_filter(v.spec.yaw_rad)
+            self._state[i] = quadrotor.make_state(v.spec.home_enu_m,
+                                                  q_wxyz=quadrotor.quat_from_euler(0, 0, v.spec.yaw_rad))
+            self._filt[i] = quadrotor.level_filter(v.spec.yaw_rad)
         self._demand = np.zeros((n, physics.DEMAND_SIZE))
         self._att = np.zeros((n, physics.ATT_SIZE))
         self._out[:, physics.OUT_ON_GROUND] = 1.0  # everyone starts resting on the ground

@@ -20,8 +20,8 @@ import pytest
 from onboard.vehicle.link import ActionError, ConnectError, VehicleLink, open_link, signing_from_key_file
 from onboard.vehicle.link_core import ActionKind, LinkConfig, OperatorTakeover
 from onboard.vehicle.telemetry import LandedState, Sample, Vec3
-from simvehicle.mavserver import VehicleServer
-from simvehicle.world import VehicleSpec, World, WorldConfig
+from simvehicle.mavlink.server import VehicleServer
+from simvehicle.world.world import VehicleSpec, World, WorldConfig
 from skybid.endpoints import EndpointError
 from skybid.flavors import Flavor, FlightMode
 from skybid.frames import GeoOrigin

@@ -27,8 +27,12 @@ FORBIDDEN_PACKAGES: dict[str, frozenset[str]] = {
 EXEMPT = frozenset({"skybid/testing.py"})
 
 CORES = (
-    *(f"simvehicle/{m}.py" for m in ("physics", "params", "parameters", "mission", "autopilot", "guidance", "world",
-                                     "mavserver")),
+    *(f"simvehicle/world/{m}.py" for m in ("physics", "quadrotor", "params", "contacts", "world", "config")),
+    *(f"simvehicle/autopilot/{m}.py" for m in ("interface", "flavor", "core", "px4", "ardupilot", "factory", "guidance",
+                                               "parameters")),
+    *(f"simvehicle/mavlink/{m}.py" for m in ("base", "streams", "commands", "setpoints", "parameters", "mission",
+                                             "server", "link_faults")),
+    "simvehicle/faults.py",
     *(f"onboard/control/{m}.py" for m in ("clbf", "reference", "baselines", "geometry")),
     *(f"onboard/allocation/{m}.py" for m in ("auction", "local_search", "routing", "optimal", "instance", "energy")),
     *(f"onboard/gossip/{m}.py" for m in ("bus", "consensus")),
@@ -126,6 +130,60 @@ def test_dependency_rule(rel: str) -> None:
 def test_cores_do_no_io(rel: str) -> None:
     assert (ROOT / rel).is_file(), f"{rel} is listed as a core but does not exist"
     assert core_violations(rel, _uses_of(rel)) == []
+
+
+ACYCLIC = ("simvehicle",)  # packages whose modules import each other without a cycle (TYPE_CHECKING included)
+
+
+def import_graph(rels: list[str]) -> dict[str, set[str]]:
+    """Module -> the modules (of ``rels``) it imports; an import of a name inside a module counts as the module."""
+    name = {rel: rel.removesuffix(".py").removesuffix("/__init__").replace("/", ".") for rel in rels}
+    known = set(name.values())
+    graph: dict[str, set[str]] = {}
+    for rel in rels:
+        deps = set()
+        for u in _uses_of(rel) if (ROOT / rel).is_file() else ():
+            target = u.what
+            while target and target not in known:
+                target = target.rpartition(".")[0]
+            if target and target != name[rel]:
+                deps.add(target)
+        graph[name[rel]] = deps
+    return graph
+
+
+def find_cycle(graph: dict[str, set[str]]) -> list[str]:
+    """One import cycle of ``graph`` (its modules in order, the first repeated at the end), or []."""
+    state: dict[str, int] = {}  # 1 on the current path, 2 done
+    path: list[str] = []
+
+    def visit(v: str) -> list[str]:
+        state[v] = 1
+        path.append(v)
+        for w in sorted(graph.get(v, ())):
+            if state.get(w) == 1:
+                return [*path[path.index(w):], w]
+            if w not in state and (cycle := visit(w)):
+                return cycle
+        path.pop()
+        state[v] = 2
+        return []
+
+    for v in sorted(graph):
+        if v not in state and (cycle := visit(v)):
+            return cycle
+    return []
+
+
+@pytest.mark.parametrize("pkg", ACYCLIC)
+def test_no_import_cycles(pkg: str) -> None:
+    rels = [m for m in _modules() if m.startswith(f"{pkg}/")]
+    assert find_cycle(import_graph(rels)) == []
+
+
+def test_cycle_finder_finds_a_cycle() -> None:
+    assert find_cycle({"a": {"b"}, "b": {"c"}, "c": {"a"}, "d": {"a"}}) == ["a", "b", "c", "a"]
+    assert find_cycle({"a": {"b"}, "b": set(), "c": {"a", "b"}}) == []
 
 
 # -- the checker itself can fail -----------------------------------------------------------------------

@@ -13,8 +13,9 @@ from dataclasses import dataclass, field
 
 import pytest
 
-from simvehicle.autopilot import (
-    Autopilot,
+from simvehicle.autopilot.core import Autopilot
+from simvehicle.autopilot.factory import make_autopilot
+from simvehicle.autopilot.interface import (
     CurrentItemChanged,
     ItemReached,
     LandedState,
@@ -24,10 +25,10 @@ from simvehicle.autopilot import (
     StatusText,
     VehicleOptions,
 )
-from simvehicle.mission import MissionItem
-from simvehicle.parameters import ParamTable
+from simvehicle.autopilot.parameters import ParamTable
 from skybid.flavors import Flavor, FlightMode
 from skybid.frames import GeoOrigin
+from skybid.missionproto import MissionItem
 
 G = 9.81
 DT = 0.01
@@ -112,7 +113,7 @@ def make(flavor: Flavor, home: Vec3 = (0.0, 0.0, 0.0), prearm_s: float = 1.0, **
 def build(flavor: Flavor, params: dict[str, float], home: Vec3 = (0.0, 0.0, 0.0),
           prearm_s: float = 1.0) -> PointMass:
     table = ParamTable(flavor, sysid=1, overrides=params)
-    ap = Autopilot(flavor, table, home, 0.0, VehicleOptions(prearm_delay_s=prearm_s), ORIGIN)
+    ap = make_autopilot(flavor, table, home, 0.0, VehicleOptions(prearm_delay_s=prearm_s), ORIGIN)
     return PointMass(ap, home)
 
 
@@ -798,7 +799,7 @@ def test_a_second_flight_after_landing(flavor: Flavor) -> None:
 
 
 def test_px4_offboard_attitude_target_sets_thrust_and_times_out() -> None:
-    from simvehicle.autopilot import AttitudeTarget
+    from simvehicle.autopilot.interface import AttitudeTarget
     v = airborne(PX4, 10.0)
     hover = v.ap.options.mass_kg * G / v.ap.options.max_thrust_n
 
@@ -826,3 +827,20 @@ def test_finished_mission_on_the_ground_idles_and_disarms(flavor: Flavor) -> Non
     t = v.run_until(lambda s: not s.ap.armed, 12.0)
     delay = v.ap.params.get("COM_DISARM_LAND" if flavor is PX4 else "DISARM_DELAY")
     assert t - t_down == pytest.approx(delay, abs=0.1)
+
+
+def test_flavour_branches_live_in_the_flavour_modules() -> None:
+    """The shared state machine never asks which flavour it is: every difference is a `FlavorRules` hook."""
+    import ast
+    from pathlib import Path
+
+    import simvehicle.autopilot.core as core
+
+    tree = ast.parse(Path(core.__file__).read_text(encoding="utf-8"))
+    # Flavor.PX4 / Flavor.ARDUPILOT, or reading self.flavor (setting it is fine).
+    branches = [n.lineno for n in ast.walk(tree) if isinstance(n, ast.Attribute)
+                and (n.attr in ("PX4", "ARDUPILOT") or (n.attr == "flavor" and isinstance(n.ctx, ast.Load)))]
+    assert branches == []
+    for flavor in (PX4, AP):
+        ap = make_autopilot(flavor, ParamTable(flavor, sysid=1), (0.0, 0.0, 0.0))
+        assert ap.flavor is flavor and type(ap).FLAVOR is flavor

@@ -8,7 +8,7 @@ import numpy as np
 from hypothesis import given, settings
 from hypothesis import strategies as st
 
-from simvehicle import contacts
+from simvehicle.world import contacts
 
 coord = st.floats(-3.0, 3.0)
 point = st.tuples(coord, coord, coord)

@@ -45,8 +45,8 @@ from onboard.vehicle.telemetry import (
     Setpoint,
     VelocitySetpoint,
 )
-from simvehicle.mavserver import VehicleServer
-from simvehicle.world import VehicleSpec, World, WorldConfig
+from simvehicle.mavlink.server import VehicleServer
+from simvehicle.world.world import VehicleSpec, World, WorldConfig
 from skybid.flavors import Flavor, FlightMode
 from skybid.frames import GeoOrigin
 from skybid.mavcodec import Drop, MavCodec, MAVLinkMessage, SigningConfig, raw_frame

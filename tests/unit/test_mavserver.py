@@ -15,9 +15,9 @@ from hypothesis import HealthCheck, given, settings
 from hypothesis import strategies as st
 from pymavlink.dialects.v20 import ardupilotmega as mavlink
 
-from simvehicle.autopilot import AttitudeTarget, LandedState, Setpoint
-from simvehicle.mavserver import VehicleServer
-from simvehicle.world import VehicleSpec, World, WorldConfig
+from simvehicle.autopilot.interface import AttitudeTarget, LandedState, Setpoint
+from simvehicle.mavlink.server import VehicleServer
+from simvehicle.world.world import VehicleSpec, World, WorldConfig
 from skybid import flavors
 from skybid.flavors import Flavor, FlightMode
 from skybid.mavcodec import Drop, MavCodec, SigningConfig, signing_timestamp

@@ -4,7 +4,7 @@ from __future__ import annotations
 
 import pytest
 
-from simvehicle.mission import (
+from skybid.missionproto import (
     ABORT_S,
     MAX_ITEMS,
     RETRY_S,

@@ -9,7 +9,7 @@ import pytest
 from hypothesis import given
 from hypothesis import strategies as st
 
-from simvehicle.parameters import ParamError, ParamTable, ParamType
+from simvehicle.autopilot.parameters import ParamError, ParamTable, ParamType
 from skybid.flavors import Flavor
 
 

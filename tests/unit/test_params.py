@@ -1,4 +1,4 @@
-"""Unit tests of `simvehicle.params.QuadParams` (control.md §1.3, §2.4)."""
+"""Unit tests of `simvehicle.world.params.QuadParams` (control.md §1.3, §2.4)."""
 
 from __future__ import annotations
 
@@ -9,8 +9,8 @@ import numpy as np
 import pytest
 from numpy.testing import assert_allclose
 
-from simvehicle import params as pm
-from simvehicle.params import PARAMS_SIZE, QuadParams, pack_params
+from simvehicle.world import params as pm
+from simvehicle.world.params import PARAMS_SIZE, QuadParams, pack_params
 
 
 def test_params_derived_values_match_design() -> None:

@@ -16,9 +16,10 @@ from hypothesis import given, settings
 from hypothesis import strategies as st
 from numpy.testing import assert_allclose, assert_array_equal
 
-import simvehicle.physics as ph
-from simvehicle.params import GRAVITY_M_S2 as G
-from simvehicle.params import QuadParams, pack_params
+import simvehicle.world.physics as ph
+import simvehicle.world.quadrotor as quad
+from simvehicle.world.params import GRAVITY_M_S2 as G
+from simvehicle.world.params import QuadParams, pack_params
 
 DT = ph.DEFAULT_DT_S
 NO_GROUND = -1e9
@@ -67,12 +68,12 @@ def single(
     ground_z: float = NO_GROUND,
 ) -> Batch:
     p = QuadParams() if params is None else params
-    f = ph.level_filter(ph.euler_from_quat(state[ph.QUAT])[2]) if filt is None else filt
+    f = quad.level_filter(quad.euler_from_quat(state[ph.QUAT])[2]) if filt is None else filt
     return Batch([state], [f], [cmd], [p], [ground_z])
 
 
 def roll_pitch_yaw(hist: FloatArray) -> FloatArray:
-    return np.array([ph.euler_from_quat(s[ph.QUAT]) for s in hist])
+    return np.array([quad.euler_from_quat(s[ph.QUAT]) for s in hist])
 
 
 # ============================================================================ mixer (§1.2, §7 item 10)
@@ -80,9 +81,9 @@ def roll_pitch_yaw(hist: FloatArray) -> FloatArray:
 
 def test_mixer_round_trip_is_identity() -> None:
     for p in (QuadParams.paper(), QuadParams.paper_battery()):
-        m = ph.mixer_matrix(p)
-        assert_allclose(m @ ph.mixer_inverse(p), np.eye(4), atol=1e-12)
-        assert_allclose(ph.mixer_inverse(p), np.linalg.inv(m), rtol=1e-12)
+        m = quad.mixer_matrix(p)
+        assert_allclose(m @ quad.mixer_inverse(p), np.eye(4), atol=1e-12)
+        assert_allclose(quad.mixer_inverse(p), np.linalg.inv(m), rtol=1e-12)
 
 
 @pytest.mark.parametrize("axis", [0, 1, 2])
@@ -90,14 +91,14 @@ def test_single_torque_command_produces_only_that_torque(axis: int) -> None:
     p = QuadParams()
     tau = np.zeros(3)
     tau[axis] = 0.05
-    sq = ph.mix(p.weight_n, tau, p, saturate=True)
+    sq = quad.mix(p.weight_n, tau, p, saturate=True)
     assert np.all(sq > 0.0)
-    wrench = ph.mixer_matrix(p) @ sq
+    wrench = quad.mixer_matrix(p) @ sq
     assert_allclose(wrench, [p.weight_n, *tau], atol=1e-12)
     # Same through the plant: body accelerations only about that axis.
-    s = ph.hover_state(p, (0.0, 0.0, 5.0))
+    s = quad.hover_state(p, (0.0, 0.0, 5.0))
     s[ph.ROTOR] = np.sqrt(sq)
-    ds = ph.rhs(0.0, s, s[ph.ROTOR], p)
+    ds = quad.rhs(0.0, s, s[ph.ROTOR], p)
     expected = np.zeros(3)
     expected[axis] = tau[axis] / p.inertia_kg_m2[axis]
     assert_allclose(ds[ph.RATE], expected, atol=1e-12)
@@ -112,10 +113,10 @@ def test_single_torque_command_produces_only_that_torque(axis: int) -> None:
 def test_saturated_mixer_keeps_thrust_and_priorities(thrust_frac: float, tau: tuple[float, float, float]) -> None:
     p = QuadParams()
     thrust = thrust_frac * p.max_thrust_n
-    sq = ph.mix(thrust, tau, p, saturate=True)
+    sq = quad.mix(thrust, tau, p, saturate=True)
     o2_max = p.rotor_speed_max_rad_s**2
     assert np.all(sq >= 0.0) and np.all(sq <= o2_max)
-    wrench = ph.mixer_matrix(p) @ sq
+    wrench = quad.mixer_matrix(p) @ sq
     assert_allclose(wrench[0], thrust, rtol=1e-9, atol=1e-9)  # thrust has priority
     # Roll/pitch torque is the requested one scaled by a common k in [0, 1]; yaw likewise.
     k_rp = [w / t for w, t in zip(wrench[1:3], tau[:2], strict=True) if abs(t) > 1e-6]
@@ -124,15 +125,15 @@ def test_saturated_mixer_keeps_thrust_and_priorities(thrust_frac: float, tau: tu
         assert max(k_rp) - min(k_rp) < 1e-6
     if abs(tau[2]) > 1e-6:
         assert -1e-9 <= wrench[3] / tau[2] <= 1.0 + 1e-9
-    exact = ph.mix(thrust, tau, p)
+    exact = quad.mix(thrust, tau, p)
     if np.all(exact >= 0.0) and np.all(exact <= o2_max):
         assert_allclose(sq, exact, rtol=1e-12, atol=1e-9)
 
 
 def test_saturated_yaw_does_not_steal_thrust_or_roll() -> None:
     p = QuadParams()
-    sq = ph.mix(p.weight_n, (0.0, 0.0, 5.0), p, saturate=True)  # ~30x the available yaw torque
-    wrench = ph.mixer_matrix(p) @ sq
+    sq = quad.mix(p.weight_n, (0.0, 0.0, 5.0), p, saturate=True)  # ~30x the available yaw torque
+    wrench = quad.mixer_matrix(p) @ sq
     assert_allclose(wrench[:3], [p.weight_n, 0.0, 0.0], atol=1e-9)
     assert 0.1 < wrench[3] < 0.2  # all the yaw that fits: d T / b = 0.15 N m
 
@@ -140,7 +141,7 @@ def test_saturated_yaw_does_not_steal_thrust_or_roll() -> None:
 def test_mixer_signs_follow_rotor_layout() -> None:
     p = QuadParams()
     h2 = p.hover_rotor_speed_rad_s**2
-    m = ph.mixer_matrix(p)
+    m = quad.mixer_matrix(p)
     left = m @ (h2 * np.array([1.1, 1.0, 1.1, 1.0]))  # rotors 1, 3 on the left
     rear = m @ (h2 * np.array([1.0, 1.0, 1.1, 1.1]))  # rotors 3, 4 at the rear
     cw = m @ (h2 * np.array([1.0, 1.1, 1.1, 1.0]))  # rotors 2, 3 spin CW: reaction torque +z
@@ -153,9 +154,9 @@ def test_hover_rotor_speed_and_rhs_equilibrium() -> None:
     for p in (QuadParams.paper(), QuadParams.paper_battery()):
         omega_h = math.sqrt(p.mass_kg * G / (4 * p.thrust_coeff_n_s2))
         assert_allclose(p.hover_rotor_speed_rad_s, omega_h, rtol=1e-15)
-        s = ph.hover_state(p, (1.0, 2.0, 3.0), yaw_rad=0.7)
-        assert_allclose(ph.rhs(0.0, s, s[ph.ROTOR], p), 0.0, atol=1e-12)
-        assert_allclose(ph.mix(p.weight_n, np.zeros(3), p), omega_h**2, rtol=1e-12)
+        s = quad.hover_state(p, (1.0, 2.0, 3.0), yaw_rad=0.7)
+        assert_allclose(quad.rhs(0.0, s, s[ph.ROTOR], p), 0.0, atol=1e-12)
+        assert_allclose(quad.mix(p.weight_n, np.zeros(3), p), omega_h**2, rtol=1e-12)
 
 
 # ============================================================================ plant and integrator
@@ -165,7 +166,7 @@ def test_hover_rotor_speed_and_rhs_equilibrium() -> None:
 @pytest.mark.parametrize("yaw", [0.0, 2.5])
 def test_hover_holds_position_for_5_s(params: QuadParams, yaw: float) -> None:
     p0 = np.array([3.0, -4.0, 10.0])
-    b = single(ph.hover_state(params, p0, yaw), ph.hover_command(yaw), params)
+    b = single(quad.hover_state(params, p0, yaw), quad.hover_command(yaw), params)
     hist = b.run(5.0)
     assert np.max(np.linalg.norm(hist[:, 0, ph.POS] - p0, axis=1)) < 1e-3
     assert_allclose(roll_pitch_yaw(hist[:, 0])[-1], [0.0, 0.0, yaw], atol=1e-9)
@@ -174,8 +175,8 @@ def test_hover_holds_position_for_5_s(params: QuadParams, yaw: float) -> None:
 
 def test_free_fall_with_motors_off() -> None:
     z0 = 100.0
-    s = ph.make_state((1.0, 2.0, z0), vel_enu_m_s=(0.5, 0.0, 0.0))
-    b = single(s, ph.make_command(0.0, 0.0, 0.0, (0.0, 0.0, 0.0), motors_on=False))
+    s = quad.make_state((1.0, 2.0, z0), vel_enu_m_s=(0.5, 0.0, 0.0))
+    b = single(s, quad.make_command(0.0, 0.0, 0.0, (0.0, 0.0, 0.0), motors_on=False))
     hist = b.run(2.0)
     t = np.arange(1, hist.shape[0] + 1) * 5 * DT
     assert_allclose(hist[:, 0, 2], z0 - 0.5 * G * t**2, rtol=1e-12)
@@ -186,8 +187,8 @@ def test_free_fall_with_motors_off() -> None:
 
 def test_motors_off_spin_rotors_down() -> None:
     p = QuadParams()
-    s = ph.hover_state(p, (0.0, 0.0, 50.0))
-    b = single(s, ph.make_command(0.0, 0.0, 0.0, (0.0, 0.0, G), motors_on=False), p)
+    s = quad.hover_state(p, (0.0, 0.0, 50.0))
+    b = single(s, quad.make_command(0.0, 0.0, 0.0, (0.0, 0.0, G), motors_on=False), p)
     hist = b.run(0.2)
     t = np.arange(1, hist.shape[0] + 1) * 5 * DT
     expected = p.hover_rotor_speed_rad_s * np.exp(-t / p.motor_tau_s)
@@ -201,14 +202,14 @@ def test_motors_off_spin_rotors_down() -> None:
 
 def test_rearming_in_the_air_recovers_hover() -> None:
     p = QuadParams()
-    s = ph.hover_state(p, (0.0, 0.0, 50.0))
+    s = quad.hover_state(p, (0.0, 0.0, 50.0))
     s[ph.RATE] = (0.5, -0.3, 0.2)  # tumbling a little while the motors are off
-    b = single(s, ph.make_command(0.0, 0.0, 0.0, (0.0, 0.0, G), motors_on=False), p)
+    b = single(s, quad.make_command(0.0, 0.0, 0.0, (0.0, 0.0, G), motors_on=False), p)
     b.run(0.3)
-    tilted = ph.euler_from_quat(b.state[0, ph.QUAT])
+    tilted = quad.euler_from_quat(b.state[0, ph.QUAT])
     assert max(abs(tilted[0]), abs(tilted[1])) > 0.05
     assert_allclose(b.filt[0, :3], tilted, atol=2e-3)  # set at the start of the last step
-    b.cmd[0] = ph.hover_command(0.0)
+    b.cmd[0] = quad.hover_command(0.0)
     b.run(3.0)
     assert_allclose(roll_pitch_yaw(b.state)[0], 0.0, atol=1e-3)
     assert_allclose(b.state[0, ph.RATE], 0.0, atol=1e-3)
@@ -216,10 +217,10 @@ def test_rearming_in_the_air_recovers_hover() -> None:
 
 def _rotating_case() -> tuple[QuadParams, FloatArray, FloatArray]:
     p = QuadParams(linear_drag_n_s2_m2=0.05)
-    s = ph.make_state(
+    s = quad.make_state(
         pos_enu_m=(0.0, 0.0, 10.0),
         vel_enu_m_s=(1.0, -0.5, 0.2),
-        q_wxyz=ph.quat_from_euler(0.2, -0.1, 0.5),
+        q_wxyz=quad.quat_from_euler(0.2, -0.1, 0.5),
         rate_body_rad_s=(0.8, -0.6, 1.2),
         rotor_speed_rad_s=[p.hover_rotor_speed_rad_s] * 4,
     )
@@ -230,7 +231,7 @@ def _rotating_case() -> tuple[QuadParams, FloatArray, FloatArray]:
 def _rk4_run(p: QuadParams, s: FloatArray, cmd: FloatArray, t_end: float, dt: float) -> FloatArray:
     x = s.copy()
     for _ in range(round(t_end / dt)):
-        x = ph.rk4_step(x, cmd, p, dt)
+        x = quad.rk4_step(x, cmd, p, dt)
     return x
 
 
@@ -238,13 +239,12 @@ def test_rk4_matches_solve_ivp_with_rotation() -> None:
     scipy_integrate = pytest.importorskip("scipy.integrate")
     p, s, cmd = _rotating_case()
     t_end = 1.0
-    ref = scipy_integrate.solve_ivp(ph.rhs, (0.0, t_end), s, method="DOP853", args=(cmd, p), rtol=1e-12, atol=1e-12).y[
-        :, -1
-    ]
+    ref = scipy_integrate.solve_ivp(quad.rhs, (0.0, t_end), s, method="DOP853", args=(cmd, p), rtol=1e-12,
+                                    atol=1e-12).y[:, -1]
     x = _rk4_run(p, s, cmd, t_end, DT)
     # The case really rotates: roughly a radian about each axis.
     assert np.linalg.norm(x[ph.RATE]) > 1.0
-    assert abs(ph.euler_from_quat(x[ph.QUAT])[2] - 0.5) > 0.5
+    assert abs(quad.euler_from_quat(x[ph.QUAT])[2] - 0.5) > 0.5
     assert_allclose(x, ref, rtol=0.0, atol=1e-8)
 
 
@@ -281,10 +281,10 @@ def test_current_model_reproduces_table_2(throttle: float, current_a: float, thr
     assert abs(p.motor_current_a(thrust_n) - current_a) <= 0.35
     # Through the kernel's current: four rotors at the speed that gives that thrust.
     omega = math.sqrt(thrust_n / p.thrust_coeff_n_s2)
-    assert_allclose(ph.battery_current_a([omega] * 4, p), 4 * p.motor_current_a(thrust_n), rtol=1e-12)
-    s = ph.hover_state(p, (0.0, 0.0, 10.0))
+    assert_allclose(quad.battery_current_a([omega] * 4, p), 4 * p.motor_current_a(thrust_n), rtol=1e-12)
+    s = quad.hover_state(p, (0.0, 0.0, 10.0))
     s[ph.ROTOR] = omega
-    b = single(s, ph.make_command(0.0, 0.0, 0.0, (0.0, 0.0, 0.0), motors_on=False), p)
+    b = single(s, quad.make_command(0.0, 0.0, 0.0, (0.0, 0.0, 0.0), motors_on=False), p)
     b.step(n_steps=0)
     assert_allclose(b.out[0, ph.OUT_CURRENT_A], 4 * p.motor_current_a(thrust_n), rtol=1e-12)
 
@@ -298,7 +298,7 @@ def test_table_2_rotor_fit_is_consistent() -> None:
 
 def test_hover_at_1_kg_draws_8_47_a_and_integrates_charge() -> None:
     p = QuadParams.paper_battery()
-    b = single(ph.hover_state(p, (0.0, 0.0, 10.0)), ph.hover_command(), p)
+    b = single(quad.hover_state(p, (0.0, 0.0, 10.0)), quad.hover_command(), p)
     out = b.step(n_steps=500)  # 1 s
     assert_allclose(out[0, ph.OUT_CURRENT_A], 8.47, atol=0.005)
     assert_allclose(out[0, ph.OUT_CHARGE_AH], out[0, ph.OUT_CURRENT_A] / 3600.0, rtol=1e-9)
@@ -306,7 +306,7 @@ def test_hover_at_1_kg_draws_8_47_a_and_integrates_charge() -> None:
     out2 = b.step(n_steps=500).copy()
     assert_allclose(out2[0, ph.OUT_CHARGE_AH], out[0, ph.OUT_CHARGE_AH], rtol=1e-9)
     b2 = single(
-        ph.hover_state(p, (0.0, 0.0, 10.0)), ph.hover_command(), QuadParams(mass_kg=1.0, avionics_current_a=0.5)
+        quad.hover_state(p, (0.0, 0.0, 10.0)), quad.hover_command(), QuadParams(mass_kg=1.0, avionics_current_a=0.5)
     )
     assert_allclose(b2.step(n_steps=5)[0, ph.OUT_CURRENT_A], 8.47 + 0.5, atol=0.005)
 
@@ -318,8 +318,8 @@ def _step_response(axis: int, target: float, t_s: float = 2.0, yaw0: float = 0.0
     p = QuadParams()
     angles = [0.0, 0.0, yaw0]
     angles[axis] = target
-    cmd = ph.make_command(angles[0], angles[1], angles[2], (0.0, 0.0, G))
-    b = single(ph.hover_state(p, (0.0, 0.0, 50.0), yaw0), cmd, p)
+    cmd = quad.make_command(angles[0], angles[1], angles[2], (0.0, 0.0, G))
+    b = single(quad.hover_state(p, (0.0, 0.0, 50.0), yaw0), cmd, p)
     hist = b.run(t_s, n_steps=1)
     return roll_pitch_yaw(hist[:, 0]), np.arange(1, hist.shape[0] + 1) * DT
 
@@ -361,8 +361,8 @@ def test_specific_force_command_accelerates_in_enu_direction(
     f_enu: tuple[float, float, float], yaw: float, expected_acc: tuple[float, float, float]
 ) -> None:
     p = QuadParams()
-    roll, pitch = ph.attitude_from_specific_force(f_enu, yaw, p.tilt_max_rad)
-    b = single(ph.hover_state(p, (0.0, 0.0, 50.0), yaw), ph.make_command(roll, pitch, yaw, f_enu), p)
+    roll, pitch = quad.attitude_from_specific_force(f_enu, yaw, p.tilt_max_rad)
+    b = single(quad.hover_state(p, (0.0, 0.0, 50.0), yaw), quad.make_command(roll, pitch, yaw, f_enu), p)
     b.run(2.0)
     v1 = b.state[0, ph.VEL].copy()
     b.run(1.0)
@@ -372,7 +372,7 @@ def test_specific_force_command_accelerates_in_enu_direction(
 
 def test_roll_pitch_commands_are_clipped_to_tilt_max() -> None:
     p = QuadParams()
-    b = single(ph.hover_state(p, (0.0, 0.0, 50.0)), ph.make_command(1.2, 0.0, 0.0, (0.0, 0.0, G)), p)
+    b = single(quad.hover_state(p, (0.0, 0.0, 50.0)), quad.make_command(1.2, 0.0, 0.0, (0.0, 0.0, G)), p)
     hist = b.run(2.0)
     roll = roll_pitch_yaw(hist[:, 0])[:, 0]
     assert_allclose(roll[-1], p.tilt_max_rad, atol=1e-3)
@@ -386,12 +386,12 @@ angles = st.floats(-math.pi, math.pi, allow_nan=False)
 @settings(max_examples=200, deadline=None)
 @given(roll=st.floats(-1.4, 1.4), pitch=st.floats(-1.4, 1.4), yaw=angles)
 def test_euler_quat_round_trip(roll: float, pitch: float, yaw: float) -> None:
-    q = ph.quat_from_euler(roll, pitch, yaw)
+    q = quad.quat_from_euler(roll, pitch, yaw)
     assert_allclose(np.linalg.norm(q), 1.0, atol=1e-14)
-    got = np.array(ph.euler_from_quat(q))
+    got = np.array(quad.euler_from_quat(q))
     # yaw = -pi and +pi are the same heading: compare angles on the circle.
     assert_allclose(np.angle(np.exp(1j * (got - (roll, pitch, yaw)))), 0.0, atol=1e-9)
-    assert_allclose(ph.rotation_matrix_from_quat(q), ph.rotation_matrix_from_euler(roll, pitch, yaw), atol=1e-14)
+    assert_allclose(quad.rotation_matrix_from_quat(q), quad.rotation_matrix_from_euler(roll, pitch, yaw), atol=1e-14)
 
 
 @settings(max_examples=300, deadline=None)
@@ -403,8 +403,8 @@ def test_euler_quat_round_trip(roll: float, pitch: float, yaw: float) -> None:
 )
 def test_attitude_from_specific_force_round_trip(tilt: float, heading: float, norm: float, yaw: float) -> None:
     f = norm * np.array([math.sin(tilt) * math.cos(heading), math.sin(tilt) * math.sin(heading), math.cos(tilt)])
-    roll, pitch = ph.attitude_from_specific_force(f, yaw, math.radians(35.0))
-    z_body = ph.rotation_matrix_from_euler(roll, pitch, yaw)[:, 2]
+    roll, pitch = quad.attitude_from_specific_force(f, yaw, math.radians(35.0))
+    z_body = quad.rotation_matrix_from_euler(roll, pitch, yaw)[:, 2]
     assert_allclose(z_body, f / norm, atol=1e-12)
 
 
@@ -415,8 +415,8 @@ def test_attitude_from_specific_force_round_trip(tilt: float, heading: float, no
 )
 def test_attitude_from_specific_force_limits_tilt(f: tuple[float, float, float], yaw: float) -> None:
     tilt_max = math.radians(35.0)
-    roll, pitch = ph.attitude_from_specific_force(f, yaw, tilt_max)
-    z_body = ph.rotation_matrix_from_euler(roll, pitch, yaw)[:, 2]
+    roll, pitch = quad.attitude_from_specific_force(f, yaw, tilt_max)
+    z_body = quad.rotation_matrix_from_euler(roll, pitch, yaw)[:, 2]
     assert math.acos(min(1.0, z_body[2])) <= tilt_max + 1e-9
     fx, fy, _ = f
     if math.hypot(fx, fy) > 1e-6 and math.hypot(z_body[0], z_body[1]) > 1e-6:
@@ -426,11 +426,11 @@ def test_attitude_from_specific_force_limits_tilt(f: tuple[float, float, float],
 
 
 def test_attitude_from_specific_force_examples() -> None:
-    assert ph.attitude_from_specific_force((0.0, 0.0, G), 1.0) == (0.0, 0.0)
-    assert ph.attitude_from_specific_force((0.0, 0.0, 0.0), 0.0) == (0.0, 0.0)
-    roll, pitch = ph.attitude_from_specific_force((1.0, 0.0, G), 0.0)
+    assert quad.attitude_from_specific_force((0.0, 0.0, G), 1.0) == (0.0, 0.0)
+    assert quad.attitude_from_specific_force((0.0, 0.0, 0.0), 0.0) == (0.0, 0.0)
+    roll, pitch = quad.attitude_from_specific_force((1.0, 0.0, G), 0.0)
     assert roll == 0.0 and pitch == pytest.approx(math.atan2(1.0, G))  # +x: nose down, pitch > 0 in FLU
-    roll, pitch = ph.attitude_from_specific_force((0.0, 1.0, G), 0.0)
+    roll, pitch = quad.attitude_from_specific_force((0.0, 1.0, G), 0.0)
     assert roll == pytest.approx(-math.asin(1.0 / math.hypot(1.0, G))) and pitch == 0.0
 
 
@@ -438,7 +438,7 @@ def test_attitude_from_specific_force_examples() -> None:
 @given(a=st.tuples(st.floats(-50, 50), st.floats(-50, 50), st.floats(-50, 50)))
 def test_saturate_acceleration_bounds(a: tuple[float, float, float]) -> None:
     p = QuadParams()
-    out = ph.saturate_acceleration(a, p)
+    out = quad.saturate_acceleration(a, p)
     assert -0.7 * G - 1e-12 <= out[2] <= p.max_accel_up_m_s2 + 1e-12
     horiz = math.hypot(out[0], out[1])
     assert horiz <= (G + out[2]) * math.tan(p.tilt_max_rad) + 1e-9
@@ -456,16 +456,16 @@ def test_saturate_acceleration_radius_of_achievable_ball() -> None:
         assert_allclose(r_a, 5.63, atol=0.005)  # control.md §2.4
         for direction in np.eye(3).tolist() + (-np.eye(3)).tolist():
             a = 0.999 * r_a * np.array(direction)
-            assert_allclose(ph.saturate_acceleration(a, p), a)
+            assert_allclose(quad.saturate_acceleration(a, p), a)
 
 
 def test_command_from_acceleration() -> None:
     p = QuadParams()
-    c = ph.command_from_acceleration((1.0, 0.0, 0.0), 0.3, p)
+    c = quad.command_from_acceleration((1.0, 0.0, 0.0), 0.3, p)
     assert_allclose(c[ph.CMD_FORCE], (1.0, 0.0, G))
     assert c[ph.CMD_YAW] == 0.3 and c[ph.CMD_MOTORS_ON] == 1.0
-    assert (c[ph.CMD_ROLL], c[ph.CMD_PITCH]) == ph.attitude_from_specific_force((1.0, 0.0, G), 0.3)
-    c = ph.command_from_acceleration((0.0, 0.0, -50.0), 0.0, p, motors_on=False)
+    assert (c[ph.CMD_ROLL], c[ph.CMD_PITCH]) == quad.attitude_from_specific_force((1.0, 0.0, G), 0.3)
+    c = quad.command_from_acceleration((0.0, 0.0, -50.0), 0.0, p, motors_on=False)
     assert_allclose(c[ph.CMD_FORCE], (0.0, 0.0, 0.3 * G))
     assert c[ph.CMD_MOTORS_ON] == 0.0
 
@@ -475,8 +475,8 @@ def test_command_from_acceleration() -> None:
 
 @pytest.mark.parametrize("ground_z", [0.0, 12.5])
 def test_vehicle_on_ground_with_motors_off_stays_put(ground_z: float) -> None:
-    s = ph.make_state((1.0, 2.0, ground_z), q_wxyz=ph.quat_from_euler(0.0, 0.0, 1.0))
-    b = single(s, ph.make_command(0.0, 0.0, 0.0, (0.0, 0.0, 0.0), motors_on=False), ground_z=ground_z)
+    s = quad.make_state((1.0, 2.0, ground_z), q_wxyz=quad.quat_from_euler(0.0, 0.0, 1.0))
+    b = single(s, quad.make_command(0.0, 0.0, 0.0, (0.0, 0.0, 0.0), motors_on=False), ground_z=ground_z)
     hist = b.run(2.0)
     assert np.all(hist[:, 0, 2] == ground_z)
     assert np.all(hist[:, 0, ph.VEL] == 0.0)
@@ -487,7 +487,7 @@ def test_vehicle_on_ground_with_motors_off_stays_put(ground_z: float) -> None:
 
 
 def test_drop_from_2_m_records_impact_speed() -> None:
-    b = single(ph.make_state((0.0, 0.0, 2.0)), ph.make_command(0.0, 0.0, 0.0, (0.0, 0.0, 0.0), False), ground_z=0.0)
+    b = single(quad.make_state((0.0, 0.0, 2.0)), quad.make_command(0.0, 0.0, 0.0, (0.0, 0.0, 0.0), False), ground_z=0.0)
     impacts = []
     for _ in range(100):
         impacts.append(b.step()[0, ph.OUT_IMPACT_SPEED_M_S])
@@ -500,16 +500,16 @@ def test_drop_from_2_m_records_impact_speed() -> None:
 
 def test_tilted_landing_levels_to_yaw_and_resets_filter() -> None:
     p = QuadParams()
-    s = ph.make_state(
+    s = quad.make_state(
         (0.0, 0.0, 0.05),
         vel_enu_m_s=(0.3, 0.0, -1.0),
-        q_wxyz=ph.quat_from_euler(0.2, -0.1, 0.8),
+        q_wxyz=quad.quat_from_euler(0.2, -0.1, 0.8),
         rate_body_rad_s=(0.5, 0.5, 0.5),
     )
     filt = np.array([0.2, -0.1, 0.8, 1.0, 1.0, 1.0])
-    b = single(s, ph.make_command(0.0, 0.0, 0.0, (0.0, 0.0, 0.0), False), p, filt=filt, ground_z=0.0)
+    b = single(s, quad.make_command(0.0, 0.0, 0.0, (0.0, 0.0, 0.0), False), p, filt=filt, ground_z=0.0)
     b.step(n_steps=50)
-    roll, pitch, yaw = ph.euler_from_quat(b.state[0, ph.QUAT])
+    roll, pitch, yaw = quad.euler_from_quat(b.state[0, ph.QUAT])
     assert abs(roll) < 1e-12 and abs(pitch) < 1e-12
     assert abs(yaw - 0.8) < 0.05
     assert_allclose(b.filt[0], [0.0, 0.0, yaw, 0.0, 0.0, 0.0], atol=1e-12)
@@ -519,12 +519,12 @@ def test_tilted_landing_levels_to_yaw_and_resets_filter() -> None:
 
 def test_ground_hover_command_sits_then_climb_command_takes_off() -> None:
     p = QuadParams()
-    b = single(ph.make_state((0.0, 0.0, 0.0)), ph.hover_command(0.4), p, ground_z=0.0)
+    b = single(quad.make_state((0.0, 0.0, 0.0)), quad.hover_command(0.4), p, ground_z=0.0)
     b.run(1.0)  # hover thrust: spins up towards Omega_h and sits on its legs
     assert b.state[0, 2] == 0.0 and b.out[0, ph.OUT_ON_GROUND] == 1.0
-    assert_allclose(ph.euler_from_quat(b.state[0, ph.QUAT])[:2], 0.0, atol=1e-12)
+    assert_allclose(quad.euler_from_quat(b.state[0, ph.QUAT])[:2], 0.0, atol=1e-12)
     assert b.out[0, ph.OUT_THRUST_N] > 0.9 * p.weight_n
-    b.cmd[0] = ph.make_command(0.0, 0.0, 0.0, (0.0, 0.0, G + 2.0))
+    b.cmd[0] = quad.make_command(0.0, 0.0, 0.0, (0.0, 0.0, G + 2.0))
     b.run(1.0)
     assert b.out[0, ph.OUT_ON_GROUND] == 0.0
     assert 0.5 < b.state[0, 2] < 1.0  # ~1/2 * 2 m/s^2 * (1 s - spin-up)^2
@@ -533,9 +533,9 @@ def test_ground_hover_command_sits_then_climb_command_takes_off() -> None:
 
 def test_landing_under_thrust_clamps_to_ground() -> None:
     p = QuadParams()
-    s = ph.hover_state(p, (0.0, 0.0, 0.1))
+    s = quad.hover_state(p, (0.0, 0.0, 0.1))
     s[ph.S_VEL + 2] = -1.0
-    b = single(s, ph.make_command(0.0, 0.0, 0.0, (0.0, 0.0, G + 0.5)), p, ground_z=0.0)
+    b = single(s, quad.make_command(0.0, 0.0, 0.0, (0.0, 0.0, G + 0.5)), p, ground_z=0.0)
     b.step(n_steps=100)
     assert b.state[0, 2] >= 0.0
     assert 0.5 < b.out[0, ph.OUT_IMPACT_SPEED_M_S] < 1.01
@@ -547,18 +547,18 @@ def test_landing_under_thrust_clamps_to_ground() -> None:
 def _mixed_batch() -> tuple[list[FloatArray], list[FloatArray], list[FloatArray], list[QuadParams], list[float]]:
     ps = [QuadParams(), QuadParams.paper_battery(), QuadParams(linear_drag_n_s2_m2=0.1), QuadParams()]
     states = [
-        ph.hover_state(ps[0], (0.0, 0.0, 10.0)),
-        ph.hover_state(ps[1], (5.0, 0.0, 3.0), 1.0),
-        ph.hover_state(ps[2], (0.0, 5.0, 20.0), -2.0),
-        ph.make_state((0.0, 0.0, 1.0)),
+        quad.hover_state(ps[0], (0.0, 0.0, 10.0)),
+        quad.hover_state(ps[1], (5.0, 0.0, 3.0), 1.0),
+        quad.hover_state(ps[2], (0.0, 5.0, 20.0), -2.0),
+        quad.make_state((0.0, 0.0, 1.0)),
     ]
     cmds = [
-        ph.command_from_acceleration((1.0, -0.5, 0.2), 0.5, ps[0]),
-        ph.command_from_acceleration((0.0, 0.0, -3.0), 1.0, ps[1]),
-        ph.command_from_acceleration((-3.0, 2.0, 0.0), 2.0, ps[2]),
-        ph.make_command(0.0, 0.0, 0.0, (0.0, 0.0, 0.0), False),
+        quad.command_from_acceleration((1.0, -0.5, 0.2), 0.5, ps[0]),
+        quad.command_from_acceleration((0.0, 0.0, -3.0), 1.0, ps[1]),
+        quad.command_from_acceleration((-3.0, 2.0, 0.0), 2.0, ps[2]),
+        quad.make_command(0.0, 0.0, 0.0, (0.0, 0.0, 0.0), False),
     ]
-    filts = [ph.level_filter(), ph.level_filter(1.0), ph.level_filter(-2.0), ph.level_filter()]
+    filts = [quad.level_filter(), quad.level_filter(1.0), quad.level_filter(-2.0), quad.level_filter()]
     return states, filts, cmds, ps, [-1e9, 0.0, 0.0, 0.0]
 
 
@@ -614,7 +614,7 @@ def test_zero_steps_reports_without_moving() -> None:
 
 def test_import_compiles_nothing(tmp_path: Path) -> None:
     code = (
-        "import simvehicle.physics as ph\n"
+        "import simvehicle.world.physics as ph\n"
         "assert not ph.advance.signatures and not ph._rhs_into.signatures\n"
         "import os, sys\n"
         "assert not [f for _, _, files in os.walk(sys.argv[1]) for f in files]\n"
@@ -628,7 +628,7 @@ def test_kernel_runs_as_plain_python_and_matches_jit(tmp_path: Path) -> None:
     """The same scenario in a child process with NUMBA_DISABLE_JIT=1 matches the jitted kernel."""
     code = (
         "import numpy as np, sys\n"
-        "import simvehicle.physics as ph\n"
+        "import simvehicle.world.physics as ph\n"
         "assert not hasattr(ph.advance, 'signatures')\n"
         "from tests.unit.test_physics import Batch, _mixed_batch, _run_batch\n"
         "b = Batch(*_mixed_batch())\n"

@@ -115,7 +115,7 @@ def test_bad_faults_are_one_clear_error(faults: Any, needle: str) -> None:
 # -- the injectors' pure parts ----------------------------------------------------------------------------
 
 def test_link_injector_is_seeded_and_loses_about_the_fraction() -> None:
-    from simvehicle.faults import LinkFaultInjector
+    from simvehicle.mavlink.link_faults import LinkFaultInjector
 
     spec = LinkFaults(1, loss_frac=0.2)
     a, b = LinkFaultInjector(spec, seed=3), LinkFaultInjector(spec, seed=3)
@@ -135,7 +135,7 @@ def test_link_injector_is_seeded_and_loses_about_the_fraction() -> None:
 
 
 def test_link_injector_outages_and_latency() -> None:
-    from simvehicle.faults import LinkFaultInjector
+    from simvehicle.mavlink.link_faults import LinkFaultInjector
 
     inj = LinkFaultInjector(LinkFaults(1, latency_s=0.02, outages=((1.0, 2.0),)), seed=0)
     assert inj.outbound(None, 32, 0.50, b"a") is None  # delayed, not sent now

@@ -9,8 +9,8 @@ from collections.abc import Callable
 import numpy as np
 import pytest
 
-from simvehicle.autopilot import MavResult, Setpoint, StatusText
-from simvehicle.world import (
+from simvehicle.autopilot.interface import MavResult, Setpoint, StatusText
+from simvehicle.world.world import (
     Collision,
     CollisionKind,
     Obstacle,
@@ -313,8 +313,8 @@ def test_two_identical_runs_are_bit_identical() -> None:
 
 @pytest.mark.parametrize("flavor", [PX4, AP])
 def test_a_mission_that_ends_with_land_stays_landed_and_disarms(flavor: Flavor) -> None:
-    from simvehicle.autopilot import LandedState
-    from simvehicle.mission import MissionItem
+    from simvehicle.autopilot.interface import LandedState
+    from skybid.missionproto import MissionItem
 
     w = world(VehicleSpec(1, flavor, prearm_delay_s=0.0))
     v = w.by_sysid[1]

@@ -1,0 +1,190 @@
+"""ArduPilot's (ArduCopter's) flavour of the autopilot: what it does where PX4 differs.
+
+* A pre-arm "EKF not ready" period after boot: no position (no LOCAL_POSITION_NED) and no arming until it ends.
+* External setpoints act only in GUIDED and only after a take-off; entering GUIDED drops older setpoints and
+  holds; velocity/acceleration targets older than GUID_TIMEOUT make it brake and hold (positions persist).
+* NAV_TAKEOFF needs GUIDED + armed (param7 relative to home, else PILOT_TKOFF_ALT) and flies itself until the
+  first setpoint, which on the ground cancels it; DO_REPOSITION flies in GUIDED.
+* Auto-disarm after DISARM_DELAY on the ground; ALT_HOLD/STABILIZE without RC descend (throttle at zero).
+* Speeds WPNAV_* and LAND_SPEED in cm/s, RTL_ALT in cm, WPNAV_RADIUS in cm; missions start at item 1 (item 0 is
+  home); GCS failsafe FS_GCS_ENABLE after FS_GCS_TIMEOUT; battery BATT_LOW_MAH / BATT_CRT_MAH with
+  BATT_FS_LOW_ACT / BATT_FS_CRT_ACT.
+"""
+
+from __future__ import annotations
+
+import math
+
+from simvehicle.autopilot.core import Autopilot
+from simvehicle.autopilot.guidance import SpeedLimits, Target
+from simvehicle.autopilot.interface import MavResult, SensedState, Setpoint, Severity, Vec3
+from skybid import flavors
+from skybid.flavors import Flavor, FlightMode
+
+
+class ArduPilotAutopilot(Autopilot):
+    FLAVOR = Flavor.ARDUPILOT
+    INITIAL_MODE = FlightMode.STABILIZED
+    CAPACITY_PARAM = "BATT_CAPACITY"
+    OFFBOARD_TIMEOUT_PARAM = "GUID_TIMEOUT"
+    PREARM_DENIED = ("PreArm: Need Position Estimate", MavResult.FAILED)
+    ARMED_TEXT = "Arming motors"
+    TAKEOFF_DISARMED_RESULT = MavResult.FAILED
+    NO_MISSION_RESULT = MavResult.FAILED
+    FIRST_MISSION_SEQ = 1
+    MISSION_DONE_TEXT = "Mission complete"
+    GCS_LOST_TEXT = "GCS Failsafe"
+    DEFAULT_PREARM_S = 8.0
+
+    @classmethod
+    def battery_params(cls, capacity_mah: float) -> dict[str, float]:
+        # Thresholds in mAh: keep them at PX4's fractions of this battery.
+        return {"BATT_CAPACITY": round(capacity_mah), "BATT_LOW_MAH": round(0.15 * capacity_mah),
+                "BATT_CRT_MAH": round(0.07 * capacity_mah)}
+
+    # -- command acceptance --------------------------------------------------------------------------
+    def do_set_mode(self, now: float, custom_mode: int, custom_sub_mode: float) -> MavResult:
+        mode = flavors.decode_mode(Flavor.ARDUPILOT, custom_mode)
+        if mode is None:
+            return MavResult.DENIED
+        if mode is FlightMode.BRAKE and not self.in_air:
+            return MavResult.DENIED
+        return self.set_mode(now, mode)
+
+    def change_speed(self, speed_m_s: float) -> None:
+        self.params.set("WPNAV_SPEED", speed_m_s * 100)
+
+    # -- status and arming ---------------------------------------------------------------------------
+    def position_valid(self, now: float) -> bool:
+        """ArduPilot's EKF has no position (and sends no LOCAL_POSITION_NED) until the pre-arm period ends."""
+        return self.prearm_ok(now)
+
+    def _arming_blocked_by_mode(self, now: float) -> bool:
+        return False
+
+    def _after_disarm(self) -> None:
+        pass  # the mode stays what it was
+
+    def _disarm_delay_s(self) -> float:
+        return self.params.get("DISARM_DELAY")
+
+    # -- modes and take-off --------------------------------------------------------------------------
+    def _refuse_mode(self, now: float, mode: FlightMode) -> MavResult | None:
+        return None
+
+    def _enter_offboard(self, here: Vec3) -> None:
+        # GUIDED starts by holding here; setpoints sent before (outside GUIDED, or in an earlier GUIDED
+        # session) are not acted on, as on ArduPilot.
+        self._hold_point = here
+        self.latest_setpoint = None
+        self.latest_attitude = None
+        self._ap_brake_stopped = False
+        if not self.in_air:
+            self._guided_takeoff_done = False
+
+    def _enter_reposition(self, now: float) -> None:
+        self._set_mode(FlightMode.OFFBOARD, now)
+        self.latest_setpoint = None
+
+    def _takeoff(self, now: float, alt_param_m: float, here: Vec3) -> MavResult:
+        if self.mode is not FlightMode.OFFBOARD:
+            self._say(Severity.CRITICAL, "Takeoff: mode must be GUIDED")
+            return MavResult.FAILED
+        if self.in_air:
+            return MavResult.FAILED
+        alt_rel = alt_param_m if math.isfinite(alt_param_m) and alt_param_m > 0 else max(
+            1.0, self.params.get("PILOT_TKOFF_ALT") / 100.0)
+        self._takeoff_alt_m = self.home_enu_m[2] + alt_rel
+        self._hold_point = (here[0], here[1], self._takeoff_alt_m)
+        self.latest_setpoint = None
+        self._guided_takeoff_done = True
+        return MavResult.ACCEPTED
+
+    @property
+    def flying_own_takeoff(self) -> bool:
+        return (self.armed and self.mode is FlightMode.OFFBOARD
+                and self._guided_takeoff_done and self.latest_setpoint is None)
+
+    # -- external setpoints (GUIDED) -----------------------------------------------------------------
+    def _after_setpoint(self) -> None:
+        if self.mode is FlightMode.OFFBOARD and self._guided_takeoff_done and not self.in_air:
+            # ArduCopter: a setpoint in GUIDED leaves the takeoff sub-mode (set_destination); a copter still
+            # on the ground stays at ground idle instead of climbing.
+            self._guided_takeoff_done = False
+            self._say(Severity.WARNING, "Takeoff cancelled by a GUIDED setpoint")
+
+    def _setpoint_usable(self, now: float, s: SensedState, sp: Setpoint) -> bool:
+        if not self._guided_takeoff_done and not self.in_air:
+            return False
+        # Position targets persist; velocity/acceleration targets expire after GUID_TIMEOUT (brake).
+        if sp.pos_enu_m is None and now - self.latest_setpoint_s > self.params.get("GUID_TIMEOUT"):
+            if not self._ap_brake_stopped:
+                self._ap_brake_stopped = True
+                self._hold_point = self._braking_point(s.pos_enu_m, s.vel_enu_m_s)
+            return False
+        return True
+
+    def _offboard_follows_setpoints(self) -> bool:
+        # ArduCopter GUIDED: on the ground it idles until a take-off command, which then flies itself.
+        return self.in_air and not (self._guided_takeoff_done and self.latest_setpoint is None)
+
+    def _wants_climb_in_mode(self, now: float, s: SensedState) -> bool:
+        if self.mode is FlightMode.OFFBOARD:
+            return self._guided_takeoff_done
+        return False
+
+    # -- guidance ------------------------------------------------------------------------------------
+    def _limits(self) -> SpeedLimits:
+        p = self.params
+        return SpeedLimits(p.get("WPNAV_SPEED") / 100, p.get("WPNAV_SPEED_UP") / 100, p.get("WPNAV_SPEED_DN") / 100)
+
+    def _offboard_limits(self) -> SpeedLimits:
+        return self._limits()
+
+    def _land_speed(self) -> float:
+        return self.params.get("LAND_SPEED") / 100.0
+
+    def _manual_target(self) -> Target:
+        # ArduPilot ALT_HOLD/LOITER without RC: throttle at zero -> the vehicle descends.
+        return Target(vel_enu_m_s=(0.0, 0.0, -2.5))
+
+    def _rtl_alt_m(self) -> float:
+        return self.home_enu_m[2] + self.params.get("RTL_ALT") / 100.0
+
+    def _rtl_final_above_home_m(self) -> float:
+        return 2.0
+
+    def _acceptance_radius_m(self) -> float:
+        return self.params.get("WPNAV_RADIUS") / 100
+
+    # -- failsafes -----------------------------------------------------------------------------------
+    def _offboard_loss(self, now: float) -> None:
+        pass  # GUIDED has no setpoint-loss failsafe: stale targets brake (see _setpoint_usable)
+
+    def _datalink_loss_action(self) -> tuple[float, FlightMode | None]:
+        action, timeout = int(self.params.get("FS_GCS_ENABLE")), self.params.get("FS_GCS_TIMEOUT")
+        # 3 SmartRTL-or-RTL, 4 SmartRTL-or-Land, 6 DO_LAND_START-or-RTL: no SmartRTL or landing
+        # sequence is simulated, so these take their fallbacks.
+        mode = {1: FlightMode.RTL, 2: FlightMode.RTL, 3: FlightMode.RTL, 4: FlightMode.LAND,
+                5: FlightMode.LAND, 6: FlightMode.RTL}.get(action)
+        if action == 2 and self.mode is FlightMode.MISSION:
+            mode = None
+        return timeout, mode
+
+    def _battery(self, now: float) -> None:
+        soc = self.soc_frac()
+        b = self._batt
+        p = self.params
+        remaining_mah = soc * p.get("BATT_CAPACITY")
+        for threshold, act_name, attr in (("BATT_LOW_MAH", "BATT_FS_LOW_ACT", "low_done"),
+                                          ("BATT_CRT_MAH", "BATT_FS_CRT_ACT", "crit_done")):
+            if remaining_mah <= p.get(threshold) and not getattr(b, attr):
+                setattr(b, attr, True)
+                self._say(Severity.CRITICAL, f"Battery 1 is {'low' if attr == 'low_done' else 'critical'} "
+                          f"{remaining_mah:.0f}mAh")
+                act = int(p.get(act_name))
+                # BATT_FS_*_ACT: 1 Land, 2 RTL, 3 SmartRTL-or-RTL, 4 SmartRTL-or-Land, 6 DO_LAND_START-or-RTL.
+                mode = {1: FlightMode.LAND, 2: FlightMode.RTL, 3: FlightMode.RTL, 4: FlightMode.LAND,
+                        6: FlightMode.RTL}.get(act)
+                if self.in_air and mode is not None:
+                    self._set_mode(mode, now)

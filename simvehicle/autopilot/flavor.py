@@ -1,0 +1,147 @@
+"""The one interface a flavour implements: what differs between PX4 and ArduPilot, and nothing else.
+
+`FlavorRules` declares, as class constants, a flavour's texts, results and parameter names, and, as abstract
+hooks, the decisions that differ: arming checks, the take-off, entering OFFBOARD/GUIDED and DO_REPOSITION,
+how long and when an external setpoint counts, speed limits and RTL altitudes, and the failsafes. The shared
+state machine `simvehicle.autopilot.core.Autopilot` calls a hook exactly where the flavours part ways; the
+flavour modules `simvehicle.autopilot.px4` and `simvehicle.autopilot.ardupilot` implement all of them, so
+fidelity work on one flavour stays in its module. A hook reads and writes the autopilot's state (it is a
+method of the `Autopilot` subclass) and never does I/O.
+"""
+
+from __future__ import annotations
+
+from abc import ABC, abstractmethod
+from typing import ClassVar
+
+from simvehicle.autopilot.guidance import SpeedLimits, Target
+from simvehicle.autopilot.interface import MavResult, SensedState, Setpoint, Vec3
+from skybid.flavors import Flavor, FlightMode
+
+
+class FlavorRules(ABC):
+    """What an autopilot flavour declares and decides (see the module docstring)."""
+
+    FLAVOR: ClassVar[Flavor]
+    INITIAL_MODE: ClassVar[FlightMode]  # the mode after boot
+    CAPACITY_PARAM: ClassVar[str]  # battery capacity [mAh]
+    OFFBOARD_TIMEOUT_PARAM: ClassVar[str]  # how long an external setpoint stays fresh [s]
+    PREARM_DENIED: ClassVar[tuple[str, MavResult]]  # arming before the pre-arm period ends: text, result
+    ARMED_TEXT: ClassVar[str]
+    TAKEOFF_DISARMED_RESULT: ClassVar[MavResult]  # NAV_TAKEOFF while disarmed
+    NO_MISSION_RESULT: ClassVar[MavResult]  # MISSION mode without a mission
+    FIRST_MISSION_SEQ: ClassVar[int]  # the first item AUTO flies (ArduPilot keeps home in item 0)
+    MISSION_DONE_TEXT: ClassVar[str]
+    GCS_LOST_TEXT: ClassVar[str]
+    DEFAULT_PREARM_S: ClassVar[float]  # boot to pre-arm OK when a scenario does not say (GPS lock / EKF ready)
+
+    @classmethod
+    @abstractmethod
+    def battery_params(cls, capacity_mah: float) -> dict[str, float]:
+        """The battery parameters a user sets for a pack of ``capacity_mah`` (before scenario overrides)."""
+    # -- command acceptance (the MAVLink server hands these over as they come) ------------------------
+    @abstractmethod
+    def do_set_mode(self, now: float, custom_mode: int, custom_sub_mode: float) -> MavResult:
+        """MAV_CMD_DO_SET_MODE: param2 (custom mode, finite) and param3 (custom sub mode, as received)."""
+
+    @abstractmethod
+    def change_speed(self, speed_m_s: float) -> None:
+        """MAV_CMD_DO_CHANGE_SPEED with a positive ground speed: the cruise speed parameter follows it."""
+
+    # -- status and arming -----------------------------------------------------------------------
+    @abstractmethod
+    def position_valid(self, now: float) -> bool:
+        """Does the estimator have a position (and send LOCAL_POSITION_NED)?"""
+
+    @abstractmethod
+    def _arming_blocked_by_mode(self, now: float) -> bool:
+        """A flavour's extra arming check on the current mode (after the common ones)."""
+
+    @abstractmethod
+    def _after_disarm(self) -> None:
+        """Just disarmed (by command, kill switch or auto-disarm): a flavour's change of mode, if any."""
+
+    @abstractmethod
+    def _disarm_delay_s(self) -> float:
+        """Auto-disarm delay on the ground [s] (0: never)."""
+
+    # -- modes and take-off ----------------------------------------------------------------------
+    @abstractmethod
+    def _refuse_mode(self, now: float, mode: FlightMode) -> MavResult | None:
+        """A flavour's refusal of a mode change (checked before the common ones), or None."""
+
+    @abstractmethod
+    def _enter_offboard(self, here: Vec3) -> None:
+        """The mode has just become OFFBOARD (PX4 OFFBOARD, ArduPilot GUIDED) at ``here``."""
+
+    @abstractmethod
+    def _enter_reposition(self, now: float) -> None:
+        """The mode DO_REPOSITION flies in (the hold point is set after this)."""
+
+    @abstractmethod
+    def _takeoff(self, now: float, alt_param_m: float, here: Vec3) -> MavResult:
+        """NAV_TAKEOFF of an armed vehicle at ``here`` (param7 as received)."""
+
+    @property
+    @abstractmethod
+    def flying_own_takeoff(self) -> bool:
+        """An ArduPilot GUIDED take-off in progress: the companion must stay quiet (a setpoint cancels it)."""
+
+    # -- external setpoints (OFFBOARD / GUIDED) --------------------------------------------------
+    @abstractmethod
+    def _after_setpoint(self) -> None:
+        """A new external setpoint has just been stored."""
+
+    @abstractmethod
+    def _setpoint_usable(self, now: float, s: SensedState, sp: Setpoint) -> bool:
+        """Does the latest setpoint ``sp`` still steer the vehicle (fresh enough, allowed now)?"""
+
+    @abstractmethod
+    def _offboard_follows_setpoints(self) -> bool:
+        """Armed in OFFBOARD: are the setpoints flying the vehicle now?"""
+
+    @abstractmethod
+    def _wants_climb_in_mode(self, now: float, s: SensedState) -> bool:
+        """`_wants_climb` for the modes other than TAKEOFF and MISSION."""
+
+    # -- guidance --------------------------------------------------------------------------------
+    @abstractmethod
+    def _limits(self) -> SpeedLimits:
+        """Speed limits of the autopilot's own guidance (missions, RTL, hold)."""
+
+    @abstractmethod
+    def _offboard_limits(self) -> SpeedLimits:
+        """Speed limits while following external setpoints."""
+
+    @abstractmethod
+    def _land_speed(self) -> float:
+        """Descent speed of LAND [m/s]."""
+
+    @abstractmethod
+    def _manual_target(self) -> Target:
+        """What a manual mode (ALTCTL, STABILIZED, MANUAL) flies with no RC in the simulator."""
+
+    @abstractmethod
+    def _rtl_alt_m(self) -> float:
+        """RTL's return altitude (ENU up) [m]."""
+
+    @abstractmethod
+    def _rtl_final_above_home_m(self) -> float:
+        """RTL descends over home to this height above it, then lands [m]."""
+
+    @abstractmethod
+    def _acceptance_radius_m(self) -> float:
+        """Waypoint acceptance radius when the item's param2 does not set one [m]."""
+
+    # -- failsafes -------------------------------------------------------------------------------
+    @abstractmethod
+    def _offboard_loss(self, now: float) -> None:
+        """The failsafe for a lost setpoint stream (PX4's COM_OBL_RC_ACT), if the flavour has one."""
+
+    @abstractmethod
+    def _datalink_loss_action(self) -> tuple[float, FlightMode | None]:
+        """GCS heartbeat timeout [s] and the mode it switches to (None: no action), from the parameters."""
+
+    @abstractmethod
+    def _battery(self, now: float) -> None:
+        """Battery failsafes: warn, and land or return, at the flavour's thresholds (each level once)."""

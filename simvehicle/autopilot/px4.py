@@ -1,0 +1,183 @@
+"""PX4's flavour of the autopilot: what PX4 does where ArduPilot differs.
+
+* OFFBOARD needs a fresh setpoint stream (COM_OF_LOSS_T) to arm in or switch to; losing it falls back per
+  COM_OBL_RC_ACT (Hold by default).
+* Take-off goes through AUTO.TAKEOFF to MIS_TAKEOFF_ALT (NAV_TAKEOFF param7 is AMSL); a HOLD/POSCTL hold point
+  above the vehicle lifts it off; DO_REPOSITION flies in Hold.
+* Auto-disarm COM_DISARM_PRFLT before take-off, COM_DISARM_LAND after landing; disarming leaves LAND, RTL and
+  TAKEOFF for Hold.
+* Speeds MPC_*, RTL_RETURN_ALT / RTL_DESCEND_ALT, NAV_ACC_RAD; datalink loss NAV_DLL_ACT after COM_DL_LOSS_T;
+  battery BAT_LOW_THR / BAT_CRIT_THR / BAT_EMERGEN_THR with COM_LOW_BAT_ACT.
+"""
+
+from __future__ import annotations
+
+import math
+
+from simvehicle.autopilot.core import Autopilot
+from simvehicle.autopilot.guidance import SpeedLimits, Target
+from simvehicle.autopilot.interface import MavResult, SensedState, Setpoint, Severity, Vec3
+from skybid import flavors
+from skybid.flavors import Flavor, FlightMode
+
+
+class Px4Autopilot(Autopilot):
+    FLAVOR = Flavor.PX4
+    INITIAL_MODE = FlightMode.HOLD
+    CAPACITY_PARAM = "BAT1_CAPACITY"
+    OFFBOARD_TIMEOUT_PARAM = "COM_OF_LOSS_T"
+    PREARM_DENIED = ("Arming denied: system not ready", MavResult.TEMPORARILY_REJECTED)
+    ARMED_TEXT = "Armed by external command"
+    TAKEOFF_DISARMED_RESULT = MavResult.DENIED
+    NO_MISSION_RESULT = MavResult.DENIED
+    FIRST_MISSION_SEQ = 0
+    MISSION_DONE_TEXT = "Mission finished, loitering"
+    GCS_LOST_TEXT = "Failsafe: GCS connection lost"
+    DEFAULT_PREARM_S = 2.0
+
+    @classmethod
+    def battery_params(cls, capacity_mah: float) -> dict[str, float]:
+        return {"BAT1_CAPACITY": round(capacity_mah)}  # the thresholds are fractions already
+
+    # -- command acceptance --------------------------------------------------------------------------
+    def do_set_mode(self, now: float, custom_mode: int, custom_sub_mode: float) -> MavResult:
+        sub = int(custom_sub_mode) if math.isfinite(custom_sub_mode) else 0
+        mode = flavors.decode_px4_command(custom_mode, sub)
+        if mode is None:
+            return MavResult.DENIED
+        return self.set_mode(now, mode)
+
+    def change_speed(self, speed_m_s: float) -> None:
+        self.params.set("MPC_XY_CRUISE", speed_m_s)
+
+    # -- status and arming ---------------------------------------------------------------------------
+    def position_valid(self, now: float) -> bool:
+        return True
+
+    def _arming_blocked_by_mode(self, now: float) -> bool:
+        return self.mode is FlightMode.OFFBOARD and not self._setpoint_fresh(now)
+
+    def _after_disarm(self) -> None:
+        if self.mode in (FlightMode.LAND, FlightMode.RTL, FlightMode.TAKEOFF):
+            self.mode = FlightMode.HOLD
+            self._hold_point = self._sensed.pos_enu_m if self._sensed else self.home_enu_m
+
+    def _disarm_delay_s(self) -> float:
+        return self.params.get("COM_DISARM_LAND" if self._has_flown else "COM_DISARM_PRFLT")
+
+    # -- modes and take-off --------------------------------------------------------------------------
+    def _refuse_mode(self, now: float, mode: FlightMode) -> MavResult | None:
+        if mode is FlightMode.OFFBOARD and not self._setpoint_fresh(now):
+            self._say(Severity.CRITICAL, "Switching to Offboard is currently not available")
+            return MavResult.TEMPORARILY_REJECTED
+        return None
+
+    def _enter_offboard(self, here: Vec3) -> None:
+        pass  # OFFBOARD flies the setpoint stream it was entered with
+
+    def _enter_reposition(self, now: float) -> None:
+        self._set_mode(FlightMode.HOLD, now)
+
+    def _takeoff(self, now: float, alt_param_m: float, here: Vec3) -> MavResult:
+        if math.isfinite(alt_param_m) and alt_param_m != 0.0:
+            alt_rel = alt_param_m - self.amsl_home_m
+        else:
+            alt_rel = self.params.get("MIS_TAKEOFF_ALT")
+        self._takeoff_alt_m = self.home_enu_m[2] + max(1.0, alt_rel)
+        self._hold_point = (here[0], here[1], self._takeoff_alt_m)
+        self._set_mode(FlightMode.TAKEOFF, now)
+        self.mode = FlightMode.TAKEOFF
+        return MavResult.ACCEPTED
+
+    @property
+    def flying_own_takeoff(self) -> bool:
+        return False
+
+    # -- external setpoints (OFFBOARD) ---------------------------------------------------------------
+    def _after_setpoint(self) -> None:
+        pass
+
+    def _setpoint_usable(self, now: float, s: SensedState, sp: Setpoint) -> bool:
+        return not now - self.latest_setpoint_s > self.params.get("COM_OF_LOSS_T")
+
+    def _offboard_follows_setpoints(self) -> bool:
+        return True  # PX4 OFFBOARD flies the setpoints from the ground up
+
+    def _wants_climb_in_mode(self, now: float, s: SensedState) -> bool:
+        if self.mode is FlightMode.OFFBOARD:
+            target = self._offboard_target(now, s)
+            return target is not None and self._offboard_climbs(target, s)
+        if self.mode in (FlightMode.HOLD, FlightMode.POSCTL):
+            return self._hold_point[2] > s.pos_enu_m[2] + 0.3
+        return False
+
+    def _setpoint_fresh(self, now: float) -> bool:
+        return now - self.latest_setpoint_s <= self.params.get("COM_OF_LOSS_T")
+
+    # -- guidance ------------------------------------------------------------------------------------
+    def _limits(self) -> SpeedLimits:
+        p = self.params
+        return SpeedLimits(p.get("MPC_XY_CRUISE"), p.get("MPC_Z_VEL_MAX_UP"), p.get("MPC_Z_VEL_MAX_DN"))
+
+    def _offboard_limits(self) -> SpeedLimits:
+        p = self.params
+        return SpeedLimits(p.get("MPC_XY_VEL_MAX"), p.get("MPC_Z_VEL_MAX_UP"), p.get("MPC_Z_VEL_MAX_DN"))
+
+    def _land_speed(self) -> float:
+        return self.params.get("MPC_LAND_SPEED")
+
+    def _manual_target(self) -> Target:
+        return Target(pos_enu_m=self._hold_point)
+
+    def _rtl_alt_m(self) -> float:
+        return self.home_enu_m[2] + self.params.get("RTL_RETURN_ALT")
+
+    def _rtl_final_above_home_m(self) -> float:
+        return self.params.get("RTL_DESCEND_ALT")
+
+    def _acceptance_radius_m(self) -> float:
+        return self.params.get("NAV_ACC_RAD")
+
+    # -- failsafes -----------------------------------------------------------------------------------
+    def _offboard_loss(self, now: float) -> None:
+        if self.mode is not FlightMode.OFFBOARD:
+            return
+        if now - self.latest_setpoint_s <= self.params.get("COM_OF_LOSS_T"):
+            return
+        self._say(Severity.WARNING, "Failsafe: offboard control lost")
+        action = int(self.params.get("COM_OBL_RC_ACT"))
+        if not self.armed or not self.in_air:
+            self._set_mode(FlightMode.HOLD, now)
+        elif action == 3:
+            self._set_mode(FlightMode.RTL, now)
+        elif action == 4:
+            self._set_mode(FlightMode.LAND, now)
+        else:
+            self._set_mode(FlightMode.HOLD, now)
+
+    def _datalink_loss_action(self) -> tuple[float, FlightMode | None]:
+        action, timeout = int(self.params.get("NAV_DLL_ACT")), self.params.get("COM_DL_LOSS_T")
+        mode = {1: FlightMode.HOLD, 2: FlightMode.RTL, 3: FlightMode.LAND}.get(action)
+        return timeout, mode
+
+    def _battery(self, now: float) -> None:
+        soc = self.soc_frac()
+        b = self._batt
+        p = self.params
+        low, crit, emerg = p.get("BAT_LOW_THR"), p.get("BAT_CRIT_THR"), p.get("BAT_EMERGEN_THR")
+        action = int(p.get("COM_LOW_BAT_ACT"))
+        if soc <= low and not b.low_done:
+            b.low_done = True
+            self._say(Severity.WARNING, f"Low battery level! ({soc * 100:.0f}% remaining)")
+        if soc <= crit and not b.crit_done:
+            b.crit_done = True
+            self._say(Severity.CRITICAL, "Critical battery level!")
+            if self.in_air and action == 2:
+                self._set_mode(FlightMode.LAND, now)
+            elif self.in_air and action == 3:
+                self._set_mode(FlightMode.RTL, now)
+        if soc <= emerg and not b.emerg_done:
+            b.emerg_done = True
+            self._say(Severity.EMERGENCY, "Emergency battery level! Landing")
+            if self.in_air and action >= 2:
+                self._set_mode(FlightMode.LAND, now)
