@@ -22,8 +22,8 @@ from onboard.vehicle.link_config import LinkConfig
 from onboard.vehicle.link_errors import ActionError, ConnectError
 from onboard.vehicle.link_events import ActionKind, OperatorTakeover
 from onboard.vehicle.telemetry import LandedState, Sample, Vec3
-from simvehicle.mavserver import VehicleServer
-from simvehicle.world import VehicleSpec, World, WorldConfig
+from simvehicle.mavlink.server import VehicleServer
+from simvehicle.world.world import VehicleSpec, World, WorldConfig
 from skybid.endpoints import EndpointError
 from skybid.flavors import Flavor, FlightMode
 from skybid.frames import GeoOrigin

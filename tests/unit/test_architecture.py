@@ -43,8 +43,12 @@ PURE_SUBPACKAGES = ("onboard/control", "onboard/allocation")  # every module in 
 
 CORES = (
     *sorted(str(p.relative_to(ROOT)) for d in PURE_SUBPACKAGES for p in (ROOT / d).glob("*.py")),
-    *(f"simvehicle/{m}.py" for m in ("physics", "params", "parameters", "mission", "autopilot", "guidance", "world",
-                                     "mavserver")),
+    *(f"simvehicle/world/{m}.py" for m in ("physics", "quadrotor", "params", "contacts", "world", "config")),
+    *(f"simvehicle/autopilot/{m}.py" for m in ("interface", "flavor", "core", "px4", "ardupilot", "factory", "guidance",
+                                               "parameters")),
+    *(f"simvehicle/mavlink/{m}.py" for m in ("base", "streams", "commands", "setpoints", "parameters", "mission",
+                                             "server", "link_faults")),
+    "simvehicle/faults.py",
     *(f"onboard/gossip/{m}.py" for m in ("bus", "bus_wire", "bus_keys", "bus_records", "bus_states", "bus_progress",
                                          "bus_poses", "consensus", "events", "membership", "timers")),
     *(f"onboard/vehicle/{m}.py" for m in ("link_config", "link_events", "link_state", "link_commands", "link_setpoints",
