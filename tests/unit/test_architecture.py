@@ -6,7 +6,8 @@ module, so that a violation anywhere in a file (inside a function, behind TYPE_C
   excepted).
 - Inside `onboard`, each concept subpackage imports only what its `__init__` docstring allows
   (`SUBPACKAGE_RULES`): control and allocation only themselves (and every module there is a pure core),
-  gossip also allocation, vehicle also the gossip schema, mission everything but the command line.
+  gossip also allocation, vehicle also the gossip schema, mission everything but the command line. Inside
+  `simvehicle`, autopilot imports only itself, world also autopilot, mavlink also world; none the adapters.
 - Pure cores never import asyncio, socket, threading, time, zenoh or subprocess, and never call print;
   only `skybid/mavcodec.py` may import pymavlink.
 - No import cycles among the project's modules (every import counts, lazy ones inside functions too).
@@ -30,7 +31,8 @@ FORBIDDEN_PACKAGES: dict[str, frozenset[str]] = {
 }
 EXEMPT = frozenset({"skybid/testing.py"})
 
-# Inside onboard: a subpackage may import only these onboard prefixes (besides skybid and third parties).
+# Inside onboard and simvehicle: a subpackage may import only these prefixes of its package (and skybid, and
+# third parties).
 SUBPACKAGE_RULES: dict[str, tuple[str, ...]] = {
     "onboard.control": ("onboard.control",),
     "onboard.allocation": ("onboard.allocation",),
@@ -38,6 +40,10 @@ SUBPACKAGE_RULES: dict[str, tuple[str, ...]] = {
     "onboard.vehicle": ("onboard.vehicle", "onboard.gossip"),
     "onboard.mission": ("onboard.control", "onboard.allocation", "onboard.gossip", "onboard.vehicle",
                         "onboard.mission"),
+    # simvehicle's cores in dependency order (its __init__): autopilot <- world <- mavlink <- the adapters
+    "simvehicle.autopilot": ("simvehicle.autopilot",),
+    "simvehicle.world": ("simvehicle.world", "simvehicle.autopilot"),
+    "simvehicle.mavlink": ("simvehicle.mavlink", "simvehicle.autopilot", "simvehicle.world"),
 }
 PURE_SUBPACKAGES = ("onboard/control", "onboard/allocation")  # every module in these is a core
 
@@ -131,7 +137,7 @@ def subpackage_violations(rel: str, found: list[Use]) -> list[str]:
         return []
     bad = []
     for u in found:
-        if _top(u.what) == "onboard" and u.what != "onboard" \
+        if _top(u.what) == _top(name) and u.what != _top(name) \
                 and not any(u.what == a or u.what.startswith(a + ".") for a in rule):
             bad.append(f"{rel}:{u.line} imports {u.what}")
     return bad
@@ -206,7 +212,7 @@ def test_dependency_rule(rel: str) -> None:
     assert dependency_violations(rel, _uses_of(rel)) == []
 
 
-@pytest.mark.parametrize("rel", [m for m in _modules() if m.startswith("onboard/")])
+@pytest.mark.parametrize("rel", [m for m in _modules() if m.startswith(("onboard/", "simvehicle/"))])
 def test_subpackage_rule(rel: str) -> None:
     assert subpackage_violations(rel, _uses_of(rel)) == []
 
@@ -247,6 +253,10 @@ def test_cycle_finder_finds_a_cycle_and_only_cycles() -> None:
     ("from onboard.allocation.instance import Drone\n", "onboard/gossip/consensus.py", False),
     ("from onboard.vehicle.link import VehicleLink\n", "onboard/mission/runner.py", False),
     ("from onboard.mission.runner import x\n", "onboard/cli/daemon.py", False),
+    ("from simvehicle.world.world import World\n", "simvehicle/autopilot/core.py", True),
+    ("from simvehicle.mavlink.server import VehicleServer\n", "simvehicle/world/world.py", True),
+    ("from simvehicle.autopilot.core import Autopilot\n", "simvehicle/world/world.py", False),
+    ("from simvehicle.run import x\n", "simvehicle/mavlink/server.py", True),
 ])
 def test_subpackage_checker(source: str, rel: str, bad: bool) -> None:
     assert bool(subpackage_violations(rel, uses(source, rel))) is bad
