@@ -29,16 +29,10 @@ import numpy as np
 sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
 
 from onboard.control.baselines import PidBfController, make_controller
-from onboard.control.clbf import (
-    G_M_S2,
-    ClbfGains,
-    Controller,
-    ControlOutput,
-    Neighbour,
-    Sphere,
-    VehicleState,
-    clbf_step,
-)
+from onboard.control.certificate import ControlOutput
+from onboard.control.clbf import Controller, clbf_step
+from onboard.control.gains import G_M_S2, ClbfGains, Neighbour, VehicleState
+from onboard.control.geometry import Sphere
 from onboard.control.reference import CircleReference, WaypointRoute
 
 

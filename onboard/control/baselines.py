@@ -25,17 +25,9 @@ from dataclasses import dataclass
 from enum import Enum
 from itertools import pairwise
 
-from onboard.control.clbf import (
-    ClbfController,
-    ClbfGains,
-    Controller,
-    ControlOutput,
-    Neighbour,
-    VehicleState,
-    clbf_step,
-    filtered_step,
-    next_source,
-)
+from onboard.control.certificate import ControlOutput
+from onboard.control.clbf import ClbfController, Controller, clbf_step, filtered_step, next_source
+from onboard.control.gains import ClbfGains, Neighbour, VehicleState
 from onboard.control.geometry import Geofence, Sphere, Vec3, distance, vec3
 from onboard.control.reference import (
     CircleReference,

@@ -15,7 +15,9 @@ import math
 from pathlib import Path
 from typing import IO, Any
 
-from onboard.control.clbf import ControlOutput, RowKind, VehicleState
+from onboard.control.barriers import RowKind
+from onboard.control.certificate import ControlOutput
+from onboard.control.gains import VehicleState
 from onboard.control.reference import Reference
 
 

@@ -15,7 +15,8 @@ from dataclasses import dataclass
 from pathlib import Path
 
 from onboard.control.baselines import make_controller
-from onboard.control.clbf import ClbfGains, Controller, VehicleState
+from onboard.control.clbf import Controller
+from onboard.control.gains import ClbfGains, VehicleState
 from onboard.control.geometry import Sphere
 from onboard.control.reference import CircleReference, Mission, RouteParams, WaypointRoute
 from onboard.mission.certlog import CertificateLog

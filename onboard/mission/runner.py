@@ -23,7 +23,8 @@ from dataclasses import dataclass
 from typing import Any, overload
 
 from onboard.control.baselines import make_controller
-from onboard.control.clbf import Controller, Neighbour
+from onboard.control.clbf import Controller
+from onboard.control.gains import Neighbour
 from onboard.control.geometry import Sphere
 from onboard.control.reference import RouteParams, WaypointRoute
 from onboard.gossip.zenoh_bus import PoseSeen, ZenohBus, open_bus

@@ -29,7 +29,8 @@ EXEMPT = frozenset({"skybid/testing.py"})
 CORES = (
     *(f"simvehicle/{m}.py" for m in ("physics", "params", "parameters", "mission", "autopilot", "guidance", "world",
                                      "mavserver")),
-    *(f"onboard/control/{m}.py" for m in ("clbf", "reference", "baselines", "geometry")),
+    *(f"onboard/control/{m}.py" for m in ("clbf", "gains", "clf", "bypass", "barriers", "switch", "qp", "saturation",
+                                          "certificate", "reference", "baselines", "geometry")),
     *(f"onboard/allocation/{m}.py" for m in ("auction", "local_search", "routing", "optimal", "instance", "energy")),
     *(f"onboard/gossip/{m}.py" for m in ("bus", "consensus")),
     *(f"onboard/vehicle/{m}.py" for m in ("link_core", "telemetry")),

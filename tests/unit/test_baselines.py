@@ -17,8 +17,9 @@ from onboard.control.baselines import (
     pid_bf_nominal,
     plan_grid_path,
 )
-from onboard.control.clbf import ClbfController, ClbfGains, Sphere, VehicleState
-from onboard.control.geometry import Vec3, norm
+from onboard.control.clbf import ClbfController
+from onboard.control.gains import ClbfGains, VehicleState
+from onboard.control.geometry import Sphere, Vec3, norm
 from onboard.control.reference import CircleReference, HoldReference, Reference, WaypointRoute
 from tests.unit.test_clbf import S2_SPHERE, s2_metrics, settle_time, simulate_lagged
 

@@ -20,29 +20,16 @@ import pytest
 from hypothesis import assume, given, settings
 from hypothesis import strategies as st
 
-from onboard.control.clbf import (
-    G_M_S2,
-    BarrierRow,
-    ClbfController,
-    ClbfGains,
-    ControlOutput,
-    Geofence,
-    Neighbour,
-    RowKind,
-    Sphere,
-    VehicleState,
-    achievable,
-    attitude_setpoint,
-    barrier_rows,
-    clbf_step,
-    filtered_step,
-    lyapunov_value,
-    softplus_switch,
-    solve_qp,
-    switch_gain,
-)
-from onboard.control.geometry import Vec3, dot, norm
+from onboard.control.barriers import BarrierRow, RowKind, barrier_rows
+from onboard.control.certificate import ControlOutput
+from onboard.control.clbf import ClbfController, clbf_step, filtered_step
+from onboard.control.clf import lyapunov_value
+from onboard.control.gains import G_M_S2, ClbfGains, Neighbour, VehicleState
+from onboard.control.geometry import Geofence, Sphere, Vec3, dot, norm
+from onboard.control.qp import solve_qp
 from onboard.control.reference import CircleReference, HoldReference, Reference
+from onboard.control.saturation import achievable, attitude_setpoint
+from onboard.control.switch import softplus_switch, switch_gain
 
 # --------------------------------------------------------------------------------------------------
 # Simulators

@@ -8,7 +8,7 @@ import math
 import pytest
 
 from onboard.control.baselines import make_controller
-from onboard.control.clbf import ClbfGains, VehicleState
+from onboard.control.gains import ClbfGains, VehicleState
 from onboard.control.reference import RouteParams, WaypointRoute
 from onboard.gossip.roster import RosterEntry, RosterError, roster_scenario
 from onboard.mission.options import ExitAction, exit_mode, inside_fence, route_fence
