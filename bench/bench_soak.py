@@ -41,7 +41,8 @@ from onboard.allocation.instance import Instance
 from onboard.allocation.optimal import solve_min_makespan
 from onboard.allocation.routing import compile_problem
 from onboard.mission.plan import gossip_mission
-from skybid.scenario import Scenario, load_scenario
+from skybid.scenario import Scenario
+from skybid.scenario_files import load_scenario
 
 SEPARATION_M = 1.5
 PAD_GAP_M = SEPARATION_M + 2.0  # > separation_m + 1 m (the schema's minimum)

@@ -121,7 +121,7 @@ async def _bridge_main(args: argparse.Namespace, stop: asyncio.Event) -> int:
     from bridge.app import DEFAULT_GCS, Bridge, BridgeOptions
     from onboard.gossip.bus import validate_mission_id
     from skybid.frames import GeoOrigin
-    from skybid.scenario import load_scenario
+    from skybid.scenario_files import load_scenario
     from skybid.signing import load_key
 
     validate_mission_id(args.mission)

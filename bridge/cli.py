@@ -114,7 +114,8 @@ def _print_summary(result: dict[str, Any]) -> None:
 
 def _cmd_compare(args: argparse.Namespace) -> int:
     from bridge.launcher import RunRequest, default_out_dir, run
-    from skybid.scenario import ControllerKind, ScenarioError, load_scenario
+    from skybid.scenario import ControllerKind, ScenarioError
+    from skybid.scenario_files import load_scenario
 
     try:
         scenario = load_scenario(args.scenario)
@@ -184,7 +185,7 @@ def _cmd_onboard(args: argparse.Namespace) -> int:
 
 
 def _cmd_scenarios(args: argparse.Namespace) -> int:
-    from skybid.scenario import builtin_scenarios
+    from skybid.scenario_files import builtin_scenarios
 
     scenarios = builtin_scenarios()
     width = max(len(name) for name, _ in scenarios)

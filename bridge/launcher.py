@@ -27,7 +27,8 @@ from typing import Any, ClassVar
 
 from bridge import metrics
 from skybid.portsfile import PORTS_PREFIX
-from skybid.scenario import ControllerKind, MissionKind, Scenario, load_scenario
+from skybid.scenario import ControllerKind, MissionKind, Scenario
+from skybid.scenario_files import load_scenario
 from skybid.signing import write_key, write_run_keys
 from skybid.testing import stop_process
 

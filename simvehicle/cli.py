@@ -24,7 +24,7 @@ from simvehicle.world import VehicleSpec, World, WorldConfig
 from skybid.flavors import Flavor
 from skybid.frames import GeoOrigin
 from skybid.mavcodec import SigningConfig, signing_timestamp
-from skybid.scenario import load_scenario
+from skybid.scenario_files import load_scenario
 from skybid.signing import SigningKeyError, load_key
 
 log = logging.getLogger("skybid.sim")

@@ -1,7 +1,7 @@
 """The simulator's view of a scenario: its ``[world]`` and ``[[drones]]`` as a `WorldConfig`.
 
-The scenario schema and its validation live in `skybid.scenario` (shared with the onboard module and the
-launcher); this module only maps the validated values onto the simulator's types.
+The scenario schema and its validation live in `skybid.scenario` and `skybid.scenario_reader` (shared with the
+onboard module and the launcher); this module only maps the validated values onto the simulator's types.
 """
 
 from __future__ import annotations
@@ -11,7 +11,8 @@ from pathlib import Path
 
 from simvehicle.params import QuadParams
 from simvehicle.world import Obstacle, VehicleSpec, WorldConfig
-from skybid.scenario import Scenario, ScenarioError, load_scenario
+from skybid.scenario import Scenario, ScenarioError
+from skybid.scenario_files import load_scenario
 
 ConfigError = ScenarioError
 

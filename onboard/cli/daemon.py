@@ -40,7 +40,8 @@ from skybid.endpoints import EndpointError
 from skybid.flavors import Flavor
 from skybid.frames import GeoOrigin
 from skybid.portsfile import resolve_ports_url
-from skybid.scenario import ControllerKind, MissionKind, MissionSpec, Scenario, ScenarioError, load_scenario
+from skybid.scenario import ControllerKind, MissionKind, MissionSpec, Scenario, ScenarioError
+from skybid.scenario_files import load_scenario
 from skybid.signing import SigningKeyError
 
 AUTO_SPIN_US = 300.0  # busy-poll of the vehicle link when every process of the run has a core (--spin-us auto)

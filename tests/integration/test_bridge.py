@@ -19,7 +19,7 @@ from mavsdk.asyncio import ComponentType, Configuration, Mavsdk
 from mavsdk.asyncio.plugins.telemetry import TelemetryAsync
 from pymavlink import mavutil
 
-from skybid.scenario import load_scenario
+from skybid.scenario_files import load_scenario
 from skybid.testing import FleetHandle, launch_fleet
 
 pytestmark = [pytest.mark.integration, pytest.mark.timeout(120)]

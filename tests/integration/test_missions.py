@@ -9,7 +9,8 @@ from pathlib import Path
 import pytest
 
 from bridge.launcher import RunRequest, run
-from skybid.scenario import SCENARIO_DIR, ControllerKind, load_scenario
+from skybid.scenario import ControllerKind
+from skybid.scenario_files import SCENARIO_DIR, load_scenario
 
 pytestmark = [pytest.mark.integration, pytest.mark.timeout(400)]
 

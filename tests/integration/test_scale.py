@@ -7,7 +7,7 @@ from pathlib import Path
 
 import pytest
 
-from skybid.scenario import load_scenario
+from skybid.scenario_files import load_scenario
 from skybid.testing import assert_mission_completed, assert_no_collision, assert_separation_kept, launch_fleet
 
 pytestmark = [pytest.mark.integration, pytest.mark.slow]

@@ -35,7 +35,7 @@ CORES = (
     *(f"onboard/gossip/{m}.py" for m in ("bus", "consensus")),
     *(f"onboard/vehicle/{m}.py" for m in ("link_core", "telemetry")),
     *(f"onboard/mission/{m}.py" for m in ("phases", "plan")),
-    *(f"skybid/{m}.py" for m in ("frames", "endpoints", "flavors", "mavcodec", "scenario")),
+    *(f"skybid/{m}.py" for m in ("frames", "endpoints", "flavors", "mavcodec", "scenario", "scenario_reader")),
     "bridge/metrics.py",
 )
 IO_MODULES = frozenset({"asyncio", "socket", "threading", "time", "zenoh", "subprocess"})

@@ -6,7 +6,9 @@ from pathlib import Path
 
 import pytest
 
-from skybid.scenario import MissionKind, ScenarioError, builtin_scenarios, load_scenario, scenario_from_dict
+from skybid.scenario import MissionKind, ScenarioError
+from skybid.scenario_files import builtin_scenarios, load_scenario
+from skybid.scenario_reader import scenario_from_dict
 
 BASE = {"drones": [{"id": 1, "base": [0, 0, 0]}],
         "mission": {"waypoints": [{"id": 1, "position": [5, 5, 10]}]}}

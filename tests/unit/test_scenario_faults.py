@@ -7,7 +7,9 @@ from typing import Any
 
 import pytest
 
-from skybid.scenario import FailureKind, LinkFaults, ScenarioError, load_scenario, scenario_from_dict
+from skybid.scenario import FailureKind, LinkFaults, ScenarioError
+from skybid.scenario_files import load_scenario
+from skybid.scenario_reader import scenario_from_dict
 
 BASE: dict[str, Any] = {
     "seed": 5,
