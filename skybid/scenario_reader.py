@@ -371,6 +371,8 @@ def _random_waypoints(r: _Reader, t: dict[str, Any], seed: int, obstacles: list[
     ys = r.range2(t.get("y_m", [-50, 50]), f"{w}.y_m")
     zs = r.range2(t.get("z_m", [8, 12]), f"{w}.z_m")
     spacing = r.number(t, "min_spacing_m", w, 2.0, non_negative=True)
+    if seed < 0:  # numpy's generator takes only non-negative seeds
+        raise r.fail("seed", f"must be >= 0 to generate {w}, got {seed}")
     rng = np.random.default_rng(seed)
     out: list[Waypoint] = []
     tries = 0

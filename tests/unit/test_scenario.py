@@ -48,6 +48,8 @@ def doc(**changes: object) -> dict:  # type: ignore[type-arg]
     (doc(drones=[{"id": 1, "base": [0, 0, 0], "battery_capacity_ah": 0.001}]), "cannot fly even the shortest"),
     ({"mission": {"waypoints": []}}, "needs at least one [[drones]]"),
     (doc(mission__kind="circle"), "needs a [mission.circle] table"),
+    ({**doc(mission__random_waypoints={"count": 3}), "seed": -1},
+     "seed: must be >= 0 to generate mission.random_waypoints, got -1"),
 ])
 def test_invalid_scenarios_give_one_clear_error(document: dict, needle: str) -> None:  # type: ignore[type-arg]
     with pytest.raises(ScenarioError) as err:
