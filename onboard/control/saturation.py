@@ -7,7 +7,7 @@ Theory of operation
 -------------------
 A is what the inner loop can fly: tilt ≤ θ_max (|a_xy| ≤ (g + a_z) tan θ_max) and a_z ∈ [a_z,min, a_z,max];
 r_A (:attr:`~onboard.control.gains.ClbfGains.acc_budget_m_s2`) is the largest ball around a = 0 inside
-it. :func:`clip_to_achievable` clips a_z, then scales a_xy into the tilt cone (the CLF's nominal, §2.4).
+it. :func:`clip_to_achievable` clips a_z, then scales a_xy into the tilt cone (the nominal, §2.4).
 The filtered command gets the prioritised saturation instead (§3.4): if a ∉ A, keep the normal
 component of the most conflicting active row, a_n = max(b_j, clip(n_jᵀa, ±r_A)), and shrink the
 tangential part as little as needed (bisection, never below the ball |a| ≤ r_A ⊂ A). A row that needs
