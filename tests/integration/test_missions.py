@@ -10,7 +10,8 @@ import pytest
 
 from bridge.launcher import RunRequest, run
 from bridge.resultcheck import inconsistencies
-from skybid.scenario import SCENARIO_DIR, ControllerKind, load_scenario
+from skybid.scenario import ControllerKind
+from skybid.scenario_files import SCENARIO_DIR, load_scenario
 
 pytestmark = [pytest.mark.integration, pytest.mark.timeout(400)]
 

@@ -13,7 +13,7 @@ from pathlib import Path
 import pytest
 
 from bridge.resultcheck import inconsistencies
-from skybid.scenario import load_scenario
+from skybid.scenario_files import load_scenario
 from skybid.testing import launch_fleet
 
 pytestmark = [pytest.mark.integration, pytest.mark.timeout(240)]

@@ -8,7 +8,7 @@ from pathlib import Path
 import pytest
 
 from bridge.resultcheck import inconsistencies
-from skybid.scenario import load_scenario
+from skybid.scenario_files import load_scenario
 from skybid.testing import assert_mission_completed, assert_no_collision, assert_separation_kept, launch_fleet
 
 pytestmark = [pytest.mark.integration, pytest.mark.slow]

@@ -61,7 +61,7 @@ CORES = (
                                           "link_actions", "link_supervision", "link_receive", "link_core",
                                           "telemetry")),
     *(f"onboard/mission/{m}.py" for m in ("phases", "plan")),
-    *(f"skybid/{m}.py" for m in ("frames", "endpoints", "flavors", "mavcodec", "scenario")),
+    *(f"skybid/{m}.py" for m in ("frames", "endpoints", "flavors", "mavcodec", "scenario", "scenario_reader")),
     "bridge/metrics.py",
 )
 IO_MODULES = frozenset({"asyncio", "socket", "threading", "time", "zenoh", "subprocess"})

@@ -6,7 +6,9 @@ from pathlib import Path
 
 import pytest
 
-from skybid.scenario import MissionKind, ScenarioError, builtin_scenarios, load_scenario, scenario_from_dict
+from skybid.scenario import MissionKind, ScenarioError
+from skybid.scenario_files import builtin_scenarios, load_scenario
+from skybid.scenario_reader import scenario_from_dict
 
 BASE = {"drones": [{"id": 1, "base": [0, 0, 0]}],
         "mission": {"waypoints": [{"id": 1, "position": [5, 5, 10]}]}}
@@ -46,6 +48,8 @@ def doc(**changes: object) -> dict:  # type: ignore[type-arg]
     (doc(drones=[{"id": 1, "base": [0, 0, 0], "battery_capacity_ah": 0.001}]), "cannot fly even the shortest"),
     ({"mission": {"waypoints": []}}, "needs at least one [[drones]]"),
     (doc(mission__kind="circle"), "needs a [mission.circle] table"),
+    ({**doc(mission__random_waypoints={"count": 3}), "seed": -1},
+     "seed: must be >= 0 to generate mission.random_waypoints, got -1"),
 ])
 def test_invalid_scenarios_give_one_clear_error(document: dict, needle: str) -> None:  # type: ignore[type-arg]
     with pytest.raises(ScenarioError) as err:
