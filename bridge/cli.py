@@ -175,6 +175,55 @@ def _cmd_compare(args: argparse.Namespace) -> int:
     return 0 if all(r["completed"] for r in rows) else 1
 
 
+def _cmd_batch(args: argparse.Namespace) -> int:
+    from bridge import batch, batch_report
+    from bridge.variants import VariantError
+    from skybid.scenario import ScenarioError
+
+    def fail(message: str) -> int:
+        print(f"skybid batch: error: {message}", file=sys.stderr)
+        return 2
+
+    try:
+        seeds = batch_report.parse_seeds(args.seeds)
+    except batch_report.SeedRangeError as err:
+        return fail(str(err))
+    jobs = int(args.jobs) if args.jobs.strip().isdigit() else 0
+    if jobs < 1:
+        return fail(f"-j/--jobs expects a whole number of parallel runs >= 1, got {args.jobs!r}")
+    if args.cluster is not None:
+        try:
+            import distributed  # noqa: F401
+        except ImportError:
+            return fail("--cluster needs the Dask distributed package: pip install 'skybid[batch]'")
+    try:
+        name = Path(args.scenario).stem
+        req = batch.BatchRequest(args.scenario, seeds, args.out or _default_batch_dir(name), jobs,
+                                 jitter=not args.no_jitter, cluster=args.cluster)
+        specs = batch.plan(req)
+    except (ScenarioError, VariantError) as err:
+        return fail(str(err))
+    print(f"skybid batch: {len(specs)} run(s) of {args.scenario}, seeds {args.seeds}, "
+          + (f"on the Dask cluster at {args.cluster}" if args.cluster else f"{jobs} at a time")
+          + f"; results in {req.out}", flush=True)
+    try:
+        outcome = batch.run_batch(req, specs)
+    except OSError as err:  # e.g. no Dask scheduler at that address
+        return fail(f"{err}")
+    print(batch_report.summary(outcome.rows, total=outcome.total, wall_s=outcome.wall_s,
+                               interrupted=outcome.interrupted))
+    print(f"rows: {req.out / 'batch.csv'}, {req.out / 'batch.json'}")
+    if outcome.interrupted:
+        return 130
+    return 1 if outcome.failed or len(outcome.rows) < outcome.total else 0
+
+
+def _default_batch_dir(name: str) -> Path:
+    from bridge.launcher import default_out_dir
+
+    return default_out_dir(f"batch-{name}")
+
+
 def _cmd_onboard(args: argparse.Namespace) -> int:
     if args.dry_run:
         from onboard.mission.dryrun import DryRunRequest, main_dry_run
@@ -240,6 +289,20 @@ def _build_parser() -> argparse.ArgumentParser:
                              description="Run the scenario once per control law and print a comparison table.")
     _add_run_arguments(compare)
     compare.set_defaults(handler=_cmd_compare)
+
+    bat = sub.add_parser("batch", help="fly many seeded variants of a scenario in parallel (or on a Dask cluster)",
+                         description="Fly seeded variants of a scenario (docs/batch.md), each a lockstep `skybid "
+                                     "run`, up to -j at a time or on a Dask cluster; print a summary and each failing "
+                                     "seed's replay command; every run's row goes to OUT/batch.csv and batch.json.")
+    bat.add_argument("scenario", metavar="SCENARIO", help="built-in scenario name or TOML file")
+    bat.add_argument("--seeds", required=True, metavar="A..B", help="seeds to fly, both ends included (or one seed)")
+    bat.add_argument("-j", "--jobs", default="1", metavar="N", help="runs at once on this machine (default 1)")
+    bat.add_argument("--out", type=Path, metavar="DIR", help="output folder (default: a new folder under runs/)")
+    bat.add_argument("--cluster", metavar="ADDRESS", default=None,
+                     help="submit the runs to this Dask distributed scheduler (e.g. tcp://10.0.0.5:8786) instead")
+    bat.add_argument("--no-jitter", action="store_true",
+                     help="variants differ only in their seed (generated waypoints, faults), nothing is moved")
+    bat.set_defaults(handler=_cmd_batch)
 
     from onboard.cli import daemon as onboard_cli
 
