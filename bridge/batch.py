@@ -12,6 +12,7 @@ runs still flying are stopped (their partial result.json stays in their folder, 
 
 from __future__ import annotations
 
+import contextlib
 import csv
 import json
 import os
@@ -124,10 +125,8 @@ def stop_run(proc: subprocess.Popen[bytes]) -> None:
         proc.terminate()
         proc.wait(STOP_GRACE_S)
     except subprocess.TimeoutExpired:
-        try:
+        with contextlib.suppress(ProcessLookupError):
             os.killpg(proc.pid, signal.SIGKILL)
-        except ProcessLookupError:
-            pass
         proc.wait()
 
 
@@ -241,7 +240,7 @@ def _cluster(address: str, specs: Sequence[RunSpec], stopper: _Stopper, progress
              on_row: Callable[[dict[str, Any]], None]) -> None:
     from distributed import Client  # the optional `batch` extra
 
-    with Client(address, timeout="30s") as client:
+    with Client(address, timeout="30s") as client:  # type: ignore[no-untyped-call]
         futures = [client.submit(run_on_worker, s, key=f"skybid-batch-{Path(s.scenario_file).stem}-{os.getpid()}",
                                  pure=False) for s in specs]
         pending = set(futures)
