@@ -214,14 +214,18 @@ class _Stopper:
 
 def _local(specs: Sequence[RunSpec], jobs: int, stopper: _Stopper, progress: Progress,
            on_row: Callable[[dict[str, Any]], None]) -> None:
+    lock = threading.Lock()
+
     def task(spec: RunSpec) -> dict[str, Any] | None:
         if stopper.event.is_set():
             return None
-        progress.running += 1
+        with lock:
+            progress.running += 1
         try:
             row = fly(spec, on_start=stopper.started)
         finally:
-            progress.running -= 1
+            with lock:
+                progress.running -= 1
         # A run stopped by us has not finished: no row (its partial result.json stays in its folder).
         return None if stopper.event.is_set() and row["exit_code"] not in (0, 1) else row
 
@@ -241,19 +245,18 @@ def _cluster(address: str, specs: Sequence[RunSpec], stopper: _Stopper, progress
     from distributed import Client  # the optional `batch` extra
 
     with Client(address, timeout="30s") as client:  # type: ignore[no-untyped-call]
-        futures = [client.submit(run_on_worker, s, key=f"skybid-batch-{Path(s.scenario_file).stem}-{os.getpid()}",
-                                 pure=False) for s in specs]
-        pending = set(futures)
+        spec_of = {client.submit(run_on_worker, s, key=f"skybid-batch-{Path(s.scenario_file).stem}-{os.getpid()}",
+                                 pure=False): s for s in specs}
+        pending = set(spec_of)
         progress.running = min(len(pending), sum(client.nthreads().values()) or 1)
         while pending and not stopper.event.is_set():
             for fut in [f for f in pending if f.done()]:
                 pending.discard(fut)
-                seed = specs[futures.index(fut)].seed
+                spec = spec_of[fut]
                 if fut.status == "finished":
                     on_row(fut.result())
                 else:  # the task itself failed (a worker lost, skybid not importable there, ...)
-                    spec = specs[futures.index(fut)]
-                    row = batch_report.make_row(seed, None, exit_code=-1, wall_s=0.0,
+                    row = batch_report.make_row(spec.seed, None, exit_code=-1, wall_s=0.0,
                                                 scenario_file=spec.scenario_file, out_dir=spec.out_dir)
                     row["reason"] = f"Dask task {fut.status}: {fut.exception()!r}"[:500]
                     on_row(row)

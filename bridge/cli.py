@@ -208,8 +208,10 @@ def _cmd_batch(args: argparse.Namespace) -> int:
           + f"; results in {req.out}", flush=True)
     try:
         outcome = batch.run_batch(req, specs)
-    except OSError as err:  # e.g. no Dask scheduler at that address
-        return fail(f"{err}")
+    except (OSError, ValueError) as err:  # no Dask scheduler at that address, or not an address
+        if args.cluster is None or isinstance(err, FileNotFoundError):
+            raise
+        return fail(f"cannot use the Dask scheduler at {args.cluster}: {err}")
     print(batch_report.summary(outcome.rows, total=outcome.total, wall_s=outcome.wall_s,
                                interrupted=outcome.interrupted))
     print(f"rows: {req.out / 'batch.csv'}, {req.out / 'batch.json'}")

@@ -11,6 +11,7 @@ import select
 import signal
 import subprocess
 import sys
+import time
 from pathlib import Path
 
 import pytest
@@ -96,6 +97,13 @@ def test_sigint_keeps_the_finished_runs(tmp_path: Path) -> None:
             assert line, f"the batch ended early: {proc.wait()}"
             if "1/2 runs" in line:
                 break
+        # Seed 2 is starting; stop the batch once its launcher runs (it writes mesh.json after starting the
+        # world), so that its stop is the launcher's clean one rather than a SIGTERM during Python's start-up.
+        deadline = time.monotonic() + 120.0
+        while not (out / "runs" / "seed2" / "mesh.json").exists():
+            assert time.monotonic() < deadline, "seed 2 did not start"
+            assert proc.poll() is None, "the batch ended early"
+            time.sleep(0.05)
         proc.send_signal(signal.SIGINT)
         stdout, _ = proc.communicate(timeout=120)
     finally:
@@ -108,9 +116,22 @@ def test_sigint_keeps_the_finished_runs(tmp_path: Path) -> None:
     assert [r["seed"] for r in _csv_rows(out / "batch.csv")] == ["1"]
     assert [r["seed"] for r in json.loads((out / "batch.json").read_text())["rows"]] == [1]
     assert "runs 1/2 (interrupted" in stdout
-    # Seed 2 was flying: the batch stopped it cleanly (its launcher kept what was flown).
-    stopped = json.loads((out / "runs" / "seed2" / "result.json").read_text())
-    assert stopped["stopped_by_operator"] is True
+    # Seed 2 was starting or flying: the batch stopped it with the launcher's clean stop, which leaves none of
+    # its processes (world, onboard) behind.
+    assert "skybid run: stopped" in (out / "runs" / "seed2" / "batch-run.log").read_text()
+    assert _processes_mentioning(str(out)) == []
+
+
+def _processes_mentioning(text: str) -> list[str]:
+    found = []
+    for cmdline in Path("/proc").glob("[0-9]*/cmdline"):
+        try:
+            args = cmdline.read_bytes().replace(b"\0", b" ").decode(errors="replace")
+        except OSError:
+            continue  # ended meanwhile
+        if text in args and cmdline.parent.name != str(os.getpid()):
+            found.append(args)
+    return found
 
 
 @pytest.mark.filterwarnings("ignore::DeprecationWarning", "ignore::ResourceWarning",
@@ -121,11 +142,15 @@ def test_runs_on_a_dask_cluster(tmp_path: Path) -> None:
                                   scheduler_port=0, dashboard_address=None, worker_dashboard_address=None) as cluster:
         address = cluster.scheduler_address
         assert address.startswith("tcp://127.0.0.1:")
-        req = batch.BatchRequest("circle-obstacle", parse_seeds("3"), tmp_path, cluster=address)
-        outcome = batch.run_batch(req, batch.plan(req), stream=io.StringIO())
+        req = batch.BatchRequest("circle-obstacle", parse_seeds("3..4"), tmp_path, cluster=address)
+        specs = batch.plan(req)
+        # Seed 4's task fails on its worker before flying (a folder it cannot write): a FAILED row, no crash.
+        specs[1] = batch.RunSpec(4, specs[1].toml, "/proc/no-such-dir/x.toml", str(tmp_path / "runs" / "seed4"))
+        outcome = batch.run_batch(req, specs, stream=io.StringIO())
     assert not outcome.interrupted
-    [row] = outcome.rows
-    assert row["seed"] == 3 and row["status"] == "ok" and row["completed"], row
-    assert row["host"] and json.loads((tmp_path / "runs" / "seed3" / "result.json").read_text())["seed"] == 3
-    assert [r["seed"] for r in _csv_rows(tmp_path / "batch.csv")] == ["3"]
-    assert [r["seed"] for r in json.loads((tmp_path / "batch.json").read_text())["rows"]] == [3]
+    by_seed = {r["seed"]: r for r in outcome.rows}
+    assert by_seed[3]["status"] == "ok" and by_seed[3]["completed"], by_seed[3]
+    assert by_seed[3]["host"] and json.loads((tmp_path / "runs" / "seed3" / "result.json").read_text())["seed"] == 3
+    assert by_seed[4]["status"] == "FAILED" and "Dask task error" in by_seed[4]["reason"]
+    assert sorted(r["seed"] for r in _csv_rows(tmp_path / "batch.csv")) == ["3", "4"]
+    assert [r["seed"] for r in json.loads((tmp_path / "batch.json").read_text())["rows"]] == [3, 4]
