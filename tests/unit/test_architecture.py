@@ -52,6 +52,8 @@ CORES = (
     *(f"onboard/mission/{m}.py" for m in ("phases", "plan")),
     *(f"skybid/{m}.py" for m in ("frames", "endpoints", "flavors", "mavcodec", "scenario")),
     "bridge/metrics.py",
+    "bridge/variants.py",
+    "bridge/batch_report.py",
 )
 IO_MODULES = frozenset({"asyncio", "socket", "threading", "time", "zenoh", "subprocess"})
 PYMAVLINK_ALLOWED = frozenset({"skybid/mavcodec.py"})
