@@ -17,7 +17,7 @@ from pathlib import Path
 import pytest
 
 from bridge import batch
-from bridge.batch_report import COLUMNS, parse_seeds
+from bridge.batch_report import COLUMNS, parse_seeds, summary
 from bridge.cli import main
 
 pytestmark = [pytest.mark.integration, pytest.mark.timeout(600)]
@@ -77,6 +77,8 @@ def test_two_seeds_in_parallel_rows_and_the_failing_seeds_replay(tmp_path: Path)
     doc = json.loads((tmp_path / "batch.json").read_text())
     assert [r["seed"] for r in doc["rows"]] == [1, 2] and doc["scenario"] == "circle-obstacle"
     assert len((tmp_path / "batch.jsonl").read_text().splitlines()) == 2
+    text = summary(outcome.rows, total=outcome.total, wall_s=outcome.wall_s)
+    assert f"  replay: {by_seed[2]['replay']}" in text.splitlines() and text.count("replay:") == 1
     lines = progress.getvalue().splitlines()
     assert any("2/2 runs  1 failed" in ln for ln in lines) and all("\r" not in ln for ln in lines)
 
