@@ -259,21 +259,19 @@ async def run(req: RunRequest) -> dict[str, Any]:
         except TimeoutError:
             for drone_id, proc in onboards.items():
                 codes.setdefault(drone_id, await stop_process(proc))
-        except asyncio.CancelledError:
-            # The operator stopped the run (Ctrl-C, SIGTERM): stop every process as on any exit, then keep
-            # what was flown (result.json) before passing the cancellation on.
-            stopped = True
-            current = asyncio.current_task()
-            if current is not None:
-                current.uncancel()
-            for drone_id, proc in onboards.items():
-                codes.setdefault(drone_id, await stop_process(proc))
         for task in pumps:
             with contextlib.suppress(Exception):
                 await task
+    except asyncio.CancelledError:
+        # The operator stopped the run (Ctrl-C, SIGTERM), in flight or still starting: stop every process as on
+        # any exit, then keep what was flown (result.json) before passing the cancellation on.
+        stopped = True
+        current = asyncio.current_task()
+        if current is not None:
+            current.uncancel()
     finally:
-        for proc in onboards.values():
-            await stop_process(proc)
+        for drone_id, proc in onboards.items():
+            codes.setdefault(drone_id, await stop_process(proc))
         if supervisor is not None:
             supervisor.cancel()
             with contextlib.suppress(asyncio.CancelledError):

@@ -5,6 +5,7 @@ from __future__ import annotations
 import math
 from collections.abc import Mapping, Sequence
 from pathlib import Path
+from typing import Any
 
 import matplotlib
 
@@ -14,6 +15,12 @@ from matplotlib.patches import Circle
 
 Vec3 = tuple[float, float, float]
 Obstacles = Sequence[tuple[Vec3, float]]
+
+
+def _legend(ax: Any) -> None:
+    """A legend, if anything is labelled (a run stopped before any flight has nothing to label)."""
+    if ax.get_legend_handles_labels()[0]:
+        ax.legend(fontsize=7)
 
 
 def _sphere(ax: object, center: Vec3, radius: float) -> None:
@@ -48,7 +55,7 @@ def trajectory_plots(out: Path, tracks: Mapping[str, Sequence[Vec3]], obstacles:
     ax.set_ylabel("y north [m]")
     ax.set_zlabel("z up [m]")
     ax.set_title(title)
-    ax.legend(fontsize=7)
+    _legend(ax)
     paths.append(out / "trajectory_3d.png")
     fig.savefig(paths[-1], dpi=110)
     plt.close(fig)
@@ -94,7 +101,7 @@ def time_plot(path: Path, series: Mapping[str, tuple[Sequence[float], Sequence[f
     ax.set_ylabel(ylabel)
     ax.set_title(title)
     ax.grid(True, alpha=0.3)
-    ax.legend(fontsize=7)
+    _legend(ax)
     fig.tight_layout()
     fig.savefig(path, dpi=110)
     plt.close(fig)
@@ -121,7 +128,7 @@ def assignment_plot(path: Path, starts: Mapping[str, Vec3], routes: Mapping[str,
     ax.set_ylabel("y north [m]")
     ax.set_title(title)
     ax.grid(True, alpha=0.3)
-    ax.legend(fontsize=7)
+    _legend(ax)
     fig.savefig(path, dpi=110)
     plt.close(fig)
     return path
