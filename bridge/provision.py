@@ -164,7 +164,7 @@ def write_node_configs(fleet: Fleet) -> None:
     """Every node's ``zenoh-peer.json5`` (and ``zenoh-client.json5`` when ``routers`` are given) and the router's
     ``zenoh-router.json5``, with the manifest's endpoints and absolute paths into this keystore (for zenohd and
     tools other than skybid, which builds the same configs from the keystore itself)."""
-    from onboard.zenoh_tls import secure_client_config, secure_peer_config, secure_router_config
+    from onboard.gossip.zenoh_tls import secure_client_config, secure_peer_config, secure_router_config
 
     def dump(path: Path, cfg: dict[str, Any]) -> None:
         _write_public(path, (json.dumps(cfg, indent=2) + "\n").encode())

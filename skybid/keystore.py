@@ -14,7 +14,7 @@ One directory per fleet, made by ``skybid fleet provision`` (the anchor is SROS2
     signing/fleet.key           the ground bridge's fleet system key (sysid 251; 0600)
 
 The zenoh access-control list is built from the manifest wherever a config is made
-(`onboard.zenoh_tls.fleet_cert_acl`), so it always matches ``fleet.json``.
+(`onboard.gossip.zenoh_tls.fleet_cert_acl`), so it always matches ``fleet.json``.
 
 A node deployed in the field needs ``fleet.json``, ``ca/ca.pem``, its own ``nodes/<CN>/`` and
 its signing key(s) (a ground station: every vehicle's, to sign its commands); never ``ca/ca.key``.

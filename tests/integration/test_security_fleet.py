@@ -17,10 +17,10 @@ import pytest
 import zenoh
 
 from bridge.provision import provision, revoke, rotate
-from onboard import bus
-from onboard.bus import MavTopic, Topic
-from onboard.zenoh_config import ZenohConfigError, listening_locators, loopback_config, to_zenoh
-from onboard.zenoh_tls import (
+from onboard.gossip import bus
+from onboard.gossip.bus import MavTopic, Topic
+from onboard.gossip.zenoh_config import ZenohConfigError, listening_locators, loopback_config, to_zenoh
+from onboard.gossip.zenoh_tls import (
     LinkGuard,
     fleet_cert_acl,
     secure_client_config,

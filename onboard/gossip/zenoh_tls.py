@@ -28,7 +28,13 @@ from collections.abc import Collection, Sequence
 from dataclasses import dataclass
 from typing import TYPE_CHECKING, Any
 
-from onboard.zenoh_config import DEFAULT_LEASE_MS, ZenohConfigError, client_config, lan_peer_config, router_config
+from onboard.gossip.zenoh_config import (
+    DEFAULT_LEASE_MS,
+    ZenohConfigError,
+    client_config,
+    lan_peer_config,
+    router_config,
+)
 from skybid.keystore import ROUTER_CN, Fleet, drone_cn, ground_cn
 
 if TYPE_CHECKING:
