@@ -85,6 +85,7 @@ class BridgeOptions:
     signing_keys: Mapping[int, bytes] = field(default_factory=dict)
     gcs_allow_unsigned: tuple[str, ...] = ()  # links whose commands are forwarded unsigned (MAVSDK 4.1, QGC)
     per_drone_allow_unsigned: bool = False  # the same for the --port-per-drone links
+    link_guard: Any = None  # `onboard.gossip.zenoh_tls.LinkGuard` with --fleet: counts links from non-members
 
 
 #: Counter (a `bridge.gcs.LinkStats` field, and ``gcs_<name>`` in the bridge's totals) per verdict on a command.
@@ -136,7 +137,8 @@ class Bridge:
         self._up_pending = False
         self._loop: asyncio.AbstractEventLoop | None = None
         self.recorder = Recorder(opts.tlog) if opts.tlog is not None else None
-        self.mesh = Mesh(opts.mission, opts.zenoh_config, self._on_up, self._on_bus, self._on_alive)
+        self.mesh = Mesh(opts.mission, opts.zenoh_config, self._on_up, self._on_bus, self._on_alive,
+                         link_guard=opts.link_guard)
         self._announce_until_seq = 0
         self._next_tasks_resend = 0.0
         self._resynced = False

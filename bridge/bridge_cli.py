@@ -10,7 +10,7 @@ import sys
 from pathlib import Path
 from typing import TYPE_CHECKING, Any
 
-from bridge.cli_common import add_zenoh_arguments, run_until_stopped, zenoh_config_of
+from bridge.cli_common import add_zenoh_arguments, link_guard_of, run_until_stopped, zenoh_config_of
 
 if TYPE_CHECKING:
     from skybid.scenario import BridgeFault
@@ -109,13 +109,18 @@ async def _bridge_main(args: argparse.Namespace, stop: asyncio.Event) -> int:
         if not sep or not head.isdigit():
             raise ValueError(f"--signing-key: expected ID=FILE, got {spec!r}")
         keys[int(head)] = load_key(Path(path))
+    if args.fleet is not None:  # every vehicle's key and the fleet system's, unless given on the command line
+        from skybid.keystore import FLEET_SYSID, load_fleet
+
+        for sysid, path in load_fleet(args.fleet).signing_keys().items():
+            keys.setdefault(args.sysid if sysid == FLEET_SYSID else sysid, load_key(path))
     # The implicit QGC link is signed-only like any other: udpout accepts replies from any local process.
     gcs = tuple(args.gcs) or (() if args.gcs_allow_unsigned else (DEFAULT_GCS,))
     opts = BridgeOptions(args.mission, zenoh_config_of(args), gcs,
                          args.port_per_drone, args.sysid, args.compid, origin, known, args.tlog, args.ports_file,
                          print_events=not args.quiet, signing_keys=keys,
                          gcs_allow_unsigned=tuple(args.gcs_allow_unsigned),
-                         per_drone_allow_unsigned=args.port_per_drone_allow_unsigned)
+                         per_drone_allow_unsigned=args.port_per_drone_allow_unsigned, link_guard=link_guard_of(args))
     bridge = Bridge(opts)
 
     async def write_stats() -> None:

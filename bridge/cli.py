@@ -71,6 +71,9 @@ def _add_run_arguments(p: argparse.ArgumentParser) -> None:
                    help="no MAVLink 2 signing between onboard and simulated vehicles (default: a fresh key per "
                         "vehicle and run, unsigned frames rejected)")
     if p.prog.endswith("run"):
+        p.add_argument("--secure", action="store_true",
+                       help="field security: provision a fleet keystore in OUT/fleet and run every drone and the "
+                            "bridge with it (mTLS-only zenoh, access control by certificate, signing keys from it)")
         p.add_argument("--controller", choices=[c.value for c in ControllerKind], default=None,
                        help="control law (default: the scenario's)")
         p.add_argument("--bridge", action="store_true",
@@ -93,7 +96,8 @@ def _cmd_run(args: argparse.Namespace) -> int:
     req = RunRequest(args.scenario, ControllerKind(args.controller) if args.controller else None, args.speed,
                      args.out, dict(args.vehicle), bypass=not args.no_bypass, quiet=args.quiet, flavor=args.flavor,
                      rebid=not args.no_rebid, signing=not args.no_signing, bridge=args.bridge,
-                     bridge_args=tuple(args.bridge_arg), idle_timeout_s=args.idle_timeout_s)
+                     bridge_args=tuple(args.bridge_arg), idle_timeout_s=args.idle_timeout_s,
+                     secure=args.secure)
     try:
         result = asyncio.run(_cancel_on_sigterm(run(req)))
     except ScenarioError as err:
@@ -229,16 +233,19 @@ def _default_batch_dir(name: str) -> Path:
 
 def _cmd_onboard(args: argparse.Namespace) -> int:
     if args.dry_run:
+        from onboard.cli.daemon import apply_fleet, zenoh_config
         from onboard.mission.dryrun import DryRunRequest, main_dry_run
         from onboard.vehicle.link_errors import ConnectError, LinkError
         from skybid.endpoints import EndpointError
 
         zcfg = None
-        if not args.no_fleet:
-            from onboard.gossip.zenoh_config import load_config, loopback_config
-
-            zcfg = load_config(args.zenoh) if args.zenoh else loopback_config(
-                connect=[int(c) if c.isdigit() else c for c in args.zenoh_connect])
+        try:
+            apply_fleet(args)  # --fleet: the keystore's config and signing key
+            if not args.no_fleet:
+                zcfg = zenoh_config(args)
+        except ValueError as err:
+            print(f"skybid onboard: error: {err}", file=sys.stderr)
+            return 2
         req = DryRunRequest(args.vehicle, args.drone_id, args.mission or "skybid", zcfg, args.signing_key)
         try:
             return main_dry_run(req, need_fleet=not args.no_fleet)
@@ -331,6 +338,13 @@ def _build_parser() -> argparse.ArgumentParser:
                           description=bridge_cli.STATUS_DESCRIPTION)
     bridge_cli.add_status_arguments(stat)
     stat.set_defaults(handler=bridge_cli.run_status_from_args)
+
+    from bridge import fleet_cli
+
+    flt = sub.add_parser("fleet", help="fleet keystore: provision, rotate, revoke (certificates, ACL, signing keys)",
+                         description=fleet_cli.DESCRIPTION, formatter_class=argparse.RawDescriptionHelpFormatter)
+    fleet_cli.add_arguments(flt)
+    flt.set_defaults(handler=fleet_cli.run_from_args)
 
     scen = sub.add_parser("scenarios", help="list the built-in scenarios", description="List built-in scenarios.")
     scen.set_defaults(handler=_cmd_scenarios)

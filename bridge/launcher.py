@@ -16,6 +16,7 @@ import functools
 import json
 import math
 import os
+import shutil
 import signal
 import socket
 import sys
@@ -26,8 +27,9 @@ from pathlib import Path
 from typing import Any, ClassVar
 
 from bridge import metrics
+from skybid.keystore import Fleet
 from skybid.portsfile import PORTS_PREFIX
-from skybid.scenario import ControllerKind, MissionKind, Scenario
+from skybid.scenario import ControllerKind, MissionKind, Scenario, ScenarioError
 from skybid.scenario_files import load_scenario
 from skybid.signing import write_key, write_run_keys
 from skybid.testing import stop_process
@@ -51,6 +53,7 @@ class RunRequest:
     signing: bool = True  # MAVLink 2 signing onboard <-> simulated vehicle, a fresh key per vehicle and run
     bridge: bool = False  # start the ground bridge even if the scenario does not ask for it
     bridge_args: tuple[str, ...] = ()  # extra `skybid bridge` arguments (e.g. more --gcs links)
+    secure: bool = False  # a fleet keystore in OUT/fleet: mTLS zenoh, ACL by certificate, its signing keys
     idle_timeout_s: float | None = None  # finished drones wait this long for new tasks (default: see stay_s)
 
     @property
@@ -172,7 +175,14 @@ async def run(req: RunRequest) -> dict[str, Any]:
     pumps: list[asyncio.Task[None]] = []
     bridges: list[asyncio.subprocess.Process] = []  # the run's bridge, and the one restarted after a crash
     supervisor: asyncio.Task[None] | None = None
-    keys = write_run_keys(out / "keys", simulated) if req.signing and simulated else {}
+    fleet = _secure_fleet(scenario, out) if req.secure else None
+    if fleet is not None and not req.signing:
+        raise ScenarioError("--secure signs every MAVLink link: it cannot be combined with --no-signing")
+    if fleet is not None:
+        keys = {d: fleet.vehicle_key(d) for d in simulated}
+    else:
+        keys = write_run_keys(out / "keys", simulated) if req.signing and simulated else {}
+    fleet_args = ["--fleet", str(fleet.root)] if fleet is not None else []
     sim_signing = [a for s, f in keys.items() for a in ("--signing-key", f"{s}={f}")]
     fault_args = ["--inject-faults"] if scenario.faults.active else []
     try:
@@ -197,18 +207,21 @@ async def run(req: RunRequest) -> dict[str, Any]:
         mesh_ports = distinct_free_tcp_ports(len(scenario.drones))  # the first drone's is the mesh's seed
         mission_id = f"{scenario.name}-{os.getpid()}"[:64]
         # Where the mesh is, for `skybid bridge` / `skybid status` started by hand.
-        (out / "mesh.json").write_text(json.dumps({"mission": mission_id, "zenoh_connect": mesh_ports}))
+        (out / "mesh.json").write_text(json.dumps({"mission": mission_id, "zenoh_connect": mesh_ports,
+                                                   **({"fleet": str(fleet.root)} if fleet is not None else {})}))
         bridge_fault = scenario.faults.bridge
         if scenario.bridge or req.bridge or bridge_fault is not None:
             # The fleet system (sysid 251) gets a key of its own: what ground stations sign commands to it with.
             fleet_key: dict[int, Path] = {}
-            if req.signing:
+            if fleet is not None:
+                fleet_key[FLEET_SYSID] = fleet.fleet_key()
+            elif req.signing:
                 write_run_keys(out / "keys", [])  # the owner-only folder
                 fleet_key[FLEET_SYSID] = out / "keys" / f"fleet{FLEET_SYSID}.key"
                 fleet_key[FLEET_SYSID].unlink(missing_ok=True)  # a read-only key file of an earlier run
                 write_key(fleet_key[FLEET_SYSID])
             bridge_args = [*(a for s, f in {**keys, **fleet_key}.items() for a in ("--signing-key", f"{s}={f}")),
-                           *req.bridge_args]
+                           *(fleet_args and [*fleet_args, "--zenoh-listen", "0"]), *req.bridge_args]
             bridges.append(await start_bridge(ref, mission_id, mesh_ports, out, env,
                                               [*bridge_args, *(["--inject-faults"] if bridge_fault else [])],
                                               allow_unsigned=not req.signing))
@@ -241,7 +254,7 @@ async def run(req: RunRequest) -> dict[str, Any]:
                 args += ["--idle-timeout-s", str(req.stay_s)]
             if d.drone_id in keys:
                 args += ["--signing-key", str(keys[d.drone_id])]
-            args += fault_args
+            args += fault_args + fleet_args
             proc = await asyncio.create_subprocess_exec(*args, stdin=asyncio.subprocess.DEVNULL,
                                                         stdout=asyncio.subprocess.PIPE,
                                                         stderr=asyncio.subprocess.STDOUT, env=env)
@@ -287,6 +300,16 @@ async def run(req: RunRequest) -> dict[str, Any]:
     if stopped:
         raise asyncio.CancelledError
     return result
+
+
+def _secure_fleet(scenario: Scenario, out: Path) -> Fleet:
+    """``--secure``: a fresh keystore for this run's drones and its ground bridge (CN ground-bridge)."""
+    from bridge.provision import provision
+
+    root = out / "fleet"
+    if root.exists():  # a reused --out folder: never fly with an earlier run's keys
+        shutil.rmtree(root)
+    return provision(root, [d.drone_id for d in scenario.drones], ["bridge"])
 
 
 async def start_bridge(scenario_ref: str, mission_id: str, mesh_ports: Sequence[int], out: Path,
@@ -484,6 +507,7 @@ def _waypoint_result(scenario: Scenario, out: Path, obstacles: list[tuple[metric
         "consensus": {"epochs": max((c.get("epochs", 0) for c in consensus), default=0),
                       "messages": sum(c.get("published", 0) for c in consensus),
                       "malformed": sum(c.get("malformed", 0) for c in consensus),
+                      "refused_links": sum(c.get("refused_links", 0) for c in consensus),
                       "disagreed_epochs": disagreed},
     }
 

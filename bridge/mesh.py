@@ -30,6 +30,7 @@ import zenoh
 from onboard.gossip import bus
 from onboard.gossip.bus import GROUND, BusMessage, BusProtocolError, MavTopic, Snapshot, TaskAnnounce, Topic
 from onboard.gossip.zenoh_config import to_zenoh
+from onboard.gossip.zenoh_tls import LinkGuard
 
 log = logging.getLogger(__name__)
 
@@ -50,12 +51,14 @@ class MeshStats:
     bus_messages: int = 0
     malformed: int = 0
     tasks_published: int = 0
+    refused_links: int = 0  # links from peers that are not fleet members (--fleet; `LinkGuard`)
 
 
 class Mesh:
     def __init__(self, mission: str, zenoh_config: Mapping[str, Any] | zenoh.Config, on_up: OnUp, on_bus: OnBus,
-                 on_alive: OnAlive) -> None:
+                 on_alive: OnAlive, link_guard: LinkGuard | None = None) -> None:
         self.mission = bus.validate_mission_id(mission)
+        self._link_guard = link_guard
         self._config = zenoh_config
         self._on_up = on_up
         self._on_bus = on_bus
@@ -79,6 +82,8 @@ class Mesh:
             raise RuntimeError(f"zenoh: cannot open the bridge's session: {exc}") from None
         s = self.session
         _close_before_exit(s)
+        if self._link_guard is not None:
+            self._link_guard.attach(s, self._refused_link)
         self._entities = [
             # On zenoh's own receive thread (no hand-off to a Python thread): the callback only writes to sockets.
             s.declare_subscriber(bus.mav_pattern(self.mission, MavTopic.UP),
@@ -90,6 +95,9 @@ class Mesh:
                                               congestion_control=zenoh.CongestionControl.BLOCK)
 
     # -- zenoh threads: copy out, hand over ---------------------------------------------------------------
+    def _refused_link(self, _name: str | None) -> None:
+        self.stats.refused_links += 1
+
     def _up(self, sample: zenoh.Sample) -> None:
         now = time.time()
         key = str(sample.key_expr)

@@ -254,3 +254,16 @@ def revoke(root: str | Path, cn: str, *, keep_ca: bool = False, node_days: int =
                           fleet.connect, fleet.routers)
     write_node_configs(new)
     return new
+
+
+def describe(root: str | Path) -> dict[str, Any]:
+    """The manifest plus each certificate's expiry (``skybid fleet show``)."""
+    fleet = load_fleet(root)
+
+    def expiry(path: Path) -> str:
+        return x509.load_pem_x509_certificate(path.read_bytes()).not_valid_after_utc.isoformat()
+
+    return {"root": str(fleet.root), "generation": fleet.generation, "drones": list(fleet.drones),
+            "ground": list(fleet.ground), "revoked": list(fleet.revoked), "ca_expires": expiry(fleet.ca_cert),
+            "nodes": {cn: expiry(fleet.node_dir(cn) / "cert.pem") for cn in (*fleet.members, ROUTER_CN)
+                      if (fleet.node_dir(cn) / "cert.pem").is_file()}}

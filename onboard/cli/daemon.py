@@ -62,7 +62,12 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
                    help="zenoh config (json5) for the fleet mesh (default: a loopback peer with --zenoh-connect)")
     p.add_argument("--zenoh-connect", action="append", default=[], metavar="PORT|LOCATOR",
                    help="loopback peer to dial (repeatable) when no --zenoh file is given")
-    p.add_argument("--zenoh-listen", type=int, default=0, metavar="PORT", help="loopback port to listen on (0: any)")
+    p.add_argument("--zenoh-listen", type=int, default=None, metavar="PORT",
+                   help="loopback port to listen on (0: any; default 0, with --fleet the keystore's listen endpoints)")
+    p.add_argument("--fleet", type=Path, metavar="DIR",
+                   help="fleet keystore (skybid fleet provision): this drone's certificate and MAVLink signing key; "
+                        "the mesh is mTLS-only with the fleet's access control, anything unauthenticated is refused "
+                        "(docs/security.md). Not with --zenoh")
     p.add_argument("--mission", default=None, metavar="NAME",
                    help="mission id on the bus (default: the scenario name); drones of one mission share it")
     p.add_argument("--spin-us", type=_spin, default=None, metavar="US|auto",
@@ -223,12 +228,42 @@ def fleet_options(args: argparse.Namespace) -> FleetOptions:
                         idle_timeout_s=args.idle_timeout_s)
 
 
-def _zenoh_config(args: argparse.Namespace) -> Any:
+def zenoh_config(args: argparse.Namespace) -> Any:
     from onboard.gossip.zenoh_config import load_config, loopback_config
 
+    connect = [int(c) if c.isdigit() else c for c in args.zenoh_connect]
+    if args.fleet is not None:
+        from onboard.gossip.zenoh_tls import node_config
+        from skybid.keystore import drone_cn, load_fleet
+
+        return node_config(load_fleet(args.fleet), drone_cn(args.drone_id), listen_port=args.zenoh_listen,
+                           connect=connect)
     return (load_config(args.zenoh) if args.zenoh else
-            loopback_config(listen_port=args.zenoh_listen,
-                            connect=[int(c) if c.isdigit() else c for c in args.zenoh_connect]))
+            loopback_config(listen_port=args.zenoh_listen or 0, connect=connect))
+
+
+def apply_fleet(args: argparse.Namespace) -> None:
+    """``--fleet``: check the keystore holds this drone, and take its signing key unless one is given."""
+    if args.fleet is None:
+        return
+    from skybid.keystore import drone_cn, load_fleet
+
+    if args.zenoh is not None:
+        raise ValueError("--fleet and --zenoh: the keystore makes the zenoh config, give one or the other")
+    fleet = load_fleet(args.fleet)
+    fleet.node(drone_cn(args.drone_id))  # a member, files present and owner-only
+    if args.signing_key is None:
+        args.signing_key = fleet.vehicle_key(args.drone_id)
+
+
+def link_guard_options(args: argparse.Namespace) -> dict[str, Any]:
+    """``open_bus`` keyword arguments for ``--fleet``: count (and log) links from non-members."""
+    if args.fleet is None:
+        return {}
+    from onboard.gossip.zenoh_tls import LinkGuard
+    from skybid.keystore import drone_cn, load_fleet
+
+    return {"link_guard": LinkGuard.for_fleet(load_fleet(args.fleet), drone_cn(args.drone_id))}
 
 
 async def _main_roster(args: argparse.Namespace, shutdown: Shutdown) -> int:
@@ -268,7 +303,7 @@ async def _main_roster(args: argparse.Namespace, shutdown: Shutdown) -> int:
             log("base", state.vehicle_time_s, base_enu_m=list(base), source="option" if args.base else "home",
                 soc=round(soc, 3))
             need = 1 if fleet.require_peers is None else fleet.require_peers
-            zcfg = _zenoh_config(args)
+            zcfg = zenoh_config(args)
             # The roster session closes before the bus opens (a loopback seed drone listens on one port). A
             # signal until then cancels the start-up: nothing is armed yet.
             async with exchange(zcfg, mission_id, me, need, fleet.fleet_timeout_s) as roster:
@@ -282,7 +317,7 @@ async def _main_roster(args: argparse.Namespace, shutdown: Shutdown) -> int:
             scenario = roster_scenario(mission_id, entries, mission_spec)
             drone = scenario.drone(args.drone_id)
             summary, done = await run_mission(link, scenario, drone, options, log, zcfg, mission_id,
-                                                    fleet, shutdown.stop)
+                                                    fleet, shutdown.stop, bus_options=link_guard_options(args))
             if done.outcome is not Outcome.COMPLETED:
                 log("stopped", link.state.vehicle_time_s, reason=done.outcome.value,
                     **({"signal": shutdown.signal_name} if shutdown.signal_name else {}))
@@ -294,6 +329,7 @@ async def _main_roster(args: argparse.Namespace, shutdown: Shutdown) -> int:
 
 
 async def _main(args: argparse.Namespace, shutdown: Shutdown) -> int:
+    apply_fleet(args)
     if args.scenario is None:
         return await _main_roster(args, shutdown)
     scenario = load_scenario(args.scenario)
@@ -326,8 +362,9 @@ async def _main(args: argparse.Namespace, shutdown: Shutdown) -> int:
             else:
                 from onboard.mission.runner import run_mission
 
-                zcfg = _zenoh_config(args)
+                zcfg = zenoh_config(args)
                 bus_options = fault_bus_options(scenario, args, link) if args.inject_faults else {}
+                bus_options |= link_guard_options(args)
                 summary, done = await run_mission(link, scenario, drone, options, log, zcfg,
                                                         args.mission or scenario.name, fleet, shutdown.stop,
                                                         bus_options=bus_options)

@@ -57,6 +57,7 @@ from onboard.gossip.membership import Mission
 from onboard.gossip.timers import GossipConfig
 from onboard.gossip.zenoh_config import to_zenoh
 from onboard.gossip.zenoh_session import BusError, _run_in_daemon, close_session, open_session
+from onboard.gossip.zenoh_tls import LinkGuard
 from onboard.gossip.zenoh_worker import BusStats, GossipWorker, Notification, _InboxItem, _Item
 
 __all__ = ["BusError", "BusStats", "FaultConfig", "Notification", "PoseSeen", "ZenohBus", "open_bus"]
@@ -127,8 +128,10 @@ class ZenohBus:
         queue_size: int = 8192,
         incarnation: int | None = None,
         clock: Callable[[], float] = time.monotonic,
+        link_guard: LinkGuard | None = None,
     ) -> None:
         self.mission = mission
+        self._link_guard = link_guard
         self.drone_id = drone_id
         self.core = GossipNode(
             mission, drone_id, gossip, incarnation=time.time_ns() if incarnation is None else incarnation
@@ -278,11 +281,16 @@ class ZenohBus:
         loop = asyncio.get_running_loop()
         self._loop = loop
         self._session = await open_session(to_zenoh(self._zconfig), self._open_timeout_s)
+        if self._link_guard is not None:  # a fleet keystore's node: count links from non-members
+            self._link_guard.attach(self._session, self._refused_link)
         try:
             self._declare()
         except zenoh.ZError as exc:
             await self._close()
             raise BusError(f"zenoh declaration failed: {exc}") from None
+
+    def _refused_link(self, _name: str | None) -> None:  # zenoh's thread (the only writer of the counter)
+        self.stats.refused_links += 1
 
     async def _join(self, autostart: bool) -> None:
         """Catch up from peers' snapshots, then show our token (and start). The pump must be running."""

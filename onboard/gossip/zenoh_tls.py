@@ -24,7 +24,7 @@ from __future__ import annotations
 
 import logging
 import threading
-from collections.abc import Collection, Sequence
+from collections.abc import Callable, Collection, Sequence
 from dataclasses import dataclass
 from typing import TYPE_CHECKING, Any
 
@@ -44,6 +44,7 @@ __all__ = [
     "LinkGuard",
     "LinkGuardStats",
     "fleet_cert_acl",
+    "node_config",
     "secure_client_config",
     "secure_loopback_config",
     "secure_peer_config",
@@ -176,13 +177,20 @@ class LinkGuard:
         self.stats = LinkGuardStats()
         self.refused_names: list[str] = []
         self._listener: Any = None
+        self._on_refused: Callable[[str | None], None] | None = None
 
     @classmethod
     def for_fleet(cls, fleet: Fleet, owner: str) -> LinkGuard:
         return cls(fleet.members, owner)
 
-    def attach(self, session: zenoh.Session) -> None:
-        """Watch ``session``'s links (the ones open now too)."""
+    def as_dict(self) -> dict[str, Any]:
+        with self._lock:
+            return {"links": self.stats.links, "refused_links": self.stats.refused_links,
+                    "refused_names": sorted(set(self.refused_names))}
+
+    def attach(self, session: zenoh.Session, on_refused: Callable[[str | None], None] | None = None) -> None:
+        """Watch ``session``'s links (the ones open now too); ``on_refused(name)`` runs on zenoh's thread."""
+        self._on_refused = on_refused
         self._listener = session.info.declare_link_events_listener(self._on_event, history=True)
 
     def allowed(self, name: str | None) -> bool:
@@ -200,5 +208,17 @@ class LinkGuard:
                 return
             self.stats.refused_links += 1
             self.refused_names.append(str(name))
+        if self._on_refused is not None:
+            self._on_refused(name)
         log.warning("%s: refused a link from %s (%s): not a member of the fleet; nothing passes on it",
                     self._owner, event.link.dst, name or "no certificate name")
+
+
+def node_config(fleet: Fleet, cn: str, *, listen_port: int | None, connect: Sequence[str | int]) -> dict[str, Any]:
+    """What ``skybid onboard|bridge --fleet`` run: node ``cn`` of ``fleet`` as a mesh peer. ``listen_port``
+    (``--zenoh-listen``) means ``tls/127.0.0.1:<port>``; None: the manifest's listen endpoints (provisioning's
+    ``--listen``, ``tls/0.0.0.0:7447`` by default). It dials ``connect`` (``--zenoh-connect``) and the
+    manifest's ``--connect`` endpoints."""
+    listen: list[str | int] = [listen_port] if listen_port is not None else list(fleet.listen)
+    dial: list[str | int] = [*connect, *(e for e in fleet.connect if e not in connect)]
+    return secure_peer_config(fleet, cn, listen=listen, connect=dial)

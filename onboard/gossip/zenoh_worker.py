@@ -89,6 +89,7 @@ class BusStats:
     snapshots_served: int = 0
     snapshot_replies: int = 0
     poses: int = 0  # other drones' poses taken on the loop (not in ``received``)
+    refused_links: int = 0  # links from a peer that is not a fleet member (`LinkGuard`; zenoh's thread)
 
     def as_dict(self) -> dict[str, int]:
         return {name: getattr(self, name) for name in self.__slots__}
