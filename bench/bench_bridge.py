@@ -41,17 +41,41 @@ def _free_tcp_port() -> int:
         return int(s.getsockname()[1])
 
 
+# -- mTLS (bench_security.py): SKYBID_BENCH_FLEET=DIR makes every session a node of that fleet keystore -----
+
+def _zconfig(cn: str, listen_port: int = 0, connect: list[int] | None = None) -> Any:
+    from onboard.gossip.zenoh_config import loopback_config
+
+    fleet_dir = os.environ.get("SKYBID_BENCH_FLEET")
+    if not fleet_dir:
+        return loopback_config(listen_port=listen_port, connect=connect or [])
+    from onboard.gossip.zenoh_tls import secure_loopback_config
+    from skybid.keystore import load_fleet
+
+    return secure_loopback_config(load_fleet(fleet_dir), cn, listen_port=listen_port, connect=connect or [])
+
+
+def _relay_key() -> str:
+    # The fleet's ACL lets drone1 publish only under its own keys.
+    return f"skybid/{MISSION}/1/@mav/up" if os.environ.get("SKYBID_BENCH_FLEET") else "bench/relay"
+
+
+def _bridge_zenoh_args() -> list[str]:
+    fleet_dir = os.environ.get("SKYBID_BENCH_FLEET")
+    return ["--fleet", fleet_dir, "--zenoh-listen", "0"] if fleet_dir else []
+
+
 # -- the onboard process ---------------------------------------------------------------------------------
 
 async def _onboard(ports: list[int], zenoh_port: int, tap: bool) -> dict[str, Any]:
     import zenoh
 
-    from onboard.gossip.zenoh_config import loopback_config, to_zenoh
+    from onboard.gossip.zenoh_config import to_zenoh
     from onboard.vehicle.link import open_link
     from onboard.vehicle.link_config import LinkConfig
     from onboard.vehicle.mavtap import open_tap
 
-    session = zenoh.open(to_zenoh(loopback_config(listen_port=zenoh_port)))
+    session = zenoh.open(to_zenoh(_zconfig("drone1", listen_port=zenoh_port)))
     try:
         async with contextlib.AsyncExitStack() as stack:
             taps = []
@@ -84,11 +108,11 @@ def relay_main(args: argparse.Namespace) -> None:
     """``--role zpub``: UDP in -> zenoh put; ``--role zsub``: zenoh sample -> UDP to the ground (no MAVLink)."""
     import zenoh
 
-    from onboard.gossip.zenoh_config import loopback_config, to_zenoh
+    from onboard.gossip.zenoh_config import to_zenoh
 
     if args.role == "zpub":
-        session = zenoh.open(to_zenoh(loopback_config(listen_port=args.zenoh_port)))
-        pub = session.declare_publisher("bench/relay", congestion_control=zenoh.CongestionControl.DROP)
+        session = zenoh.open(to_zenoh(_zconfig("drone1", listen_port=args.zenoh_port)))
+        pub = session.declare_publisher(_relay_key(), congestion_control=zenoh.CongestionControl.DROP)
         sock = socket.socket(socket.AF_INET, socket.SOCK_DGRAM)
         sock.bind(("127.0.0.1", 0))
         print(sock.getsockname()[1], flush=True)
@@ -98,14 +122,14 @@ def relay_main(args: argparse.Namespace) -> None:
             with contextlib.suppress(TimeoutError):
                 pub.put(sock.recv(65536))
     else:
-        session = zenoh.open(to_zenoh(loopback_config(connect=[args.zenoh_port])))
+        session = zenoh.open(to_zenoh(_zconfig("ground-bench", connect=[args.zenoh_port])))
         out = socket.socket(socket.AF_INET, socket.SOCK_DGRAM)
         ground = ("127.0.0.1", int(args.vehicle_ports))
 
         def forward(sample: zenoh.Sample) -> None:
             out.sendto(sample.payload.to_bytes(), ground)
 
-        session.declare_subscriber("bench/relay", zenoh.handlers.Callback(forward, indirect=False))
+        session.declare_subscriber(_relay_key(), zenoh.handlers.Callback(forward, indirect=False))
         print("ready", flush=True)
         time.sleep(args.duration)
     session.close()  # type: ignore[no-untyped-call]
@@ -279,7 +303,7 @@ async def _run_case(n: int, rate_hz: float, duration_s: float, tap: bool, bridge
             bridge_proc = subprocess.Popen(
                 [sys.executable, "-m", "bridge.cli", "bridge", "--mission", MISSION, "--zenoh-connect", str(zport),
                  "--gcs", f"udpout://127.0.0.1:{ground.port}", "--quiet", "--ports-file", f"{tmp}/ports.json",
-                 "--stats-file", f"{tmp}/stats.json"],
+                 "--stats-file", f"{tmp}/stats.json", *_bridge_zenoh_args()],
                 env=env, stdout=subprocess.DEVNULL)
             while not Path(f"{tmp}/ports.json").exists():
                 await asyncio.sleep(0.05)
