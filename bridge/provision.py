@@ -267,3 +267,17 @@ def describe(root: str | Path) -> dict[str, Any]:
             "ground": list(fleet.ground), "revoked": list(fleet.revoked), "ca_expires": expiry(fleet.ca_cert),
             "nodes": {cn: expiry(fleet.node_dir(cn) / "cert.pem") for cn in (*fleet.members, ROUTER_CN)
                       if (fleet.node_dir(cn) / "cert.pem").is_file()}}
+
+
+def issue_outside(root: str | Path, cn: str, out_dir: Path, *, node_days: int = NODE_DAYS) -> Path:
+    """A key and a certificate of the fleet's CA for ``cn`` in ``out_dir``, *without* adding ``cn`` to the fleet:
+    a node staged before it joins (or a test's stranger). It opens TLS links, on which the fleet's access
+    control lets nothing pass, and every member counts it as a refused link."""
+    fleet = load_fleet(root)
+    if cn in fleet.members:
+        raise KeystoreError(f"{cn} is a member of the fleet already")
+    _private_dir(out_dir)
+    key = ec.generate_private_key(ec.SECP256R1())
+    _write_private(out_dir / "key.pem", _key_pem(key))
+    _write_public(out_dir / "cert.pem", _cert_pem(_issue(*_load_ca(fleet), cn, key.public_key(), node_days)))
+    return out_dir

@@ -17,7 +17,7 @@ import pytest
 import zenoh
 
 from bridge.launcher import RunRequest, run
-from bridge.provision import provision
+from bridge.provision import issue_outside, provision
 from onboard.allocation.auction import EpochInputs, centralised_replay
 from onboard.gossip import bus
 from onboard.gossip.bus import MavTopic
@@ -50,12 +50,14 @@ MAV_CMD_COMPONENT_ARM_DISARM = 400
 class Attack:
     """The adversaries, on a thread of their own until `stop`; what they saw for the assertions."""
 
-    def __init__(self, fleet: Fleet, mission: str, ports: list[int], foreign: Fleet) -> None:
+    def __init__(self, fleet: Fleet, mission: str, ports: list[int], foreign: Fleet, stranger: Path) -> None:
         self.fleet, self.mission, self.ports, self.foreign = fleet, mission, ports, foreign
+        self.stranger = stranger  # a certificate of the fleet's CA for drone9, not a member
         self.stop = threading.Event()
         self.captured: list[tuple[str, bytes]] = []
         self.outsiders_linked: list[str] = []
         self.forger_linked = False
+        self.stranger_linked = False
         self.sent = 0
         self.thread = threading.Thread(target=self._run, name="attack", daemon=True)
 
@@ -69,8 +71,17 @@ class Attack:
         return [no_cert, loopback_config(connect=self.ports),
                 secure_loopback_config(self.foreign, "drone1", connect=self.ports)]
 
+    def _stranger(self) -> dict[str, Any]:
+        cfg = secure_loopback_config(self.fleet, "ground-bridge", connect=self.ports)
+        tls = cfg["transport"]["link"]["tls"]
+        for side in ("listen", "connect"):
+            tls[f"{side}_certificate"] = str(self.stranger / "cert.pem")
+            tls[f"{side}_private_key"] = str(self.stranger / "key.pem")
+        return cfg
+
     def _run(self) -> None:
         sessions = [zenoh.open(to_zenoh(c)) for c in self._outsiders()]
+        stranger = zenoh.open(to_zenoh(self._stranger()))
         forger = zenoh.open(to_zenoh(secure_loopback_config(self.fleet, "ground-bridge", connect=self.ports)))
         lock = threading.Lock()
 
@@ -89,9 +100,10 @@ class Attack:
             while not self.stop.wait(0.1):  # the attack's pace (10 Hz), not a synchronisation
                 with lock:
                     seen = list(self.captured[-8:])
-                for s in sessions:
+                for s in [*sessions, stranger]:
                     for d in (1, 2):
                         s.put(bus.key(self.mission, d, bus.Topic.STATE), os.urandom(64))
+                self.stranger_linked = self.stranger_linked or bool(stranger.info.peers_zid())
                 for key, payload in seen:  # the drones' own samples, replayed under their own keys
                     forger.put(key, payload)
                     if "/@mav/up" in key and len(payload) > 20:  # a signed vehicle frame, tampered, sent down
@@ -105,7 +117,7 @@ class Attack:
                 self.forger_linked = self.forger_linked or bool(forger.info.peers_zid())
             self.outsiders_linked = [str(z) for s in sessions for z in s.info.peers_zid()]
         finally:
-            for s in [*sessions, forger]:
+            for s in [*sessions, stranger, forger]:
                 s.close()  # type: ignore[no-untyped-call]
 
 
@@ -120,7 +132,9 @@ async def test_secure_run_under_attack_completes_with_the_centralised_assignment
             await asyncio.sleep(0.05)  # waiting for the launcher's file, bounded above
     mesh = json.loads((out / "mesh.json").read_text())
     fleet = load_fleet(mesh["fleet"])
-    attack = Attack(fleet, mesh["mission"], mesh["zenoh_connect"], provision(tmp_path / "foreign", [1, 2], []))
+    stranger = issue_outside(fleet.root, "drone9", tmp_path / "stranger")
+    attack = Attack(fleet, mesh["mission"], mesh["zenoh_connect"], provision(tmp_path / "foreign", [1, 2], []),
+                    stranger)
     attack.thread.start()
     try:
         result = await task
@@ -132,6 +146,12 @@ async def test_secure_run_under_attack_completes_with_the_centralised_assignment
     assert attack.sent > 20, "the attack did not run during the mission"
     assert attack.forger_linked and any("@mav/up" in k for k, _ in attack.captured)  # it was in the mesh ...
     assert attack.outsiders_linked == []  # ... the outsiders never were
+    # The stranger (the fleet's CA, not a member) got links, on which nothing passed: counted by every drone.
+    assert attack.stranger_linked
+    drones = [json.loads((out / f"drone{d}" / "onboard.json").read_text())["consensus"] for d in (1, 2)]
+    assert all(c["refused_links"] >= 1 for c in drones), drones
+    assert result["consensus"]["refused_links"] >= 2
+    assert "refused a link" in (out / "drone1" / "onboard.log").read_text()
     # Same assignment as the centralised allocator, on every drone, in the one epoch there was.
     m = gossip_mission(load_scenario(str(scenario_file)), mesh["mission"])
     expected = centralised_replay(EpochInputs(0, m.instance, m.config)).assignment_hash
