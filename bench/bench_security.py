@@ -31,16 +31,16 @@ import numpy as np
 
 sys.path.insert(0, str(Path(__file__).resolve().parent))
 
-import bench_bridge  # noqa: E402
+import bench_bridge
 
-from bridge.launcher import distinct_free_tcp_ports  # noqa: E402
-from bridge.provision import provision  # noqa: E402
-from onboard.allocation.auction import AllocatorConfig, AllocatorKind, EpochInputs, centralised_replay  # noqa: E402
-from onboard.allocation.instance import random_instance  # noqa: E402
-from onboard.cli.allocate import instance_document, launch_fleet  # noqa: E402
-from onboard.gossip.zenoh_config import loopback_config  # noqa: E402
-from onboard.gossip.zenoh_tls import secure_loopback_config  # noqa: E402
-from skybid.keystore import Fleet, drone_cn  # noqa: E402
+from bridge.launcher import distinct_free_tcp_ports
+from bridge.provision import provision
+from onboard.allocation.auction import AllocatorConfig, AllocatorKind, EpochInputs, centralised_replay
+from onboard.allocation.instance import random_instance
+from onboard.cli.allocate import instance_document, launch_fleet
+from onboard.gossip.zenoh_config import loopback_config
+from onboard.gossip.zenoh_tls import secure_loopback_config
+from skybid.keystore import Fleet, drone_cn
 
 
 async def agree_once(n: int, m: int, seed: int, fleet: Fleet | None, folder: Path, timeout_s: float) -> dict[str, Any]:

@@ -309,7 +309,8 @@ def _secure_fleet(scenario: Scenario, out: Path) -> Fleet:
     root = out / "fleet"
     if root.exists():  # a reused --out folder: never fly with an earlier run's keys
         shutil.rmtree(root)
-    return provision(root, [d.drone_id for d in scenario.drones], ["bridge"])
+    # Nodes started by hand against this run (skybid status --fleet) listen on a free loopback port.
+    return provision(root, [d.drone_id for d in scenario.drones], ["bridge"], listen=["tls/127.0.0.1:0"])
 
 
 async def start_bridge(scenario_ref: str, mission_id: str, mesh_ports: Sequence[int], out: Path,

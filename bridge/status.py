@@ -66,8 +66,11 @@ def bridge_commands(path: Path | None) -> dict[str, dict[str, Any]] | None:
         return None
     try:
         doc = json.loads(path.read_text())
-        return {name: {k: link[k] for k in ("allow_unsigned", *_COMMAND_COUNTERS) if k in link}
-                for name, link in doc.get("gcs", {}).items()}
+        links = {name: {k: link[k] for k in ("allow_unsigned", *_COMMAND_COUNTERS) if k in link}
+                 for name, link in doc.get("gcs", {}).items()}
+        if "refused_links" in doc.get("mesh", {}):  # --fleet: zenoh links from peers that are not members
+            links["zenoh: links refused (not fleet members)"] = {"refused_links": int(doc["mesh"]["refused_links"])}
+        return links
     except (OSError, ValueError, AttributeError, TypeError):
         return None
 
@@ -75,6 +78,9 @@ def bridge_commands(path: Path | None) -> dict[str, dict[str, Any]] | None:
 def render_bridge(links: dict[str, dict[str, Any]]) -> str:
     lines = ["ground link                         policy         signed  unchecked  unsigned  bad sig  no key"]
     for name, c in links.items():
+        if "refused_links" in c:
+            lines.append(f"{name:<50} {c['refused_links']:>6}")
+            continue
         policy = "allow-unsigned" if c.get("allow_unsigned") else "signed-only"
         lines.append(f"{name:<35} {policy:<14} {c.get('cmd_signed', 0):>6} {c.get('cmd_unchecked', 0):>10} "
                      f"{c.get('cmd_dropped_unsigned', 0):>9} {c.get('cmd_dropped_bad_signature', 0):>8} "

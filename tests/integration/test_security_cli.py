@@ -71,3 +71,13 @@ def test_onboard_and_bridge_refuse_a_bad_fleet_option(tmp_path: Path, capsys: py
     assert "readable by others" in capsys.readouterr().err
     assert main(["onboard", "--fleet", str(tmp_path), "--id", "1", *vehicle]) == 2
     assert "not a fleet keystore" in capsys.readouterr().err
+
+
+def test_status_shows_the_bridges_refused_links(tmp_path: Path) -> None:
+    from bridge.status import bridge_commands, render_bridge
+
+    path = tmp_path / "bridge_stats.json"
+    path.write_text(json.dumps({"gcs": {}, "mesh": {"refused_links": 3, "up_samples": 7}}))
+    links = bridge_commands(path)
+    assert links == {"zenoh: links refused (not fleet members)": {"refused_links": 3}}
+    assert render_bridge(links).splitlines()[1].split()[-1] == "3"
