@@ -37,7 +37,7 @@ from bridge.launcher import distinct_free_tcp_ports
 from bridge.provision import provision
 from onboard.allocation.auction import AllocatorConfig, AllocatorKind, EpochInputs, centralised_replay
 from onboard.allocation.instance import random_instance
-from onboard.cli.allocate import instance_document, launch_fleet
+from onboard.cli.allocate import FleetError, instance_document, launch_fleet
 from onboard.gossip.zenoh_config import loopback_config
 from onboard.gossip.zenoh_tls import secure_loopback_config
 from skybid.keystore import Fleet, drone_cn
@@ -78,10 +78,14 @@ async def main_async(args: argparse.Namespace) -> None:
         folder = Path(tmp)
         fleet = provision(folder / "fleet", list(range(1, 11)), ["bench"])
         rows: dict[tuple[str, str], list[dict[str, Any]]] = {}
-        for n, m in ((3, 10), (10, 100)):
+        for n, m in args.cases:
             for seed in range(args.seeds):
                 for mode in ("tcp", "mtls"):
-                    r = await agree_once(n, m, seed, fleet if mode == "mtls" else None, folder, 120.0)
+                    try:
+                        r = await agree_once(n, m, seed, fleet if mode == "mtls" else None, folder, 120.0)
+                    except FleetError as err:  # e.g. a 10-drone fleet on a starved machine: reported, not fatal
+                        print(f"  agreement {n}x{m} seed {seed} {mode}: FAILED {str(err)[:200]}", file=sys.stderr)
+                        continue
                     print(f"  agreement {n}x{m} seed {seed} {mode}: {r}", file=sys.stderr, flush=True)
                     rows.setdefault((f"{n}x{m}", mode), []).append(r)
         print("| agreement, N×M (auction, lossless) | mode | go → last agreed, median (min–max) ms | start-up + mesh s "
@@ -119,6 +123,8 @@ def main() -> None:
     p.add_argument("--seeds", type=int, default=3, help="instances per agreement case (default 3)")
     p.add_argument("--repeat", type=int, default=3, help="latency runs per mode (default 3)")
     p.add_argument("--duration", type=float, default=6.0, help="seconds per latency run (default 6)")
+    p.add_argument("--cases", type=lambda t: [tuple(int(v) for v in c.split("x")) for c in t.split(",")],
+                   default=[(3, 10), (10, 100)], help="agreement cases N x M (default 3x10,10x100)")
     asyncio.run(main_async(p.parse_args()))
 
 
