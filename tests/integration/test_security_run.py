@@ -126,7 +126,7 @@ async def test_secure_run_under_attack_completes_with_the_centralised_assignment
     scenario_file.write_text(SMALL)
     out = tmp_path / "run"
     task = asyncio.create_task(run(RunRequest(str(scenario_file), out_dir=out, quiet=True, secure=True,
-                                              bridge=True)))
+                                              bridge=True, idle_timeout_s=0.1)))  # end when done
     async with asyncio.timeout(60):
         while not (out / "mesh.json").exists() and not task.done():
             await asyncio.sleep(0.05)  # waiting for the launcher's file, bounded above
