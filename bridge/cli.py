@@ -74,6 +74,9 @@ def _add_run_arguments(p: argparse.ArgumentParser) -> None:
         p.add_argument("--secure", action="store_true",
                        help="field security: provision a fleet keystore in OUT/fleet and run every drone and the "
                             "bridge with it (mTLS-only zenoh, access control by certificate, signing keys from it)")
+        p.add_argument("--fleet", type=Path, metavar="DIR",
+                       help="--secure with this keystore (skybid fleet provision) instead of a fresh one: it must "
+                            "hold every drone of the scenario (and a ground station for the bridge)")
         p.add_argument("--controller", choices=[c.value for c in ControllerKind], default=None,
                        help="control law (default: the scenario's)")
         p.add_argument("--bridge", action="store_true",
@@ -97,7 +100,7 @@ def _cmd_run(args: argparse.Namespace) -> int:
                      args.out, dict(args.vehicle), bypass=not args.no_bypass, quiet=args.quiet, flavor=args.flavor,
                      rebid=not args.no_rebid, signing=not args.no_signing, bridge=args.bridge,
                      bridge_args=tuple(args.bridge_arg), idle_timeout_s=args.idle_timeout_s,
-                     secure=args.secure)
+                     secure=args.secure, fleet_dir=args.fleet)
     try:
         result = asyncio.run(_cancel_on_sigterm(run(req)))
     except ScenarioError as err:

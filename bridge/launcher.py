@@ -54,6 +54,7 @@ class RunRequest:
     bridge: bool = False  # start the ground bridge even if the scenario does not ask for it
     bridge_args: tuple[str, ...] = ()  # extra `skybid bridge` arguments (e.g. more --gcs links)
     secure: bool = False  # a fleet keystore in OUT/fleet: mTLS zenoh, ACL by certificate, its signing keys
+    fleet_dir: Path | None = None  # --secure with this keystore (skybid fleet provision) instead of a fresh one
     idle_timeout_s: float | None = None  # finished drones wait this long for new tasks (default: see stay_s)
 
     @property
@@ -175,7 +176,7 @@ async def run(req: RunRequest) -> dict[str, Any]:
     pumps: list[asyncio.Task[None]] = []
     bridges: list[asyncio.subprocess.Process] = []  # the run's bridge, and the one restarted after a crash
     supervisor: asyncio.Task[None] | None = None
-    fleet = _secure_fleet(scenario, out) if req.secure else None
+    fleet = _secure_fleet(scenario, out, req.fleet_dir) if req.secure or req.fleet_dir else None
     if fleet is not None and not req.signing:
         raise ScenarioError("--secure signs every MAVLink link: it cannot be combined with --no-signing")
     if fleet is not None:
@@ -183,6 +184,7 @@ async def run(req: RunRequest) -> dict[str, Any]:
     else:
         keys = write_run_keys(out / "keys", simulated) if req.signing and simulated else {}
     fleet_args = ["--fleet", str(fleet.root)] if fleet is not None else []
+    ground_args = ["--ground-name", fleet.ground[0]] if fleet is not None and fleet.ground else []
     sim_signing = [a for s, f in keys.items() for a in ("--signing-key", f"{s}={f}")]
     fault_args = ["--inject-faults"] if scenario.faults.active else []
     try:
@@ -221,7 +223,7 @@ async def run(req: RunRequest) -> dict[str, Any]:
                 fleet_key[FLEET_SYSID].unlink(missing_ok=True)  # a read-only key file of an earlier run
                 write_key(fleet_key[FLEET_SYSID])
             bridge_args = [*(a for s, f in {**keys, **fleet_key}.items() for a in ("--signing-key", f"{s}={f}")),
-                           *(fleet_args and [*fleet_args, "--zenoh-listen", "0"]), *req.bridge_args]
+                           *(fleet_args and [*fleet_args, *ground_args, "--zenoh-listen", "0"]), *req.bridge_args]
             bridges.append(await start_bridge(ref, mission_id, mesh_ports, out, env,
                                               [*bridge_args, *(["--inject-faults"] if bridge_fault else [])],
                                               allow_unsigned=not req.signing))
@@ -302,10 +304,22 @@ async def run(req: RunRequest) -> dict[str, Any]:
     return result
 
 
-def _secure_fleet(scenario: Scenario, out: Path) -> Fleet:
-    """``--secure``: a fresh keystore for this run's drones and its ground bridge (CN ground-bridge)."""
+def _secure_fleet(scenario: Scenario, out: Path, given: Path | None) -> Fleet:
+    """``--secure``: a fresh keystore for this run's drones and its ground bridge (CN ground-bridge) in OUT/fleet,
+    or the keystore ``given`` (``--fleet DIR``), which must hold every drone of the scenario (and a ground station
+    if the run starts a bridge; the first one is used)."""
     from bridge.provision import provision
+    from skybid.keystore import KeystoreError, drone_cn, load_fleet
 
+    if given is not None:
+        try:
+            fleet = load_fleet(given)
+            for d in scenario.drones:
+                fleet.node(drone_cn(d.drone_id))
+                fleet.vehicle_key(d.drone_id)
+        except KeystoreError as err:
+            raise ScenarioError(f"--fleet {given}: {err}") from None
+        return fleet
     root = out / "fleet"
     if root.exists():  # a reused --out folder: never fly with an earlier run's keys
         shutil.rmtree(root)

@@ -81,3 +81,10 @@ def test_status_shows_the_bridges_refused_links(tmp_path: Path) -> None:
     links = bridge_commands(path)
     assert links == {"zenoh: links refused (not fleet members)": {"refused_links": 3}}
     assert render_bridge(links).splitlines()[1].split()[-1] == "3"
+
+
+def test_run_with_a_keystore_that_lacks_a_drone_is_refused(tmp_path: Path, capsys: pytest.CaptureFixture[str]) -> None:
+    ks = tmp_path / "ks"
+    assert main(["fleet", "provision", str(ks), "--drones", "1", "--ground", "base"]) == 0
+    assert main(["run", "paper-multi", "--fleet", str(ks), "--out", str(tmp_path / "run"), "--quiet"]) == 2
+    assert "drone2 is not a node" in capsys.readouterr().err
