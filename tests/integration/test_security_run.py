@@ -57,7 +57,7 @@ class Attack:
         self.captured: list[tuple[str, bytes]] = []
         self.outsiders_linked: list[str] = []
         self.forger_linked = False
-        self.stranger_linked = False
+        self.stranger_linked_to: set[str] = set()  # the certificate names of the nodes it held a link with
         self.sent = 0
         self.thread = threading.Thread(target=self._run, name="attack", daemon=True)
 
@@ -103,7 +103,7 @@ class Attack:
                 for s in [*sessions, stranger]:
                     for d in (1, 2):
                         s.put(bus.key(self.mission, d, bus.Topic.STATE), os.urandom(64))
-                self.stranger_linked = self.stranger_linked or bool(stranger.info.peers_zid())
+                self.stranger_linked_to |= {str(link.auth_identifier) for link in stranger.info.links()}
                 for key, payload in seen:  # the drones' own samples, replayed under their own keys
                     forger.put(key, payload)
                     if "/@mav/up" in key and len(payload) > 20:  # a signed vehicle frame, tampered, sent down
@@ -146,12 +146,15 @@ async def test_secure_run_under_attack_completes_with_the_centralised_assignment
     assert attack.sent > 20, "the attack did not run during the mission"
     assert attack.forger_linked and any("@mav/up" in k for k, _ in attack.captured)  # it was in the mesh ...
     assert attack.outsiders_linked == []  # ... the outsiders never were
-    # The stranger (the fleet's CA, not a member) got links, on which nothing passed: counted by every drone.
-    assert attack.stranger_linked
-    drones = [json.loads((out / f"drone{d}" / "onboard.json").read_text())["consensus"] for d in (1, 2)]
-    assert all(c["refused_links"] >= 1 for c in drones), drones
-    assert result["consensus"]["refused_links"] >= 2
-    assert "refused a link" in (out / "drone1" / "onboard.log").read_text()
+    # The stranger (the fleet's CA, not a member) got links, on which nothing passed: each drone it reached
+    # counted and logged it.
+    reached = sorted(int(cn[5:]) for cn in attack.stranger_linked_to if cn.startswith("drone"))
+    assert reached, attack.stranger_linked_to
+    for d in reached:
+        doc = json.loads((out / f"drone{d}" / "onboard.json").read_text())["consensus"]
+        assert doc["refused_links"] >= 1, (d, doc)
+        assert "refused a link" in (out / f"drone{d}" / "onboard.log").read_text()
+    assert result["consensus"]["refused_links"] >= len(reached)
     # Same assignment as the centralised allocator, on every drone, in the one epoch there was.
     m = gossip_mission(load_scenario(str(scenario_file)), mesh["mission"])
     expected = centralised_replay(EpochInputs(0, m.instance, m.config)).assignment_hash
