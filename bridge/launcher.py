@@ -16,7 +16,6 @@ import functools
 import json
 import math
 import os
-import shutil
 import signal
 import socket
 import sys
@@ -27,7 +26,6 @@ from pathlib import Path
 from typing import Any, ClassVar
 
 from bridge import metrics
-from skybid.keystore import Fleet
 from skybid.portsfile import PORTS_PREFIX
 from skybid.scenario import ControllerKind, MissionKind, Scenario, ScenarioError
 from skybid.scenario_files import load_scenario
@@ -176,7 +174,11 @@ async def run(req: RunRequest) -> dict[str, Any]:
     pumps: list[asyncio.Task[None]] = []
     bridges: list[asyncio.subprocess.Process] = []  # the run's bridge, and the one restarted after a crash
     supervisor: asyncio.Task[None] | None = None
-    fleet = _secure_fleet(scenario, out, req.fleet_dir) if req.secure or req.fleet_dir else None
+    fleet = None
+    if req.secure or req.fleet_dir:
+        from bridge.provision import run_keystore  # cryptography: imported only for secure runs
+
+        fleet = run_keystore([d.drone_id for d in scenario.drones], out / "fleet", req.fleet_dir)
     if fleet is not None and not req.signing:
         raise ScenarioError("--secure signs every MAVLink link: it cannot be combined with --no-signing")
     if fleet is not None:
@@ -302,29 +304,6 @@ async def run(req: RunRequest) -> dict[str, Any]:
     if stopped:
         raise asyncio.CancelledError
     return result
-
-
-def _secure_fleet(scenario: Scenario, out: Path, given: Path | None) -> Fleet:
-    """``--secure``: a fresh keystore for this run's drones and its ground bridge (CN ground-bridge) in OUT/fleet,
-    or the keystore ``given`` (``--fleet DIR``), which must hold every drone of the scenario (and a ground station
-    if the run starts a bridge; the first one is used)."""
-    from bridge.provision import provision
-    from skybid.keystore import KeystoreError, drone_cn, load_fleet
-
-    if given is not None:
-        try:
-            fleet = load_fleet(given)
-            for d in scenario.drones:
-                fleet.node(drone_cn(d.drone_id))
-                fleet.vehicle_key(d.drone_id)
-        except KeystoreError as err:
-            raise ScenarioError(f"--fleet {given}: {err}") from None
-        return fleet
-    root = out / "fleet"
-    if root.exists():  # a reused --out folder: never fly with an earlier run's keys
-        shutil.rmtree(root)
-    # Nodes started by hand against this run (skybid status --fleet) listen on a free loopback port.
-    return provision(root, [d.drone_id for d in scenario.drones], ["bridge"], listen=["tls/127.0.0.1:0"])
 
 
 async def start_bridge(scenario_ref: str, mission_id: str, mesh_ports: Sequence[int], out: Path,

@@ -281,3 +281,24 @@ def issue_outside(root: str | Path, cn: str, out_dir: Path, *, node_days: int = 
     _write_private(out_dir / "key.pem", _key_pem(key))
     _write_public(out_dir / "cert.pem", _cert_pem(_issue(*_load_ca(fleet), cn, key.public_key(), node_days)))
     return out_dir
+
+
+def run_keystore(drone_ids: Sequence[int], root: Path, given: Path | None) -> Fleet:
+    """`skybid run --secure`: a fresh keystore for the run's drones and its ground bridge (CN ground-bridge) in
+    ``root``, or the keystore ``given`` (``--fleet DIR``), which must hold every drone (and a ground station if the
+    run starts a bridge; the first one is used). Errors are `skybid.scenario.ScenarioError` (the run's own)."""
+    from skybid.scenario import ScenarioError
+
+    if given is not None:
+        try:
+            fleet = load_fleet(given)
+            for d in drone_ids:
+                fleet.node(drone_cn(d))
+                fleet.vehicle_key(d)
+        except KeystoreError as err:
+            raise ScenarioError(f"--fleet {given}: {err}") from None
+        return fleet
+    if root.exists():  # a reused --out folder: never fly with an earlier run's keys
+        shutil.rmtree(root)
+    # Nodes started by hand against this run (skybid status --fleet) listen on a free loopback port.
+    return provision(root, drone_ids, ["bridge"], listen=["tls/127.0.0.1:0"])
