@@ -1,8 +1,8 @@
 """`skybid run --secure` under attack: real onboard and bridge processes with `--fleet`, a simulated world with
 MAVLink signing, and adversaries in this process: peers without a fleet certificate (TLS without one, plain
 TCP, a certificate of another CA named drone1) dialling every drone, and an authenticated ground station
-replaying the drones' own gossip under their keys, sending garbage under them, and sending unsigned and
-tampered MAVLink to a vehicle. The mission completes with the assignment the centralised allocator gives."""
+replaying the drones' own gossip under their keys, sending garbage under them, and sending unsigned, wrongly
+signed and tampered MAVLink to a vehicle. The mission completes with the assignment the centralised allocator gives."""
 
 from __future__ import annotations
 
@@ -10,6 +10,7 @@ import asyncio
 import json
 import os
 import threading
+import time
 from pathlib import Path
 from typing import Any
 
@@ -25,7 +26,7 @@ from onboard.gossip.zenoh_config import loopback_config, to_zenoh
 from onboard.gossip.zenoh_tls import secure_loopback_config
 from onboard.mission.plan import gossip_mission
 from skybid.keystore import Fleet, load_fleet
-from skybid.mavcodec import MavCodec
+from skybid.mavcodec import MavCodec, SigningConfig, signing_timestamp
 from skybid.scenario import load_scenario
 
 pytestmark = [pytest.mark.integration, pytest.mark.timeout(240)]
@@ -94,8 +95,9 @@ class Attack:
         forger.declare_subscriber(bus.mav_pattern(self.mission, MavTopic.UP), capture,
                                   allowed_origin=zenoh.Locality.REMOTE)
         intruder = MavCodec(255, 190)  # unsigned: what anyone without the vehicle's key can send
-        disarm = intruder.encode(intruder.mav.command_long_encode(1, 1, MAV_CMD_COMPONENT_ARM_DISARM, 0, 0,
-                                                                  21196, 0, 0, 0, 0, 0))  # forced disarm
+        guesser = MavCodec(254, 190, SigningConfig(os.urandom(32), initial_timestamp=signing_timestamp(time.time())))
+        disarm = [c.encode(c.mav.command_long_encode(1, 1, MAV_CMD_COMPONENT_ARM_DISARM, 0, 0, 21196, 0, 0, 0, 0, 0))
+                  for c in (intruder, guesser)]  # a forced disarm, unsigned and signed with a wrong key
         try:
             while not self.stop.wait(0.1):  # the attack's pace (10 Hz), not a synchronisation
                 with lock:
@@ -112,7 +114,8 @@ class Attack:
                         forger.put(bus.mav_key(self.mission, 1, MavTopic.DOWN), bytes(tampered))
                 for d in (1, 2):
                     forger.put(bus.key(self.mission, d, bus.Topic.EPOCH), os.urandom(200))
-                forger.put(bus.mav_key(self.mission, 1, MavTopic.DOWN), disarm)
+                for frame in disarm:
+                    forger.put(bus.mav_key(self.mission, 1, MavTopic.DOWN), frame)
                 self.sent += 1
                 self.forger_linked = self.forger_linked or bool(forger.info.peers_zid())
             self.outsiders_linked = [str(z) for s in sessions for z in s.info.peers_zid()]
@@ -175,7 +178,6 @@ REQUEST_AUTOPILOT_CAPABILITIES = 520
 async def test_vehicle_with_the_keystores_key_refuses_replayed_and_tampered_frames(tmp_path: Path) -> None:
     """Signing on with the key `skybid fleet provision` made: a signed command is answered; the same frame
     replayed, and a copy with one payload byte changed, are refused and counted by the vehicle."""
-    from skybid.mavcodec import SigningConfig, signing_timestamp
     from skybid.signing import load_key
     from skybid.testing import launch_world
     from tests.integration.mavclient import UdpClient
