@@ -27,7 +27,7 @@ from onboard.gossip.zenoh_tls import secure_loopback_config
 from onboard.mission.plan import gossip_mission
 from skybid.keystore import Fleet, load_fleet
 from skybid.mavcodec import MavCodec, SigningConfig, signing_timestamp
-from skybid.scenario import load_scenario
+from skybid.scenario_files import load_scenario
 
 pytestmark = [pytest.mark.integration, pytest.mark.timeout(240)]
 
