@@ -36,8 +36,8 @@ import bench_bridge
 from bridge.launcher import distinct_free_tcp_ports
 from bridge.provision import provision
 from onboard.allocation.auction import AllocatorConfig, AllocatorKind, EpochInputs, centralised_replay
-from onboard.allocation.instance import random_instance
-from onboard.cli.allocate import FleetError, instance_document, launch_fleet
+from onboard.allocation.instance import instance_document, random_instance
+from onboard.cli.allocate_fleet import FleetError, launch_fleet
 from onboard.gossip.zenoh_config import loopback_config
 from onboard.gossip.zenoh_tls import secure_loopback_config
 from skybid.keystore import Fleet, drone_cn
