@@ -454,7 +454,7 @@ def _waypoint_result(scenario: Scenario, out: Path, obstacles: list[tuple[metric
                                              if any(v["id"] == wid for v in doc.get("visits", []))),
                           "source": "ground"})
     all_visited = all(w["visited_by"] is not None for w in waypoints)
-    landed = _last_landings(drone_events)
+    landed = _last_landings(drone_events, failed)
     finished = {e["drone"] for e in drone_events if e.get("event") == "finished"}
     # Ground truth from the simulator's trace.
     by_drone: dict[int, list[dict[str, str]]] = {}
@@ -506,11 +506,13 @@ def _waypoint_result(scenario: Scenario, out: Path, obstacles: list[tuple[metric
     }
 
 
-def _last_landings(drone_events: Sequence[Mapping[str, Any]]) -> list[float]:
+def _last_landings(drone_events: Sequence[Mapping[str, Any]], failed: Collection[int] = ()) -> list[float]:
     """Each drone's last landing, unless it took off again after it (a run stopped with a drone in the air
-    has not "all landed"): an empty list then."""
+    has not "all landed"): an empty list then. Drones a [faults] failure took out are not waited for."""
     last: dict[int, tuple[str, float]] = {}
     for e in drone_events:
+        if e.get("drone") in failed:
+            continue
         if e.get("event") in ("takeoff_done", "landed") and e.get("t_s") is not None:
             last[int(e["drone"])] = (str(e["event"]), float(e["t_s"]))
     if any(kind != "landed" for kind, _ in last.values()):
