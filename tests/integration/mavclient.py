@@ -4,10 +4,12 @@ from __future__ import annotations
 
 import asyncio
 import contextlib
+import json
 from collections.abc import AsyncIterator, Callable
 from typing import Any, cast
 
 from skybid.mavcodec import MavCodec, SigningConfig
+from skybid.testing import FleetHandle
 
 
 class _Proto(asyncio.DatagramProtocol):
@@ -82,3 +84,14 @@ class UdpClient:
     def drain(self) -> None:
         while not self.queue.empty():
             self.queue.get_nowait()
+
+
+async def bridge_port(fleet: FleetHandle, timeout_s: float = 90.0) -> int:
+    """The bridge's udpin ground-station port of a ``skybid run --bridge`` (from its bridge_ports.json)."""
+    path = fleet.out_dir / "bridge_ports.json"
+    async with asyncio.timeout(timeout_s):
+        while not path.exists():
+            assert fleet.process.returncode is None, (fleet.out_dir / "run.log").read_text()
+            await asyncio.sleep(0.05)  # polling a file the bridge writes once, bounded above
+    doc = json.loads(path.read_text())
+    return int(next(g["bound"][1] for g in doc["gcs"] if g["url"].startswith("udpin")))

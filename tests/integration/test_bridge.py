@@ -5,7 +5,6 @@ detects every vehicle and the fleet system, and ``--port-per-drone`` serves one 
 from __future__ import annotations
 
 import asyncio
-import json
 import math
 import socket
 import sys
@@ -20,20 +19,10 @@ from mavsdk.asyncio.plugins.telemetry import TelemetryAsync
 from pymavlink import mavutil
 
 from skybid.scenario_files import load_scenario
-from skybid.testing import FleetHandle, launch_fleet
+from skybid.testing import launch_fleet
+from tests.integration.mavclient import bridge_port
 
 pytestmark = [pytest.mark.integration, pytest.mark.timeout(120)]
-
-
-async def bridge_port(fleet: FleetHandle, timeout_s: float = 90.0) -> int:
-    """The bridge's udpin ground-station port of a ``skybid run --bridge``."""
-    path = fleet.out_dir / "bridge_ports.json"
-    async with asyncio.timeout(timeout_s):
-        while not path.exists():
-            assert fleet.process.returncode is None, (fleet.out_dir / "run.log").read_text()
-            await asyncio.sleep(0.05)  # polling a file the bridge writes once, bounded above
-    doc = json.loads(path.read_text())
-    return int(next(g["bound"][1] for g in doc["gcs"] if g["url"].startswith("udpin")))
 
 
 async def until(agen: AsyncIterator[Any], pred: Any, timeout_s: float) -> Any:

@@ -15,7 +15,8 @@ import pytest
 from pymavlink import mavutil
 
 from skybid.frames import GeoOrigin
-from skybid.testing import FleetHandle, launch_fleet
+from skybid.testing import launch_fleet
+from tests.integration.mavclient import bridge_port
 
 pytestmark = [pytest.mark.integration, pytest.mark.timeout(180)]
 
@@ -47,16 +48,6 @@ GROUND_WAYPOINTS = [(12.0, 10.0, 8.0), (-8.0, 10.0, 8.0), (0.0, -14.0, 8.0)]
 
 #: `skybid run` argument: the bridge's udpin link forwards unsigned commands (pymavlink without a key, MAVSDK).
 UNSIGNED_GCS = "--bridge-arg=--gcs-allow-unsigned=udpin://127.0.0.1:0"
-
-
-async def bridge_port(fleet: FleetHandle, timeout_s: float = 90.0) -> int:
-    path = fleet.out_dir / "bridge_ports.json"
-    async with asyncio.timeout(timeout_s):
-        while not path.exists():
-            assert fleet.process.returncode is None, (fleet.out_dir / "run.log").read_text()
-            await asyncio.sleep(0.05)  # polling a file the bridge writes once, bounded above
-    doc = json.loads(path.read_text())
-    return int(next(g["bound"][1] for g in doc["gcs"] if g["url"].startswith("udpin")))
 
 
 TEXTS: list[str] = []  # every STATUSTEXT of the fleet system seen by recv()

@@ -17,7 +17,8 @@ from pymavlink import mavutil
 
 from skybid.frames import GeoOrigin
 from skybid.testing import launch_fleet, stop_process
-from tests.integration.test_bridge_mission import FLEET_SYSID, TEXTS, UNSIGNED_GCS, bridge_port, recv, upload
+from tests.integration.mavclient import bridge_port
+from tests.integration.test_bridge_mission import FLEET_SYSID, TEXTS, UNSIGNED_GCS, recv, upload
 
 pytestmark = [pytest.mark.integration, pytest.mark.slow, pytest.mark.timeout(300)]
 

@@ -15,6 +15,7 @@ import pytest
 from bridge.resultcheck import inconsistencies
 from skybid.scenario_files import load_scenario
 from skybid.testing import launch_fleet
+from tests.integration.mavclient import bridge_port
 
 pytestmark = [pytest.mark.integration, pytest.mark.timeout(240)]
 
@@ -41,15 +42,6 @@ return_to_base = true
 waypoints = [{ id = 1, position = [6.0, -4.0, 5.0] }, { id = 2, position = [6.0, 4.0, 5.0] }]
 """
 NEW_WAYPOINTS_ENU = [(6.0, -6.0, 5.0), (6.0, 6.0, 5.0), (-6.0, -6.0, 5.0), (-6.0, 6.0, 5.0)]
-
-
-async def bridge_port(out: Path, timeout_s: float = 90.0) -> int:
-    path = out / "bridge_ports.json"
-    async with asyncio.timeout(timeout_s):
-        while not path.exists():
-            await asyncio.sleep(0.05)  # polling a file the bridge writes once, bounded above
-    doc = json.loads(path.read_text())
-    return int(next(g["bound"][1] for g in doc["gcs"] if g["url"].startswith("udpin")))
 
 
 def waypoint_file(path: Path, scenario: Path) -> Path:
@@ -98,7 +90,7 @@ async def test_mavproxy_session_shared_new_mission_and_the_operators_stop(tmp_pa
     scenario = tmp_path / "operator-square.toml"
     scenario.write_text(SCENARIO)
     async with launch_fleet(str(scenario), out, speed="max", extra_args=["--bridge", UNSIGNED_GCS]) as fleet:
-        port = await bridge_port(out)
+        port = await bridge_port(fleet)
         # The scenario's mission first: every drone lands and stays (the run does not end with it).
         for drone in (1, 2):
             await fleet.wait_for_event("idle", drone=drone, timeout_s=120)
