@@ -19,7 +19,8 @@ from pymavlink import mavutil
 
 from skybid.signing import load_key
 from skybid.testing import launch_fleet
-from tests.integration.test_bridge_mission import UNSIGNED_GCS, bridge_port
+from tests.integration.mavclient import bridge_port
+from tests.integration.test_bridge_mission import UNSIGNED_GCS
 
 pytestmark = [pytest.mark.integration, pytest.mark.slow, pytest.mark.timeout(300)]
 
