@@ -96,7 +96,8 @@ class Progress:
         if event == "visited":
             self.visited.add(int(fields.get("waypoint", "-1")))
         if "soc" in fields:
-            self.soc[drone] = f"{float(fields['soc']) * 100:.0f}%"
+            with contextlib.suppress(ValueError):  # a malformed charge is no charge: the line is still shown
+                self.soc[drone] = f"{float(fields['soc']) * 100:.0f}%"
         if event in self._PHASES and drone in self.phase:
             self.phase[drone] = self._PHASES[event]
         if event in ("visited", "return", "released", "landed", "charging", "rejoin", "finished", "failed",
