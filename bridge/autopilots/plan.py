@@ -1,0 +1,75 @@
+"""What each drone's autopilot is started with, from the scenario (pure: no I/O).
+
+`VehiclePlan` is everything per drone: system id, home (the drone's scenario base, geodetic), speed-up and the
+parameters that give the autopilot the scenario's battery (and, for PX4 SIH, its airframe mass). The battery
+mapping differs per autopilot because their simulators differ (docs/autopilots.md):
+
+* PX4's battery simulator drains by *time* while armed (``SIM_BAT_DRAIN`` seconds from full to empty) and
+  stops at ``SIM_BAT_MIN_PCT``; it is full again whenever the vehicle is disarmed (the launcher's "swap").
+  ``SIM_BAT_DRAIN`` is the scenario pack's hover endurance, capacity / hover current of the scenario's battery
+  model at the drone's mass; ``SIM_BAT_MIN_PCT`` 0 lets it run low.
+* ArduCopter's built-in ``+`` frame has a constant-voltage battery (this build ignores ``SIM_BATT_CAP_AH``);
+  its monitor counts the simulated current: remaining = 1 - used / ``BATT_CAPACITY``. The capacity is scaled
+  by the ratio of the frame's hover current to the scenario's, so that the remaining fraction falls at the
+  scenario pack's rate; the launcher's swap on the pad is MAV_CMD_BATTERY_RESET.
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+
+from skybid.scenario import DroneSpec, Scenario
+
+from .sitl import AutopilotKind
+
+#: Hover current of ArduCopter's built-in ``+`` frame (measured here, docs/autopilots.md), A.
+ARDUCOPTER_PLUS_HOVER_CURRENT_A = 13.6
+
+
+@dataclass(frozen=True, slots=True)
+class VehiclePlan:
+    drone_id: int
+    home_lat_deg: float
+    home_lon_deg: float
+    home_alt_amsl_m: float
+    yaw_deg: float
+    speedup: float
+    instance: int  # the autopilot's instance number (0 when it has namespaces of its own)
+    params: tuple[tuple[str, float], ...]
+
+
+def hover_current_a(scenario: Scenario, drone: DroneSpec) -> float:
+    return scenario.battery_model.hover_current_a(drone.mass_kg)
+
+
+def battery_params(kind: AutopilotKind, scenario: Scenario, drone: DroneSpec) -> dict[str, float]:
+    """The scenario's pack as the autopilot's simulated battery (module docstring)."""
+    if kind is AutopilotKind.PX4:
+        endurance_s = drone.battery_capacity_ah / hover_current_a(scenario, drone) * 3600.0
+        return {"SIM_BAT_ENABLE": 1, "SIM_BAT_DRAIN": round(min(86400.0, max(1.0, endurance_s)), 1),
+                "SIM_BAT_MIN_PCT": 0.0, "COM_LOW_BAT_ACT": 0}
+    scale = ARDUCOPTER_PLUS_HOVER_CURRENT_A / hover_current_a(scenario, drone)
+    return {"BATT_MONITOR": 4, "BATT_CAPACITY": round(drone.battery_capacity_ah * 1000.0 * scale, 1),
+            "BATT_FS_LOW_ACT": 0, "BATT_FS_CRT_ACT": 0, "BATT_LOW_MAH": 0, "BATT_CRT_MAH": 0,
+            "BATT_LOW_VOLT": 0, "BATT_CRT_VOLT": 0}
+
+
+def airframe_params(kind: AutopilotKind, drone: DroneSpec) -> dict[str, float]:
+    """The scenario's airframe where the autopilot's simulator takes one: PX4 SIH's mass. (ArduCopter's
+    built-in frames take none from parameters.)"""
+    if kind is AutopilotKind.PX4:
+        return {"SIH_MASS": drone.mass_kg}
+    return {}
+
+
+def vehicle_plans(kind: AutopilotKind, scenario: Scenario, speedup: float, isolated: bool) -> list[VehiclePlan]:
+    """One plan per drone: home at its base in the scenario's frame, system id = drone id."""
+    plans = []
+    for k, d in enumerate(scenario.drones):
+        lat, lon, alt = scenario.origin.to_geodetic(d.base_enu_m)
+        params = {**battery_params(kind, scenario, d), **airframe_params(kind, d)}
+        if kind is AutopilotKind.PX4:
+            params |= {"MAV_SYS_ID": d.drone_id, "SIH_LOC_LAT0": lat, "SIH_LOC_LON0": lon, "SIH_LOC_H0": alt}
+        plans.append(VehiclePlan(d.drone_id, lat, lon, alt, d.yaw_deg, speedup, 0 if isolated else k,
+                                 tuple(sorted(params.items()))))
+    return plans
