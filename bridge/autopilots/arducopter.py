@@ -3,7 +3,8 @@ parameter file's text).
 
 Facts (../shared/sitl/README.md): SERIAL0 is a TCP server on ``5760 + 10·I`` (the onboard link), SERIAL1 on
 ``5762 + 10·I`` (the launcher's ground link); ``--sysid``, ``--home lat,lon,alt,yaw``, ``--speedup K``, ``-w``
-wipes stored parameters; SERIAL0 waits for a client before booting unless ``--serial0 tcp:0``; ``--defaults`` takes a comma-separated list of parameter files. It writes
+wipes stored parameters; SERIAL0 waits for a client before booting unless ``--serial0 tcp:0``;
+``--defaults`` takes a comma-separated list of parameter files. It writes
 ``eeprom.bin``, ``logs/`` and ``terrain/`` in its working directory: the run directory.
 """
 

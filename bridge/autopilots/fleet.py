@@ -114,6 +114,14 @@ async def _until_ready(v: AutopilotVehicle, timeout_s: float) -> None:
     v.ready_vehicle_s = v.ground.state.vehicle_s
 
 
+def _switch_off_unused_streams(v: AutopilotVehicle) -> None:
+    for frame in v.ground.switch_off_frames(px4.UNUSED_STREAMS):
+        v.ground.send(frame)
+    if isinstance(v.relay, UdpRelay):
+        for frame in v.ground.switch_off_frames(px4.UNUSED_STREAMS):
+            v.relay.send_to_vehicle(frame)
+
+
 @contextlib.asynccontextmanager
 async def autopilot_fleet(kind: AutopilotKind, scenario: Scenario, out: Path, binary: Path, speedup: float,
                           ready_timeout_s: float = READY_TIMEOUT_S,
@@ -138,6 +146,9 @@ async def autopilot_fleet(kind: AutopilotKind, scenario: Scenario, out: Path, bi
         for v in fleet.vehicles.values():
             await _connect(kind, v)
         await asyncio.gather(*(_until_ready(v, ready_timeout_s) for v in fleet.vehicles.values()))
+        if kind is AutopilotKind.PX4:
+            for v in fleet.vehicles.values():
+                _switch_off_unused_streams(v)
         yield fleet
     finally:
         for v in fleet.vehicles.values():

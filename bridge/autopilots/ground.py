@@ -18,7 +18,7 @@ import contextlib
 import csv
 import socket
 import time
-from collections.abc import Callable
+from collections.abc import Callable, Sequence
 from dataclasses import dataclass, field
 from typing import IO, Any
 
@@ -214,11 +214,22 @@ class GroundLink:
         if s.ready:
             self._ready.set()
 
-    def _command(self, command: int, *params: float) -> None:
-        if self._send is None:
-            return
+    def command_frame(self, command: int, *params: float) -> bytes:
+        """A COMMAND_LONG to the autopilot, packed with our ids (also for other links: `switch_off_frames`)."""
         p = [*params, 0.0, 0.0, 0.0, 0.0, 0.0, 0.0, 0.0][:7]
-        self._send(self.codec.encode(self.codec.mav.command_long_encode(self.state.drone_id, 1, command, 0, *p)))
+        return bytes(self.codec.encode(self.codec.mav.command_long_encode(self.state.drone_id, 1, command, 0, *p)))
+
+    def _command(self, command: int, *params: float) -> None:
+        if self._send is not None:
+            self._send(self.command_frame(command, *params))
+
+    def switch_off_frames(self, msg_ids: Sequence[int]) -> list[bytes]:
+        """SET_MESSAGE_INTERVAL -1 (off) for each of ``msg_ids``."""
+        return [self.command_frame(MAV_CMD_SET_MESSAGE_INTERVAL, m, -1) for m in msg_ids]
+
+    def send(self, frame: bytes) -> None:
+        if self._send is not None:
+            self._send(frame)
 
     def request_streams(self) -> None:
         for msg_id, hz in STREAMS_HZ.items():

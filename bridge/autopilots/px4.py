@@ -21,6 +21,12 @@ GCS_TARGET_PORT = 14550
 GCS_LISTEN_PORT = 18570
 
 
+#: Streams PX4 sends on its API ("onboard" mode) and GCS links by default that neither the onboard module nor
+#: the launcher reads: switched off (SET_MESSAGE_INTERVAL -1) once PX4 is ready. At a speed-up of 5 their
+#: thousands of datagrams a second starved the onboard process of its HEARTBEATs on 2 shared cores.
+UNUSED_STREAMS = (105, 31, 331, 141, 132, 83, 85, 36, 74, 230, 29, 241, 12901, 12904, 8, 411, 380, 436, 4, 65)
+
+
 def api_ports(plan: VehiclePlan) -> tuple[int, int]:
     """(where PX4 sends, where it listens) of its API/offboard link."""
     return API_TARGET_PORT + plan.instance, API_LISTEN_PORT + plan.instance

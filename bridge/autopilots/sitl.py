@@ -246,6 +246,11 @@ class UdpRelay:
         self._inner, _ = await loop.create_datagram_endpoint(lambda: _UdpSide(self._from_vehicle), sock=inner)
         self._outer, _ = await loop.create_datagram_endpoint(lambda: _UdpSide(self._from_onboard), sock=outer)
 
+    def send_to_vehicle(self, data: bytes) -> None:
+        """A datagram of the launcher's own to the autopilot's API link (e.g. stream settings)."""
+        if self._inner is not None:
+            self._inner.sendto(data, ("127.0.0.1", self.vehicle_listen_port))
+
     def _from_vehicle(self, data: bytes, _addr: tuple[str, int]) -> None:
         if self._peer is None or self._outer is None:
             self.stats.dropped += 1
