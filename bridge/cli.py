@@ -52,6 +52,16 @@ def _idle(text: str) -> float:
     return value
 
 
+def _positive_float(text: str) -> float:
+    try:
+        value = float(text)
+    except ValueError:
+        value = 0.0
+    if not value > 0 or value == float("inf"):
+        raise argparse.ArgumentTypeError(f"expected a positive number, got {text!r}")
+    return value
+
+
 def _add_run_arguments(p: argparse.ArgumentParser) -> None:
     from skybid.scenario import ControllerKind
 
@@ -87,6 +97,13 @@ def _add_run_arguments(p: argparse.ArgumentParser) -> None:
                        help="drones that have visited every waypoint stay landed and take new tasks (a mission "
                             "uploaded through the bridge) until S wall seconds pass without any (default with "
                             "--bridge: until you stop the run with Ctrl-C; without: the run ends at once)")
+        p.add_argument("--autopilot", choices=["px4", "arducopter"], default=None,
+                       help="fly every drone on a real autopilot: one SITL process per drone (docs/autopilots.md)")
+        p.add_argument("--autopilot-bin", metavar="PATH", default=None,
+                       help="the autopilot's SITL binary (default: $SKYBID_PX4 / $SKYBID_ARDUCOPTER, else "
+                            "../shared/sitl)")
+        p.add_argument("--speedup", type=_positive_float, default=None, metavar="K",
+                       help="the autopilots' speed-up (default: chosen for the machine's cores and the fleet)")
     else:
         p.add_argument("--controllers", action="store_true",
                        help="compare the control laws even for a scenario with charging pads")
@@ -100,10 +117,14 @@ def _cmd_run(args: argparse.Namespace) -> int:
                      args.out, dict(args.vehicle), bypass=not args.no_bypass, quiet=args.quiet, flavor=args.flavor,
                      rebid=not args.no_rebid, signing=not args.no_signing, bridge=args.bridge,
                      bridge_args=tuple(args.bridge_arg), idle_timeout_s=args.idle_timeout_s,
-                     secure=args.secure, fleet_dir=args.fleet)
+                     secure=args.secure, fleet_dir=args.fleet,
+                     autopilot=args.autopilot, autopilot_bin=args.autopilot_bin, speedup=args.speedup)
+    from bridge.autopilots.sitl import AutopilotError
+
+
     try:
         result = asyncio.run(_cancel_on_sigterm(run(req)))
-    except ScenarioError as err:
+    except (ScenarioError, AutopilotError) as err:
         print(f"skybid run: error: {err}", file=sys.stderr)
         return 2
     except asyncio.CancelledError:

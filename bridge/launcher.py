@@ -23,7 +23,7 @@ import time
 from collections.abc import Awaitable, Callable, Collection, Mapping, Sequence
 from dataclasses import dataclass, field
 from pathlib import Path
-from typing import Any, ClassVar
+from typing import TYPE_CHECKING, Any, ClassVar
 
 from bridge import metrics
 from skybid.portsfile import PORTS_PREFIX
@@ -31,6 +31,9 @@ from skybid.scenario import ControllerKind, MissionKind, Scenario, ScenarioError
 from skybid.scenario_files import load_scenario
 from skybid.signing import write_key, write_run_keys
 from skybid.testing import stop_process
+
+if TYPE_CHECKING:
+    from bridge.autopilots.launch import AutopilotSetup
 
 FLEET_SYSID = 251  # the bridge's fleet system (skybid bridge --sysid default)
 
@@ -53,6 +56,9 @@ class RunRequest:
     bridge_args: tuple[str, ...] = ()  # extra `skybid bridge` arguments (e.g. more --gcs links)
     secure: bool = False  # a fleet keystore in OUT/fleet: mTLS zenoh, ACL by certificate, its signing keys
     fleet_dir: Path | None = None  # --secure with this keystore (skybid fleet provision) instead of a fresh one
+    autopilot: str | None = None  # px4 | arducopter: one real SITL process per drone (docs/autopilots.md)
+    autopilot_bin: str | None = None  # default: $SKYBID_PX4 / $SKYBID_ARDUCOPTER, else ../shared/sitl
+    speedup: float | None = None  # the autopilots' speed-up (default: chosen for the machine)
     idle_timeout_s: float | None = None  # finished drones wait this long for new tasks (default: see stay_s)
 
     @property
@@ -158,6 +164,11 @@ async def _pump_lines(stream: asyncio.StreamReader, sink: Path, echo: Callable[[
 
 async def run(req: RunRequest) -> dict[str, Any]:
     scenario = load_scenario(req.scenario_ref)
+    autopilot = None
+    if req.autopilot is not None:  # before anything starts: a missing binary is a one-line error
+        from bridge.autopilots.launch import resolve
+
+        autopilot = resolve(req.autopilot, req.autopilot_bin, req.speedup, len(scenario.drones))
     ref = req.scenario_ref if not Path(req.scenario_ref).exists() else str(Path(req.scenario_ref).resolve())
     out = req.out_dir or default_out_dir(scenario.name)
     out.mkdir(parents=True, exist_ok=True)
@@ -169,7 +180,7 @@ async def run(req: RunRequest) -> dict[str, Any]:
     echo: Callable[[str], None] | None = None if req.quiet else Progress(scenario)
     sim: asyncio.subprocess.Process | None = None
     urls: dict[int, str] = dict(req.external_vehicles)
-    simulated = [d.drone_id for d in scenario.drones if d.drone_id not in urls]
+    simulated = [d.drone_id for d in scenario.drones if d.drone_id not in urls and autopilot is None]
     onboards: dict[int, asyncio.subprocess.Process] = {}
     pumps: list[asyncio.Task[None]] = []
     bridges: list[asyncio.subprocess.Process] = []  # the run's bridge, and the one restarted after a crash
@@ -189,7 +200,13 @@ async def run(req: RunRequest) -> dict[str, Any]:
     ground_args = ["--ground-name", fleet.ground[0]] if fleet is not None and fleet.ground else []
     sim_signing = [a for s, f in keys.items() for a in ("--signing-key", f"{s}={f}")]
     fault_args = ["--inject-faults"] if scenario.faults.active else []
+    autopilots = contextlib.AsyncExitStack()  # the real autopilots: stopped last, after the onboard processes
     try:
+        if autopilot is not None:
+            from bridge.autopilots.fleet import autopilot_fleet
+
+            urls.update((await autopilots.enter_async_context(autopilot_fleet(
+                autopilot.kind, scenario, out, autopilot.binary, autopilot.speedup))).urls)
         if simulated:
             ports = out / "ports.json"
             ports.unlink(missing_ok=True)  # a reused --out folder must not hand us a previous run's ports
@@ -246,7 +263,11 @@ async def run(req: RunRequest) -> dict[str, Any]:
             args += ["--zenoh-listen", str(mesh_ports[k])]
             for port in mesh_ports[:k]:
                 args += ["--zenoh-connect", str(port)]
-            if req.speed == "max":
+            if autopilot is not None:
+                from bridge.autopilots.launch import onboard_args
+
+                args += onboard_args(autopilot)
+            elif req.speed == "max":
                 # Lockstep holds the vehicles' clock while the fleet agrees, so waiting costs no mission time;
                 # a 20-drone epoch 0 takes minutes of wall time on 2 cores (docs/benchmarks.md, "Scale").
                 args += ["--fleet-timeout-s", str(LOCKSTEP_FLEET_TIMEOUT_S)]
@@ -268,6 +289,10 @@ async def run(req: RunRequest) -> dict[str, Any]:
         if sim is not None:
             await _wait_file(out / "ports.json", sim, STARTUP_TIMEOUT_S)  # a world that fails to start ends the run
         budget_s = scenario.mission.time_limit_s * (1.0 if req.speed == "max" else 1.0 / float(req.speed)) + 120
+        if autopilot is not None:
+            from bridge.autopilots.launch import budget_s as autopilot_budget_s
+
+            budget_s = autopilot_budget_s(autopilot, scenario.mission.time_limit_s)
         budget_s += req.stay_s or 0.0  # inf: until the operator stops the run
         try:
             async with asyncio.timeout(None if math.isinf(budget_s) else budget_s):
@@ -297,8 +322,10 @@ async def run(req: RunRequest) -> dict[str, Any]:
             await stop_process(bridge)
         if sim is not None:
             await stop_process(sim)
+        await autopilots.aclose()
     wall_s = time.monotonic() - wall0
-    result = collect(scenario if req.rebid else scenario.with_mission(rebid=False), out, controller, codes, wall_s)
+    result = collect(scenario if req.rebid else scenario.with_mission(rebid=False), out, controller, codes, wall_s,
+                     autopilot)
     result["stopped_by_operator"] = stopped
     (out / "result.json").write_text(json.dumps(result, indent=2))
     if stopped:
@@ -374,11 +401,17 @@ def _finite(x: float | None) -> float | None:
 
 
 def collect(scenario: Scenario, out: Path, controller: ControllerKind, codes: dict[int, int],
-            wall_s: float) -> dict[str, Any]:
+            wall_s: float, autopilot: AutopilotSetup | None = None) -> dict[str, Any]:
     sim_events = _read_jsonl(out / "sim_events.jsonl")
     collisions = [e for e in sim_events if e.get("event") == "collision"]
     depleted = [e for e in sim_events if e.get("event") == "depleted"]
     trace = _read_csv(out / "trace.csv")
+    measured = None
+    if autopilot is not None:  # no simulator: contacts, depletions and separation from the autopilots' telemetry
+        from bridge.autopilots.launch import telemetry_result
+
+        measured = telemetry_result(autopilot, scenario, out, trace)
+        collisions, depleted = measured.collisions, measured.depleted
     # Vehicle time of the last thing any drone did (the world free-runs a little while it is being stopped).
     drone_events = [e for d in scenario.drones for e in _read_jsonl(out / f"drone{d.drone_id}" / "events.jsonl")]
     sim_s = max((float(e["t_s"]) for e in drone_events if e.get("t_s") is not None), default=0.0)
@@ -413,6 +446,9 @@ def collect(scenario: Scenario, out: Path, controller: ControllerKind, codes: di
         result.update(_circle_result(scenario, out, obstacles))
     else:
         result.update(_waypoint_result(scenario, out, obstacles, trace, drone_events, set(failed)))
+    if measured is not None:
+        result["min_separation_m"] = _finite(measured.min_separation_m)
+        result["autopilot"] = measured.summary
     result["completed"] = bool(all(c == 0 for d, c in codes.items() if d not in failed)
                                and result.get("mission_completed", False) and not collisions and not depleted)
     return result

@@ -110,8 +110,8 @@ class GroundState:
         elif kind == "COMMAND_ACK":
             self.acks[int(msg.command)] = int(msg.result)
         elif kind == "GLOBAL_POSITION_INT":
-            if self.home is None:
-                return False  # before the position estimate has an origin (lat 0, lon 0)
+            if self.home is None or self.soc_frac is None:
+                return False  # before the estimate has an origin (lat 0, lon 0) or the battery is known
             self.vehicle_s = msg.time_boot_ms / 1000.0
             self.pos_enu_m = self.origin.to_enu(msg.lat * 1e-7, msg.lon * 1e-7, msg.alt * 1e-3)
             self.vel_enu_m_s = (msg.vy / 100.0, msg.vx / 100.0, -msg.vz / 100.0)
@@ -121,7 +121,7 @@ class GroundState:
     def trace_row(self, wall_s: float) -> tuple[Any, ...]:
         assert self.pos_enu_m is not None
         p, v = self.pos_enu_m, self.vel_enu_m_s
-        soc = "" if self.soc_frac is None else round(self.soc_frac, 4)
+        soc = 1.0 if self.soc_frac is None else round(self.soc_frac, 4)
         return (round(self.vehicle_s, 3), round(wall_s, 4), self.drone_id, round(p[0], 3), round(p[1], 3),
                 round(p[2], 3), round(v[0], 2), round(v[1], 2), round(v[2], 2), soc, int(self.armed),
                 int(self.on_ground), int(self.depleted))

@@ -38,6 +38,19 @@ class VehiclePlan:
     params: tuple[tuple[str, float], ...]
 
 
+#: Drone-speed-ups per core at which the onboard module still answered in time (measured here on 2 shared cores,
+#: docs/autopilots.md): ArduCopter 2 drones at 10, PX4 SIH 2 drones at 2 (at 5 its HEARTBEATs fell more than
+#: 3 s of its time apart while arming: link lost).
+SPEEDUP_PER_CORE = {AutopilotKind.ARDUCOPTER: 10.0, AutopilotKind.PX4: 2.0}
+MAX_SPEEDUP = {AutopilotKind.ARDUCOPTER: 20.0, AutopilotKind.PX4: 5.0}
+
+
+def auto_speedup(kind: AutopilotKind, drones: int, cpus: int) -> float:
+    """The default speed-up: a budget per core shared by the drones, between 1 and the autopilot's maximum."""
+    share = SPEEDUP_PER_CORE[kind] * max(1, cpus) / max(1, drones)
+    return float(max(1, min(MAX_SPEEDUP[kind], int(share))))
+
+
 def hover_current_a(scenario: Scenario, drone: DroneSpec) -> float:
     return scenario.battery_model.hover_current_a(drone.mass_kg)
 

@@ -29,6 +29,7 @@ from onboard.mission.supervisor import Outcome, supervise
 from onboard.vehicle.link import VehicleLink, open_link, signing_from_key_file
 from onboard.vehicle.link_config import LinkConfig
 from onboard.vehicle.link_errors import ActionError, ConnectError, LinkError
+from onboard.vehicle.link_events import LinkStats
 from onboard.vehicle.spinloop import spin_loop
 from skybid.endpoints import EndpointError
 from skybid.flavors import Flavor
@@ -133,6 +134,12 @@ async def with_frame(link: VehicleLink, fleet: FleetOptions, origin: GeoOrigin |
     log("frame", link.state.vehicle_time_s, origin=f"{origin.lat_deg:.7f},{origin.lon_deg:.7f},{origin.alt_amsl_m:g}",
         offset_m=[round(v, 3) for v in offset])
     return dataclasses.replace(fleet, frame_offset_m=offset)
+
+
+def control_timing(stats: LinkStats) -> dict[str, Any]:
+    """How the application kept up with the vehicle's samples (late / missed answers; `LinkStats`)."""
+    return {"samples": stats.samples, "answers": stats.app_answers, "late_answers": stats.late_answers,
+            "missed_samples": stats.missed_samples, "max_answer_lag_s": round(stats.max_answer_lag_s, 4)}
 
 
 def _vec3(text: str) -> tuple[float, float, float]:
@@ -372,11 +379,12 @@ async def _main(args: argparse.Namespace, shutdown: Shutdown) -> int:
             if outcome is not Outcome.COMPLETED:
                 log("stopped", link.state.vehicle_time_s, reason=outcome.value,
                     **({"signal": shutdown.signal_name} if shutdown.signal_name else {}))
+            control = control_timing(link.stats)
     finally:
         log.close()
     if args.out is not None:
         write_json(args.out / "onboard.json", {**summary, "wall_s": time.monotonic() - wall0,
-                                               "controller": controller.value})
+                                               "controller": controller.value, "control": control})
     return 0
 
 

@@ -295,6 +295,8 @@ class VehicleLink:
     def _dispatch(self, ev: LinkEvent) -> None:
         if isinstance(ev, NewSample):
             if self._consuming:
+                if self._sample_box:
+                    self.core.stats.missed_samples += 1  # superseded before the application took it
                 self._sample_box.append(ev.sample)
                 self._sample_wake.set()
             return

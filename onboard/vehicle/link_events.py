@@ -149,6 +149,12 @@ class LinkStats:
     app_answers: int = 0
     auto_answers: int = 0
     refresh_answers: int = 0  # last setpoint re-stamped for GLOBAL_POSITION_INT between samples
+    # Control timing against a free-running autopilot (it never waits for us): an application answer to a
+    # sample that a newer one had already superseded is late; a sample the application never took is missed
+    # (counted by the adapter, which keeps only the newest); the largest vehicle-time lag of an answer.
+    late_answers: int = 0
+    missed_samples: int = 0
+    max_answer_lag_s: float = 0.0
     commands_sent: int = 0
     command_retries: int = 0
     stream_requests: int = 0

@@ -101,6 +101,11 @@ class LinkSetpoints(LinkCommands):
             raise ValueError(f"setpoint with non-finite values: {setpoint}")
         self._send_setpoint(sample.time_boot_ms, setpoint)
         self.stats.app_answers += 1
+        if self._sample is not None and self._sample.time_boot_ms > sample.time_boot_ms:
+            self.stats.late_answers += 1
+        if self._vehicle_s is not None:
+            self.stats.max_answer_lag_s = max(self.stats.max_answer_lag_s,
+                                              self._vehicle_s - sample.time_boot_ms / 1000.0)
 
     def _hold_setpoint(self, sample: Sample) -> PositionSetpoint:
         if self._hold is not None:
