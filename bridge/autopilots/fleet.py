@@ -44,6 +44,7 @@ class AutopilotVehicle:
                 "ready_wall_s": None if self.ready_wall_s is None else round(self.ready_wall_s, 2),
                 "ready_vehicle_s": None if self.ready_vehicle_s is None else round(self.ready_vehicle_s, 2),
                 "exit_code": self.process.proc.returncode, "battery_swaps": s.swaps, "depleted": s.depleted,
+                "max_heartbeat_gap_s": round(s.max_heartbeat_gap_s, 3),
                 "params": dict(self.plan.params),
                 "relay": None if self.relay is None else {"to_vehicle": self.relay.stats.to_vehicle,
                                                           "from_vehicle": self.relay.stats.from_vehicle,
@@ -94,7 +95,7 @@ async def _connect(kind: AutopilotKind, v: AutopilotVehicle) -> None:
         api_target, api_listen = px4.api_ports(plan)
         udp = UdpRelay(pid, api_target, api_listen)
         await udp.start()
-        v.relay, v.url = udp, f"udpout://127.0.0.1:{udp.port}"
+        v.relay, v.url = udp, f"tcp://127.0.0.1:{udp.port}"
     v.ground.start()
 
 

@@ -64,6 +64,8 @@ class GroundState:
     depleted: bool = False
     flew_since_swap: bool = False
     swaps: int = 0
+    last_heartbeat_s: float | None = None  # vehicle time of the last HEARTBEAT
+    max_heartbeat_gap_s: float = 0.0  # of vehicle time: PX4 under CPU pressure sends them late
     statustext: list[str] = field(default_factory=list)
     acks: dict[int, int] = field(default_factory=dict)
 
@@ -86,6 +88,9 @@ class GroundState:
             if msg.autopilot == mavlink.MAV_AUTOPILOT_INVALID:
                 return False
             self.heartbeat = True
+            if self.last_heartbeat_s is not None and self.vehicle_s > 0:
+                self.max_heartbeat_gap_s = max(self.max_heartbeat_gap_s, self.vehicle_s - self.last_heartbeat_s)
+            self.last_heartbeat_s = self.vehicle_s if self.vehicle_s > 0 else None
             self.armed = bool(msg.base_mode & mavlink.MAV_MODE_FLAG_SAFETY_ARMED)
             if self.armed:
                 self.flew_since_swap = True

@@ -78,8 +78,12 @@ def telemetry_result(setup: AutopilotSetup, scenario: Scenario, out: Path,
         events = out / f"drone{d.drone_id}" / "events.jsonl"
         if events.exists():
             link_lost += sum('"link_lost"' in line for line in events.read_text().splitlines())
+    control = telemetry.control_timing(docs)
+    span = telemetry.vehicle_time_span_s(rows)
+    for k, c in control["drones"].items():  # answers per second of the vehicle's time: the control rate flown
+        c["answer_rate_hz"] = round(c.get("answers", 0) / span[int(k)], 2) if span.get(int(k)) else None
     summary = {"kind": setup.kind.value, "binary": str(setup.binary), "speedup": setup.speedup,
-               "speedup_auto": setup.speedup_auto, "control": telemetry.control_timing(docs),
+               "speedup_auto": setup.speedup_auto, "control": control,
                "link_lost_events": link_lost, "vehicles": started.get("vehicles", []),
                "positions": "autopilot estimates (GLOBAL_POSITION_INT), wall-time aligned"}
     return TelemetryResult(telemetry.collisions(scenario, rows), telemetry.depletions(rows),

@@ -18,12 +18,14 @@ from __future__ import annotations
 
 from dataclasses import dataclass
 
-from skybid.scenario import DroneSpec, Scenario
+from skybid.scenario import G_M_S2, DroneSpec, Scenario
 
 from .sitl import AutopilotKind
 
 #: Hover current of ArduCopter's built-in ``+`` frame (measured here, docs/autopilots.md), A.
 ARDUCOPTER_PLUS_HOVER_CURRENT_A = 13.6
+#: PX4 SIH's maximum thrust per rotor (its SIH_T_MAX default), N.
+SIH_T_MAX_N = 5.0
 
 
 @dataclass(frozen=True, slots=True)
@@ -38,10 +40,11 @@ class VehiclePlan:
     params: tuple[tuple[str, float], ...]
 
 
-#: Drone-speed-ups per core at which the onboard module still answered in time (measured here on 2 shared cores,
-#: docs/autopilots.md): ArduCopter 2 drones at 10, PX4 SIH 2 drones at 2 (at 5 its HEARTBEATs fell more than
+#: Drone-speed-ups per core at which the onboard module still answered in time (measured here on 2 cores shared
+#: with other work, docs/autopilots.md): ArduCopter 2 drones at 3 (at 10 it answered 1 sample in 15, ~4 Hz of
+#: control, and cut through paper-multi's obstacle), PX4 SIH 2 drones at 2 (at 5 its HEARTBEATs fell more than
 #: 3 s of its time apart while arming: link lost).
-SPEEDUP_PER_CORE = {AutopilotKind.ARDUCOPTER: 10.0, AutopilotKind.PX4: 2.0}
+SPEEDUP_PER_CORE = {AutopilotKind.ARDUCOPTER: 3.0, AutopilotKind.PX4: 2.0}
 MAX_SPEEDUP = {AutopilotKind.ARDUCOPTER: 20.0, AutopilotKind.PX4: 5.0}
 
 
@@ -68,10 +71,14 @@ def battery_params(kind: AutopilotKind, scenario: Scenario, drone: DroneSpec) ->
 
 
 def airframe_params(kind: AutopilotKind, drone: DroneSpec) -> dict[str, float]:
-    """The scenario's airframe where the autopilot's simulator takes one: PX4 SIH's mass. (ArduCopter's
-    built-in frames take none from parameters.)"""
+    """The scenario's airframe where the autopilot's simulator takes one: PX4 SIH's mass, with the hover thrust
+    that goes with it (``MPC_THR_HOVER`` = m g / 4 ``SIH_T_MAX``; acceleration setpoints become thrust through
+    it). SIH's linear body drag stays at its default (``SIH_KDV`` 1 N per m/s, where skybid's airframe has
+    none): with ``SIH_KDV`` 0 the SIH vehicle diverged, kilometres off within a minute (measured here).
+    ArduCopter's built-in frames take no airframe from parameters."""
     if kind is AutopilotKind.PX4:
-        return {"SIH_MASS": drone.mass_kg}
+        hover = drone.mass_kg * G_M_S2 / (4.0 * SIH_T_MAX_N)
+        return {"SIH_MASS": drone.mass_kg, "MPC_THR_HOVER": round(min(0.8, max(0.1, hover)), 3)}
     return {}
 
 

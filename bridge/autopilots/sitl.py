@@ -28,6 +28,8 @@ from collections.abc import Callable, Mapping, Sequence
 from dataclasses import dataclass
 from pathlib import Path
 
+from skybid.mavcodec import split_frames
+
 
 class AutopilotKind(enum.Enum):
     PX4 = "px4"
@@ -43,6 +45,8 @@ _DEFAULT_RELATIVE = {AutopilotKind.PX4: Path("px4") / "bin" / "px4",
                      AutopilotKind.ARDUCOPTER: Path("arducopter") / "arducopter"}
 
 _CLONE_NEWNET = 0x40000000
+RELAY_BUFFER_BYTES = 8 << 20
+MAX_PENDING_BYTES = 1 << 16
 _PR_SET_PDEATHSIG = 1
 
 
@@ -222,8 +226,11 @@ class RelayStats:
 
 
 class UdpRelay:
-    """PX4's API link across namespaces. The autopilot sends to ``vehicle_target`` (in its namespace, where we
-    listen) and listens on ``vehicle_listen``; the onboard process reaches us at ``port`` (``udpout://``) in ours."""
+    """PX4's API link across namespaces, handed to the onboard process as TCP. PX4 sends datagrams to
+    ``vehicle_target_port`` (in its namespace, where we listen with a large receive buffer) and listens on
+    ``vehicle_listen_port``; the onboard process connects to ``port`` (``tcp://``) in ours. TCP because a busy
+    onboard process lost whole seconds of PX4's datagrams from its UDP receive buffer on 2 shared cores (its
+    HEARTBEATs among them: "link lost"); a stream only queues. MAVLink frames delimit themselves both ways."""
 
     def __init__(self, netns_pid: int | None, vehicle_target_port: int, vehicle_listen_port: int) -> None:
         self.netns_pid = netns_pid
@@ -231,20 +238,19 @@ class UdpRelay:
         self.vehicle_listen_port = vehicle_listen_port
         self.stats = RelayStats()
         self.port = 0
-        self._peer: tuple[str, int] | None = None
         self._inner: asyncio.DatagramTransport | None = None
-        self._outer: asyncio.DatagramTransport | None = None
+        self._server: asyncio.Server | None = None
+        self._writer: asyncio.StreamWriter | None = None
 
     async def start(self) -> None:
         loop = asyncio.get_running_loop()
         inner = socket_in_netns(self.netns_pid, socket.AF_INET, socket.SOCK_DGRAM)
+        with contextlib.suppress(OSError):  # root: beyond rmem_max
+            inner.setsockopt(socket.SOL_SOCKET, getattr(socket, "SO_RCVBUFFORCE", 33), RELAY_BUFFER_BYTES)
         inner.bind(("127.0.0.1", self.vehicle_target_port))
-        outer = socket.socket(socket.AF_INET, socket.SOCK_DGRAM)
-        outer.setblocking(False)
-        outer.bind(("127.0.0.1", 0))
-        self.port = int(outer.getsockname()[1])
         self._inner, _ = await loop.create_datagram_endpoint(lambda: _UdpSide(self._from_vehicle), sock=inner)
-        self._outer, _ = await loop.create_datagram_endpoint(lambda: _UdpSide(self._from_onboard), sock=outer)
+        self._server = await asyncio.start_server(self._accepted, "127.0.0.1", 0)
+        self.port = int(self._server.sockets[0].getsockname()[1])
 
     def send_to_vehicle(self, data: bytes) -> None:
         """A datagram of the launcher's own to the autopilot's API link (e.g. stream settings)."""
@@ -252,22 +258,41 @@ class UdpRelay:
             self._inner.sendto(data, ("127.0.0.1", self.vehicle_listen_port))
 
     def _from_vehicle(self, data: bytes, _addr: tuple[str, int]) -> None:
-        if self._peer is None or self._outer is None:
+        if self._writer is None or self._writer.is_closing():
             self.stats.dropped += 1
             return
         self.stats.from_vehicle += 1
-        self._outer.sendto(data, self._peer)
+        self._writer.write(data)
 
-    def _from_onboard(self, data: bytes, addr: tuple[str, int]) -> None:
-        self._peer = addr
-        if self._inner is not None:
-            self.stats.to_vehicle += 1
-            self._inner.sendto(data, ("127.0.0.1", self.vehicle_listen_port))
+    async def _accepted(self, reader: asyncio.StreamReader, writer: asyncio.StreamWriter) -> None:
+        if self._writer is not None:
+            self._writer.close()  # one onboard process per vehicle: the newest connection wins
+        self._writer = writer
+        pending = b""
+        try:
+            while data := await reader.read(65536):
+                buf = pending + data
+                frames, left = split_frames(buf)
+                pending = buf[len(buf) - left:] if left else b""
+                if not frames and len(pending) > MAX_PENDING_BYTES:
+                    pending = b""  # not MAVLink: dropped rather than kept growing
+                if frames:
+                    self.stats.to_vehicle += 1
+                    self.send_to_vehicle(b"".join(frames))
+        except (ConnectionError, OSError):
+            pass
+        finally:
+            writer.close()
+            if self._writer is writer:
+                self._writer = None
 
     def close(self) -> None:
-        for t in (self._inner, self._outer):
-            if t is not None:
-                t.close()
+        if self._server is not None:
+            self._server.close()
+        if self._writer is not None:
+            self._writer.close()
+        if self._inner is not None:
+            self._inner.close()
 
 
 class TcpRelay:

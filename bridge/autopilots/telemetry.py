@@ -109,6 +109,11 @@ def control_timing(onboard_docs: Mapping[int, Mapping[str, Any]]) -> dict[str, A
     return {"total": total, "drones": per}
 
 
+def vehicle_time_span_s(rows: Sequence[Row]) -> dict[int, float]:
+    """Vehicle seconds each drone's telemetry covers (ready to stop)."""
+    return {k: series[-1].t_s - series[0].t_s for k, series in _by_drone(rows).items() if len(series) > 1}
+
+
 def _by_drone(rows: Sequence[Row]) -> dict[int, list[Row]]:
     by: dict[int, list[Row]] = {}
     for r in rows:
