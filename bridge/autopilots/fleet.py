@@ -143,6 +143,7 @@ async def autopilot_fleet(kind: AutopilotKind, scenario: Scenario, out: Path, bi
             proc = await _start_one(kind, binary, plan, out / f"drone{plan.drone_id}" / "autopilot", isolated,
                                     base_env)
             ground = GroundLink(kind, plan.drone_id, scenario.origin, trace)
+            ground.status_log = open(proc.run_dir / "statustext.log", "w")  # noqa: SIM115  (closed by ground.close)
             fleet.vehicles[plan.drone_id] = AutopilotVehicle(plan, proc, ground, started_wall_s=t0)
         for v in fleet.vehicles.values():
             await _connect(kind, v)

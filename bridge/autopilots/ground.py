@@ -41,8 +41,8 @@ _LANDED_ON_GROUND = 1
 STREAMS_HZ = {33: 20.0, 147: 2.0, 1: 2.0, 245: 4.0, 24: 1.0, 32: 2.0}
 _WANTED = frozenset({0, 1, 24, 32, 33, 77, 147, 242, 245, 253})
 
-TRACE_COLUMNS = ("t_s", "wall_s", "sysid", "x_m", "y_m", "z_m", "vx_m_s", "vy_m_s", "vz_m_s", "soc_frac", "armed",
-                 "on_ground", "depleted")
+TRACE_COLUMNS = ("t_s", "wall_s", "sysid", "x_m", "y_m", "z_m", "vx_m_s", "vy_m_s", "vz_m_s", "soc_frac",
+                 "current_a", "armed", "on_ground", "depleted")
 
 
 @dataclass(slots=True)
@@ -57,6 +57,7 @@ class GroundState:
     local_position: bool = False
     home: tuple[float, float, float] | None = None  # lat, lon, alt AMSL
     soc_frac: float | None = None
+    current_a: float | None = None  # as the autopilot reports it (PX4's battery simulator reports none)
     landed_state: int | None = None
     vehicle_s: float = 0.0
     pos_enu_m: tuple[float, float, float] | None = None
@@ -103,6 +104,7 @@ class GroundState:
         elif kind == "HOME_POSITION":
             self.home = (msg.latitude * 1e-7, msg.longitude * 1e-7, msg.altitude * 1e-3)
         elif kind == "BATTERY_STATUS":
+            self.current_a = msg.current_battery / 100.0 if msg.current_battery >= 0 else None
             if 0 <= msg.battery_remaining <= 100:
                 self.soc_frac = msg.battery_remaining / 100.0
                 if self.soc_frac <= 0.0 and self.armed:
@@ -127,8 +129,9 @@ class GroundState:
         assert self.pos_enu_m is not None
         p, v = self.pos_enu_m, self.vel_enu_m_s
         soc = 1.0 if self.soc_frac is None else round(self.soc_frac, 4)
+        current = "" if self.current_a is None else round(self.current_a, 2)
         return (round(self.vehicle_s, 3), round(wall_s, 4), self.drone_id, round(p[0], 3), round(p[1], 3),
-                round(p[2], 3), round(v[0], 2), round(v[1], 2), round(v[2], 2), soc, int(self.armed),
+                round(p[2], 3), round(v[0], 2), round(v[1], 2), round(v[2], 2), soc, current, int(self.armed),
                 int(self.on_ground), int(self.depleted))
 
     def wants_swap(self) -> bool:
@@ -165,6 +168,7 @@ class GroundLink:
         self._closers: list[Callable[[], None]] = []
         self._tasks: list[asyncio.Task[None]] = []
         self._ready = asyncio.Event()
+        self.status_log: IO[str] | None = None  # the autopilot's STATUSTEXT lines, with its time
 
     # -- transports ---------------------------------------------------------------------------------------
     async def open_tcp(self, netns_pid: int | None, port: int, timeout_s: float = 30.0) -> None:
@@ -214,6 +218,9 @@ class GroundLink:
     # -- behaviour ----------------------------------------------------------------------------------------
     def _handle(self, msg: MAVLinkMessage) -> None:
         s = self.state
+        if msg.get_type() == "STATUSTEXT" and self.status_log is not None:
+            self.status_log.write(f"{s.vehicle_s:.3f} {msg.severity} {msg.text}\n")
+            self.status_log.flush()
         if s.handle(msg) and self.trace is not None:
             self.trace.write(s.trace_row(self.wall() - self.wall0))
         if s.ready:
@@ -282,3 +289,5 @@ class GroundLink:
         for close in self._closers:
             with contextlib.suppress(Exception):
                 close()
+        if self.status_log is not None:
+            self.status_log.close()

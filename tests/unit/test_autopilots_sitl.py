@@ -168,12 +168,12 @@ def test_ground_state_maps_telemetry_into_the_scenario_frame() -> None:
     gpi = mav.global_position_int_encode(1000, lat, lon, alt, 0, 100, -200, -50, 0)
     assert not state.handle(_decoded(codec, gpi))  # no home, no battery yet: no trace row
     state.handle(_decoded(codec, mav.home_position_encode(lat, lon, alt, 0, 0, 0, [1, 0, 0, 0], 0, 0, 0)))
-    state.handle(_decoded(codec, mav.battery_status_encode(0, 0, 0, 0, [65535] * 10, -1, -1, -1, 80)))
+    state.handle(_decoded(codec, mav.battery_status_encode(0, 0, 0, 0, [65535] * 10, 1250, -1, -1, 80)))
     assert state.handle(_decoded(codec, gpi))
     assert math.dist(state.pos_enu_m or (0, 0, 0), (6.0, -4.0, 1.5)) < 0.01
     assert state.vel_enu_m_s == (-2.0, 1.0, 0.5)  # NED cm/s -> ENU m/s
     row = state.trace_row(12.5)
-    assert row[:3] == (1.0, 12.5, 3) and row[9] == 0.8
+    assert row[:3] == (1.0, 12.5, 3) and row[9:11] == (0.8, 12.5)
     assert not state.ready  # no pre-arm report yet, no local position
     hb = mav.heartbeat_encode(2, 3, 128 | 1, 4, 4)  # armed
     state.handle(_decoded(codec, hb))
