@@ -22,8 +22,9 @@ from skybid.scenario import G_M_S2, DroneSpec, Scenario
 
 from .sitl import AutopilotKind
 
-#: Hover current of ArduCopter's built-in ``+`` frame (measured here, docs/autopilots.md), A.
-ARDUCOPTER_PLUS_HOVER_CURRENT_A = 13.6
+#: Current of ArduCopter's built-in ``+`` frame in flight: the median of its BATTERY_STATUS while airborne in
+#: paper-battery (27.8 A and 27.9 A for its two drones, measured here 2026-12-22, docs/autopilots.md), A.
+ARDUCOPTER_PLUS_HOVER_CURRENT_A = 27.8
 #: PX4 SIH's maximum thrust per rotor (its SIH_T_MAX default), N.
 SIH_T_MAX_N = 5.0
 
