@@ -127,7 +127,7 @@ def _cmd_run(args: argparse.Namespace) -> int:
     except (ScenarioError, AutopilotError) as err:
         print(f"skybid run: error: {err}", file=sys.stderr)
         return 2
-    except asyncio.CancelledError:
+    except (asyncio.CancelledError, KeyboardInterrupt):  # SIGTERM / Ctrl-C: every child was stopped first
         print("skybid run: stopped (what was flown is in the run's result.json)", file=sys.stderr)
         return 130
     _print_summary(result)

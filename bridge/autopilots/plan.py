@@ -27,6 +27,8 @@ from .sitl import AutopilotKind
 ARDUCOPTER_PLUS_HOVER_CURRENT_A = 27.8
 #: PX4 SIH's maximum thrust per rotor (its SIH_T_MAX default), N.
 SIH_T_MAX_N = 5.0
+#: PX4 SIH's linear body drag for skybid's airframes (which have none; airframe_params), N per m/s.
+SIH_KDV_N_S_M = 0.2
 
 
 @dataclass(frozen=True, slots=True)
@@ -74,12 +76,14 @@ def battery_params(kind: AutopilotKind, scenario: Scenario, drone: DroneSpec) ->
 def airframe_params(kind: AutopilotKind, drone: DroneSpec) -> dict[str, float]:
     """The scenario's airframe where the autopilot's simulator takes one: PX4 SIH's mass, with the hover thrust
     that goes with it (``MPC_THR_HOVER`` = m g / 4 ``SIH_T_MAX``; acceleration setpoints become thrust through
-    it). SIH's linear body drag stays at its default (``SIH_KDV`` 1 N per m/s, where skybid's airframe has
-    none): with ``SIH_KDV`` 0 the SIH vehicle diverged, kilometres off within a minute (measured here).
+    it), and little linear body drag: ``SIH_KDV`` 0.2 N per m/s where skybid's airframe has none (SIH's default
+    1 N per m/s, which acceleration setpoints do not compensate, halved the speed; at 0 the SIH vehicle
+    diverged, kilometres off within a minute; 0.2 is the smallest value tried that flies, measured here).
     ArduCopter's built-in frames take no airframe from parameters."""
     if kind is AutopilotKind.PX4:
         hover = drone.mass_kg * G_M_S2 / (4.0 * SIH_T_MAX_N)
-        return {"SIH_MASS": drone.mass_kg, "MPC_THR_HOVER": round(min(0.8, max(0.1, hover)), 3)}
+        return {"SIH_MASS": drone.mass_kg, "MPC_THR_HOVER": round(min(0.8, max(0.1, hover)), 3),
+                "SIH_KDV": SIH_KDV_N_S_M}
     return {}
 
 

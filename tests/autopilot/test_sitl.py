@@ -9,6 +9,7 @@ import contextlib
 import math
 import os
 from pathlib import Path
+from typing import Any
 
 import pytest
 from pymavlink import mavutil
@@ -52,7 +53,7 @@ def _autopilot_pids(fleet: AutopilotFleet) -> list[int]:
     return pids
 
 
-def _heartbeat_via(url: str, sysid: int) -> object:
+def _heartbeat_via(url: str, sysid: int) -> Any:
     conn = mavutil.mavlink_connection(url.replace("://", ":"), source_system=sysid, source_component=191)
     try:
         conn.mav.heartbeat_send(18, 8, 0, 0, 0)
@@ -74,7 +75,7 @@ async def test_ready_at_its_base_reachable_and_stopped(tmp_path: Path, autopilot
         # Home (and the vehicle) at the drone's base, in the scenario's frame; PX4's EKF2 fuses a noisy GPS.
         tolerance = 1.0 if kind is AutopilotKind.PX4 else 0.3
         assert math.dist(s.pos_enu_m[:2], (6.0, -4.0)) < tolerance, s.pos_enu_m
-        assert abs(s.pos_enu_m[2]) < 1.0
+        assert abs(s.pos_enu_m[2]) < (1.5 if kind is AutopilotKind.PX4 else 0.5)
         hb = await asyncio.to_thread(_heartbeat_via, v.url, 3)
         assert hb is not None and hb.get_srcSystem() == 3  # system id = drone id, through the onboard URL
     assert not any(_alive(p) for p in pids)

@@ -91,6 +91,7 @@ def test_home_is_the_drones_base_and_sysid_its_id(kind: AutopilotKind) -> None:
         assert (params["SIH_LOC_LAT0"], params["SIH_LOC_LON0"], params["SIH_LOC_H0"]) == (
             plan.home_lat_deg, plan.home_lon_deg, plan.home_alt_amsl_m)
         assert params["SIH_MASS"] == 1.0 and params["MPC_THR_HOVER"] == pytest.approx(9.81 / 20, abs=1e-3)
+        assert 0 < params["SIH_KDV"] < 1.0  # less than SIH's default drag, never none (SIH diverges at 0)
 
 
 def test_unisolated_drones_get_instance_numbers() -> None:
