@@ -57,6 +57,12 @@ def auto_speedup(kind: AutopilotKind, drones: int, cpus: int) -> float:
     return float(max(1, min(MAX_SPEEDUP[kind], int(share))))
 
 
+#: PX4's pre-arm GPS drift limits (defaults 0.1 m/s horizontal, 0.2 m/s vertical) relaxed: SIH's noisy GPS
+#: failed "GPS Vertical Pos Drift too high" on the pad after a battery return for longer than the onboard
+#: module's arming time-out (measured here in paper-battery), so the drone never rejoined.
+PX4_REARM_PARAMS = {"EKF2_REQ_HDRIFT": 0.5, "EKF2_REQ_VDRIFT": 1.0}
+
+
 def hover_current_a(scenario: Scenario, drone: DroneSpec) -> float:
     return scenario.battery_model.hover_current_a(drone.mass_kg)
 
@@ -94,7 +100,8 @@ def vehicle_plans(kind: AutopilotKind, scenario: Scenario, speedup: float, isola
         lat, lon, alt = scenario.origin.to_geodetic(d.base_enu_m)
         params = {**battery_params(kind, scenario, d), **airframe_params(kind, d)}
         if kind is AutopilotKind.PX4:
-            params |= {"MAV_SYS_ID": d.drone_id, "SIH_LOC_LAT0": lat, "SIH_LOC_LON0": lon, "SIH_LOC_H0": alt}
+            params |= {"MAV_SYS_ID": d.drone_id, "SIH_LOC_LAT0": lat, "SIH_LOC_LON0": lon, "SIH_LOC_H0": alt,
+                       **PX4_REARM_PARAMS}
         plans.append(VehiclePlan(d.drone_id, lat, lon, alt, d.yaw_deg, speedup, 0 if isolated else k,
                                  tuple(sorted(params.items()))))
     return plans
