@@ -135,6 +135,7 @@ async def autopilot_fleet(kind: AutopilotKind, scenario: Scenario, out: Path, bi
                              "fixed): run as root with unshare, ip and mount available")
     fleet = AutopilotFleet(kind, binary, speedup)
     base_env = dict(os.environ if env is None else env)
+    out.mkdir(parents=True, exist_ok=True)
     trace_file = open(out / "trace.csv", "w", newline="")  # noqa: SIM115  (closed in the finally below)
     trace = TraceWriter(trace_file)
     try:

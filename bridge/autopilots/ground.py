@@ -72,7 +72,8 @@ class GroundState:
 
     @property
     def ready(self) -> bool:
-        return self.heartbeat and self.prearm_ok and self.local_position and self.home is not None
+        return (self.heartbeat and self.prearm_ok and self.local_position and self.home is not None
+                and self.pos_enu_m is not None)
 
     @property
     def on_ground(self) -> bool:
@@ -274,8 +275,8 @@ class GroundLink:
         except TimeoutError:
             s = self.state
             missing = [name for name, ok in (("heartbeat", s.heartbeat), ("home", s.home is not None),
-                                             ("pre-arm checks", s.prearm_ok), ("local position", s.local_position))
-                       if not ok]
+                                             ("pre-arm checks", s.prearm_ok), ("local position", s.local_position),
+                                             ("global position and battery", s.pos_enu_m is not None)) if not ok]
             last = f"; last status: {s.statustext[-1]!r}" if s.statustext else ""
             raise AutopilotError(f"drone {s.drone_id}: the autopilot was not ready after {timeout_s:g} s "
                                  f"(waiting for {', '.join(missing)}){last}") from None

@@ -46,6 +46,7 @@ _DEFAULT_RELATIVE = {AutopilotKind.PX4: Path("px4") / "bin" / "px4",
 
 _CLONE_NEWNET = 0x40000000
 RELAY_BUFFER_BYTES = 8 << 20
+NAMESPACE_TIMEOUT_S = 10.0
 MAX_PENDING_BYTES = 1 << 16
 _PR_SET_PDEATHSIG = 1
 
@@ -103,22 +104,27 @@ def _die_with_parent() -> None:  # runs in the child between fork and exec
 
 @dataclass(slots=True)
 class SitlProcess:
-    """One running autopilot. ``netns_pid``: a process in its network namespace (None: unisolated)."""
+    """One running autopilot. ``netns_pid``: a process in its network namespace (None: unisolated);
+    ``init_pid``: the autopilot itself, the init of its pid namespace (None: unisolated)."""
 
     drone_id: int
     proc: asyncio.subprocess.Process
     log_path: Path
     run_dir: Path
     netns_pid: int | None
+    init_pid: int | None = None
 
     @property
     def running(self) -> bool:
         return self.proc.returncode is None
 
     async def stop(self, timeout_s: float = 5.0) -> int:
-        """Stop it and everything it started. Isolated: SIGKILL to ``unshare`` takes the whole pid namespace
-        down (``--kill-child``; an autopilot keeps nothing worth a clean exit). Unisolated: SIGTERM, then
-        SIGKILL after ``timeout_s``."""
+        """Stop it and everything it started, and return once they are gone. Isolated: SIGKILL to the
+        namespace's init (the autopilot: every process of its pid namespace dies with it; it keeps nothing
+        worth a clean exit), then to ``unshare``. Unisolated: SIGTERM, then SIGKILL after ``timeout_s``."""
+        if self.init_pid is not None:
+            with contextlib.suppress(ProcessLookupError):
+                os.kill(self.init_pid, signal.SIGKILL)
         if self.proc.returncode is None:
             with contextlib.suppress(ProcessLookupError):
                 if self.netns_pid is not None:
@@ -132,8 +138,35 @@ class SitlProcess:
                 with contextlib.suppress(ProcessLookupError):
                     self.proc.kill()
                 await self.proc.wait()
+        if self.init_pid is not None:  # no longer our child's child once unshare is gone: wait until it is reaped
+            with contextlib.suppress(TimeoutError):
+                async with asyncio.timeout(timeout_s):
+                    while _alive(self.init_pid):
+                        await asyncio.sleep(0.01)  # waiting for the kernel to finish a SIGKILL, bounded above
         assert self.proc.returncode is not None
         return self.proc.returncode
+
+
+def _alive(pid: int) -> bool:
+    """Running (a zombie counts as gone)."""
+    try:
+        status = Path(f"/proc/{pid}/status").read_text()
+    except OSError:
+        return False
+    return "State:\tZ" not in status
+
+
+def _child_running(pid: int, program: str) -> int | None:
+    """The child of ``pid`` that runs ``program`` (exec'ed), if any."""
+    try:
+        children = Path(f"/proc/{pid}/task/{pid}/children").read_text().split()
+    except OSError:
+        return None
+    for child in children:
+        with contextlib.suppress(OSError):
+            if Path(f"/proc/{child}/cmdline").read_bytes().split(b"\0", 1)[0] == program.encode():
+                return int(child)
+    return None
 
 
 async def start_sitl(drone_id: int, argv: Sequence[str], run_dir: Path, env: Mapping[str, str], isolated: bool,
@@ -157,7 +190,23 @@ async def start_sitl(drone_id: int, argv: Sequence[str], run_dir: Path, env: Map
                 preexec_fn=_die_with_parent, start_new_session=True)
         except OSError as err:
             raise AutopilotError(f"cannot start {argv[0]}: {err}") from err
-    return SitlProcess(drone_id, proc, log_path, run_dir, proc.pid if isolated else None)
+    sitl = SitlProcess(drone_id, proc, log_path, run_dir, proc.pid if isolated else None)
+    if isolated:
+        # Its namespaces are ready (loopback up, /tmp private) once the script has exec'ed the autopilot:
+        # a socket made in the namespace before that would be made in ours, or find no loopback address.
+        try:
+            async with asyncio.timeout(NAMESPACE_TIMEOUT_S):
+                while (init := _child_running(proc.pid, argv[0])) is None:
+                    if proc.returncode is not None:
+                        raise AutopilotError(f"drone {drone_id}: its namespaces could not be set up (exit "
+                                             f"{proc.returncode}); see {log_path}")
+                    await asyncio.sleep(0.005)  # polling /proc for the exec, bounded above
+        except TimeoutError:
+            await sitl.stop()
+            raise AutopilotError(f"drone {drone_id}: {argv[0]} did not start within {NAMESPACE_TIMEOUT_S:g} s; "
+                                 f"see {log_path}") from None
+        sitl.init_pid = init
+    return sitl
 
 
 def socket_in_netns(pid: int | None, family: socket.AddressFamily, kind: socket.SocketKind) -> socket.socket:
