@@ -121,7 +121,6 @@ def _cmd_run(args: argparse.Namespace) -> int:
                      autopilot=args.autopilot, autopilot_bin=args.autopilot_bin, speedup=args.speedup)
     from bridge.autopilots.sitl import AutopilotError
 
-
     try:
         result = asyncio.run(_cancel_on_sigterm(run(req)))
     except (ScenarioError, AutopilotError) as err:
