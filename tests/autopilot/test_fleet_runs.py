@@ -17,7 +17,7 @@ import pytest
 
 from bridge.autopilots.sitl import AutopilotKind
 from bridge.launcher import RunRequest, run
-from skybid.scenario import scenario_from_dict
+from skybid.scenario_reader import scenario_from_dict
 
 from .conftest import binary_or_skip
 

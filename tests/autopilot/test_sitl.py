@@ -16,7 +16,8 @@ from pymavlink import mavutil
 
 from bridge.autopilots.fleet import AutopilotFleet, autopilot_fleet
 from bridge.autopilots.sitl import AutopilotKind
-from skybid.scenario import Scenario, scenario_from_dict
+from skybid.scenario import Scenario
+from skybid.scenario_reader import scenario_from_dict
 
 pytestmark = [pytest.mark.autopilot, pytest.mark.timeout(240)]
 

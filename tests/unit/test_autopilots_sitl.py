@@ -20,7 +20,8 @@ from bridge.autopilots.plan import (
 )
 from bridge.autopilots.sitl import AutopilotError, AutopilotKind, find_binary
 from skybid.mavcodec import MavCodec
-from skybid.scenario import load_scenario, scenario_from_dict
+from skybid.scenario_files import load_scenario
+from skybid.scenario_reader import scenario_from_dict
 
 
 def _executable(path: Path) -> Path:
