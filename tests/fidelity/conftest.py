@@ -1,4 +1,4 @@
-"""The fidelity suites' marker: tests that need a real autopilot binary (SKYBID_ARDUCOPTER / SKYBID_PX4)."""
+"""Fixtures of the fidelity suites (the `autopilot` marker is registered in pyproject.toml)."""
 
 from __future__ import annotations
 
@@ -7,10 +7,6 @@ from collections.abc import Iterator
 from pathlib import Path
 
 import pytest
-
-
-def pytest_configure(config: pytest.Config) -> None:
-    config.addinivalue_line("markers", "autopilot: needs a real autopilot SITL binary (SKYBID_ARDUCOPTER / SKYBID_PX4)")
 
 
 @pytest.fixture

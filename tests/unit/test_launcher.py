@@ -7,7 +7,9 @@ import sys
 
 import pytest
 
-from bridge.launcher import LOCKSTEP_GRACE_S, Progress, disagreeing_epochs
+from bridge.launcher import LOCKSTEP_GRACE_S
+from bridge.progress import Progress
+from bridge.results import disagreeing_epochs
 from onboard.mission.runner import AGREE_HOLD_S
 from skybid.scenario_files import load_scenario
 
