@@ -44,8 +44,7 @@ async def sweep(seeds: range, kinds: list[bool], flavor: str | None, out: Path) 
         for obs in kinds:
             v = variant(seed, obs)
             result, t, e = await run_variant(v, out / v.name, flavor)
-            until = None if v.obstacle_time_s is None else v.obstacle_time_s - 2.0
-            first, peak, rms = s1_figures(t, e, until)
+            first, peak, rms = s1_figures(t, e)
             miss = misses(v, result, t, e)
             total += 1
             failed += bool(miss)
@@ -56,7 +55,8 @@ async def sweep(seeds: range, kinds: list[bool], flavor: str | None, out: Path) 
             s2 = ""
             if obs:
                 s2 = f" clr {result.get('min_obstacle_clearance_m')} back {result.get('avoidance_duration_s')}"
-            print(f"{v.name:22s} {geo}: first<2cm {first} max>8s {peak * 100:.2f} cm rms {rms * 1000:.2f} mm"
+            s1 = f"first<2cm {first}" + ("" if obs else f" max>8s {peak * 100:.2f} cm rms {rms * 1000:.2f} mm")
+            print(f"{v.name:22s} {geo}: {s1}"
                   f"{s2} {'OK' if not miss else 'MISS ' + '; '.join(miss)}", flush=True)
     print(json.dumps({"runs": total, "missed": failed}))
     return 1 if failed else 0

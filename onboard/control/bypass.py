@@ -35,6 +35,21 @@ from onboard.control.reference import Reference
 __all__ = ["bend_reference"]
 
 
+# Shortest plateau half-length s0/K that keeps the bent path outside ρ_b, against the ramp length q = L_r/K
+# (miss 0, K = ρ_b): s0 = max over u of √(1 − (1−u²)⁶) − u·q, tabulated at q = 0, 0.25, ..., 2.5 (+0.02).
+_PLATEAU = (1.02, 0.83, 0.69, 0.55, 0.43, 0.33, 0.23, 0.16, 0.09, 0.04, 0.02)
+
+
+def _plateau(q: float) -> float:
+    """s0/K for a ramp of q·K (linear interpolation of :data:`_PLATEAU`, above the exact values)."""
+    i = q * 4.0
+    if i >= 10.0:
+        return 0.02
+    k = int(i)
+    f = i - k
+    return _PLATEAU[k] + f * (_PLATEAU[k + 1] - _PLATEAU[k])
+
+
 def _bend_offset(
     rpx: float, rpy: float, rpz: float, rvx: float, rvy: float, rvz: float,
     ox: float, oy: float, oz: float,
@@ -47,7 +62,7 @@ def _bend_offset(
     """
     dpx = dpy = dpz = 0.0
     sm = bp.smooth_m
-    wf, margin, c6 = bp.width_factor, bp.margin_m, 6.0 / bp.acc_max_m_s2
+    ramp_min, margin, c6 = bp.width_factor, bp.margin_m, 6.0 / bp.acc_max_m_s2
     slack = 2.0 * (math.sqrt(ox * ox + oy * oy + oz * oz) + 1e-3) + 20.0 * sm
     for idx, ((cx, cy, cz), (ux, uy, uz), rho, share) in enumerate(items):
         wx, wy, wz = rvx - ux, rvy - uy, rvz - uz
@@ -61,11 +76,13 @@ def _bend_offset(
         tau = -rw / w2
         mx, my, mz = rx + tau * wx, ry + tau * wy, rz + tau * wz
         mm = math.sqrt(mx * mx + my * my + mz * mz)
-        # Cheap rejects: mᵀê ≥ |m| − 2(|o| + 1e-3), so K ≈ 0 beyond; K ≤ ρ_b + |m| + ε bounds W.
+        # Cheap rejects: mᵀê ≥ |m| − 2(|o| + 1e-3), so K ≈ 0 beyond; K ≤ K̄ = ρ_b + |m| + ε bounds
+        # the reach s0 + L_r ≤ 1.02 K̄ + max(ramp_min·ρ_b, |w|√(6K̄/acc_max)).
         if mm - slack > rho_b:
             continue
         al = abs(rw) / wn
-        if al >= wf * rho_b and al * al >= w2 * c6 * (rho_b + mm + sm):
+        kbar = rho_b + mm + sm
+        if al >= 1.02 * kbar + max(ramp_min * rho_b, wn * math.sqrt(c6 * kbar)):
             continue
         # Side: the reference's own miss direction, plus the vehicle's offset across the path (which
         # keeps the chosen side once the bump has moved the vehicle), plus a keep-right tie-break.
@@ -82,11 +99,11 @@ def _bend_offset(
         me = mx * ex + my * ey + mz * ez
         y = (rho_b - me) / sm
         k = sm * (y + math.log1p(math.exp(-y))) if y > 0.0 else sm * math.log1p(math.exp(y))
-        width = max(wf * rho_b, wn * math.sqrt(c6 * k))
-        x = -rw / (wn * width)  # along-path distance to the closest approach, in widths
-        if x <= -1.0 or x >= 1.0:
+        ramp = max(ramp_min * rho_b, wn * math.sqrt(c6 * k))
+        x = (al - _plateau(ramp / max(k, 1e-9)) * k) / ramp  # distance past the plateau, in ramps
+        if x >= 1.0:
             continue
-        u = 1.0 - x * x
+        u = 1.0 if x <= 0.0 else 1.0 - x * x
         sw = min(1.0, (wn - 0.05) / 0.15)  # fade out for an (almost) stopped reference
         d0 = share * sw * sw * (3.0 - 2.0 * sw) * k * u * u * u
         if used is not None:

@@ -29,11 +29,10 @@ class BypassParams:
     margin_m
         Bypass radius beyond the safe radius ρ: the bent reference passes at ρ_b = ρ + margin, m.
     width_factor
-        Half-width of the bump along the path, W ≥ width_factor·ρ_b (≥ 2.5 keeps the bent reference
-        outside ρ_b for the straight-line prediction).
+        Shortest ramp of the bump, in units of ρ_b: L_r ≥ width_factor·ρ_b.
     acc_max_m_s2
-        Bound on the bump's own lateral acceleration K|φ''|(|w|/W)² ≤ 6K(|w|/W)², enforced by widening W
-        at speed: W ≥ |w|·√(6K/acc_max).
+        Bound on the bump's own lateral acceleration 6K(|w|/L_r)², enforced by the ramp length
+        L_r ≥ |w|·√(6K/acc_max); the plateau is then as short as keeps the bent path outside ρ_b.
     smooth_m
         Width of the smooth max that starts the bump when the reference's own miss distance is large, m.
     agents
@@ -41,8 +40,8 @@ class BypassParams:
     """
 
     enabled: bool = True
-    margin_m: float = 0.15
-    width_factor: float = 3.0
+    margin_m: float = 0.25
+    width_factor: float = 0.3
     acc_max_m_s2: float = 2.5
     smooth_m: float = 0.02
     agents: bool = True
@@ -112,9 +111,19 @@ class ClbfGains:
 
     @classmethod
     def circle(cls, mass_kg: float = 0.65, thrust_max_n: float = 27.2, bypass: bool = True) -> ClbfGains:
-        """Circle-mission preset (S1/S2, §2.2): k1 0.6, k2 1.5, L 2.0 m, γ1 2, γ2 3, ε 0.05, δ 0.2 m."""
+        """Circle-mission preset (S1/S2): k1 1.2, k2 2.0, L 1.1 m, γ1 2, γ2 3, ε 0.05, δ 0.2 m.
+
+        k1, k2 are twice §2.2's 0.6, 1.5 (linearised ωn 1.84 rad/s, ζ 0.87): the bypass's re-join is a
+        tracking transient of the bent reference, and at §2.2's gains its 0.1–0.2 m residual took > 1 s to
+        fall below 5 cm (S2 family: back on track in up to 4 s; docs/benchmarks.md). L shrinks from 2.0 m
+        to 1.1 m so the far-field command stays as gentle as §2.2's (relative cruise (k1 + 1/k2)L = 1.87 m/s,
+        peak |a| 4.8 m/s² from S1's 7.07 m start); only the local (linearised) loop is faster.
+        """
         tilt = math.radians(35.0)
         return cls(
+            k1=1.2,
+            k2=2.0,
+            length_scale_m=1.1,
             acc_z_max_m_s2=_acc_z_max(mass_kg, thrust_max_n, tilt),
             bypass=BypassParams(enabled=bypass),
         )

@@ -25,7 +25,7 @@ from tests.unit.test_clbf import S2_SPHERE, s2_metrics, settle_time, simulate_la
 
 
 def test_pid_gains_match_the_clf_linearisation() -> None:
-    p = PidGains.matched(ClbfGains.circle())
+    p = PidGains.matched(ClbfGains())  # §2.2's gains (the circle preset doubles them)
     assert p.kp == pytest.approx(1.9) and p.kd == pytest.approx(2.1) and p.ki == pytest.approx(0.1)
     assert p.sat_error_m == pytest.approx(2.533 * 2.1 / 1.9, abs=1e-3)
     with pytest.raises(ValueError):
@@ -62,8 +62,9 @@ def test_pid_bf_uses_the_hard_switch_and_is_safe_in_s2() -> None:
         assert not c.bypass_active
     m = s2_metrics(log, circle, S2_SPHERE.center_enu_m, 0.5)
     assert m.clearance_m >= 0.2
-    # The integrator lag of §3.5: back below 5 cm clearly later than BS-CLBF's 4.4 s (no bypass).
-    assert m.back_5cm_s is not None and m.back_5cm_s > 5.0
+    # Braking only (no bypass): back below 5 cm after about 3.9 s at the circle preset's gains, outside S2's
+    # 3 s that BS-CLBF with its bypass meets (2.4 s, test_clbf); §2.2's gains gave 5+ s.
+    assert m.back_5cm_s is not None and m.back_5cm_s > 3.0
 
 
 # --------------------------------------------------------------------------------------------------

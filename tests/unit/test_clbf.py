@@ -147,8 +147,9 @@ def s2_metrics(log: Log, circle: CircleReference, center: Vec3, radius: float,
     return S2Metrics(clearance, start, dur(0.1), dur(0.05), dur(0.02), max(e for _, e in errs))
 
 
-# Gains with limits far away: the pure design model of §2 (property 1 needs an unsaturated CLF).
-WIDE = replace(ClbfGains.circle(), tilt_max_rad=math.radians(85.0), acc_z_max_m_s2=1e3,
+# Gains with limits far away: the pure design model of §2 (property 1 needs an unsaturated CLF; §2.2's
+# gains keep the sampled states' commands inside the 85° cone).
+WIDE = replace(ClbfGains.circle(), k1=0.6, k2=1.5, tilt_max_rad=math.radians(85.0), acc_z_max_m_s2=1e3,
                acc_z_min_m_s2=-0.999 * G_M_S2)
 
 coord = st.floats(-8.0, 8.0, allow_nan=False)
@@ -432,7 +433,7 @@ def test_gains_presets_and_validation() -> None:
     g = ClbfGains.circle()
     assert g.acc_budget_m_s2 == pytest.approx(5.63, abs=0.01)
     assert ClbfGains.circle(mass_kg=1.0).acc_budget_m_s2 == pytest.approx(5.63, abs=0.01)
-    assert g.cruise_speed_m_s == pytest.approx(2.533, abs=1e-3)
+    assert g.cruise_speed_m_s == pytest.approx(1.87, abs=1e-3)  # (1.2 + 1/2.0)·1.1: the circle preset
     w = ClbfGains.waypoint()
     assert w.cruise_speed_m_s == pytest.approx(3.04, abs=1e-2)
     assert w.gamma1 * w.cruise_speed_m_s <= w.acc_budget_m_s2
