@@ -48,8 +48,8 @@ async def sweep(seeds: range, kinds: list[bool], flavor: str | None, out: Path) 
             miss = misses(v, result, t, e)
             total += 1
             failed += bool(miss)
-            geo = f"R {v.radius_m:.2f} T {v.period_s:5.2f} alt {v.center_enu_m[2]:5.2f} off " \
-                  f"{((v.start_enu_m[0] - v.center_enu_m[0] - v.radius_m) ** 2 + (v.start_enu_m[1] - v.center_enu_m[1]) ** 2 + (v.start_enu_m[2] - v.center_enu_m[2]) ** 2) ** 0.5:4.2f}"
+            geo = (f"R {v.radius_m:.2f} T {v.period_s:5.2f} alt {v.center_enu_m[2]:5.2f} "
+                   f"off {v.start_offset_m:4.2f}")
             if obs:
                 geo += f" sphere {v.obstacle_radius_m:.2f} δ {v.margin_m:.2f}"
             s2 = ""

@@ -14,10 +14,10 @@ from __future__ import annotations
 
 import math
 import random
-from collections.abc import Sequence
+from collections.abc import Mapping, Sequence
 from dataclasses import dataclass
 
-__all__ = ["CircleVariant", "S1_CONVERGE_S", "misses", "scenario_toml", "variant"]
+__all__ = ["S1_CONVERGE_S", "CircleVariant", "misses", "s1_figures", "scenario_toml", "variant"]
 
 Vec3 = tuple[float, float, float]
 
@@ -27,6 +27,7 @@ S2_CLEARANCE_M = 0.2
 S2_BACK_S = 3.0  # back below 5 cm within this after the first deviation above 10 cm
 OBSTACLE_AFTER_S = 10.0
 S2_TAIL_S = 8.0  # mission time after the reference passes the obstacle centre
+S1_DURATION_S = 18.0  # RMS and max error over the 10 s after S1_CONVERGE_S
 
 
 @dataclass(frozen=True, slots=True)
@@ -44,6 +45,12 @@ class CircleVariant:
     obstacle_radius_m: float = 0.0
     margin_m: float = 0.2
     obstacle_time_s: float | None = None  # when the reference passes the obstacle centre
+
+    @property
+    def start_offset_m(self) -> float:
+        """Distance of the start from the reference at t = 0, m."""
+        c = self.center_enu_m
+        return math.dist(self.start_enu_m, (c[0] + self.radius_m, c[1], c[2]))
 
     @property
     def name(self) -> str:
@@ -73,7 +80,7 @@ def variant(seed: int, with_obstacle: bool) -> CircleVariant:
         if start[2] - base[2] < 2.5:
             continue
         if not with_obstacle:
-            return CircleVariant(seed, center, radius, period, start, base, 30.0)
+            return CircleVariant(seed, center, radius, period, start, base, S1_DURATION_S)
         t_obs = _r(rng.uniform(OBSTACLE_AFTER_S, OBSTACLE_AFTER_S + period))
         th = 2.0 * math.pi * t_obs / period
         ob = (_r(center[0] + radius * math.cos(th)), _r(center[1] + radius * math.sin(th)), alt)
@@ -119,7 +126,7 @@ def s1_figures(times: Sequence[float], errors: Sequence[float], until_s: float |
     return first, max(tail), math.sqrt(sum(e * e for e in tail) / len(tail))
 
 
-def misses(v: CircleVariant, result: dict[str, object], times: Sequence[float], errors: Sequence[float]
+def misses(v: CircleVariant, result: Mapping[str, object], times: Sequence[float], errors: Sequence[float]
            ) -> list[str]:
     """The issue's targets this run misses (empty: all met). For S2 variants only S1's first time below
     2 cm is checked: the bypass starts bending the reference seconds before the sphere."""

@@ -8,15 +8,23 @@ A CBF filter with an obstacle on the path only *brakes* along the obstacle norma
 it, so the vehicle falls behind and needs the slow CLF catch-up (control.md §3.5, §8: 4.3 s back below
 10 cm in S2). Instead, the reference is bent around each predicted conflict before the CLF sees it. For
 every sphere or neighbour, from the reference's own relative motion (r = p_r − c, w = ṗ_r − u): the
-along-path distance to the closest approach x·W = −rᵀw/|w|, the miss vector m = r + τw (⟂ w); the bent
-reference is p_r + δ with δ = share·K·φ(x)·ê, φ(x) = (1 − x²)³ on |x| < 1 (C²), the bump half-width
-W = max(``width_factor``·ρ_b, |w|·√(6K/``acc_max_m_s2``)) (wider at speed, so the bump's own lateral
-acceleration stays ≤ acc_max), ρ_b = ρ + ``margin_m``, K = softplus(ρ_b − mᵀê) the lateral deficit and
-ê ⟂ w the side: the reference's miss direction plus the vehicle's own offset across the path (so the
-side chosen sticks once the vehicle has moved) plus a keep-right tie-break (opposite world sides for
-two reciprocal drones, each taking share = ½). With W ≥ 2.5ρ_b the bent path stays outside ρ_b for the
-straight-line prediction. δ̇, δ̈ (feed-forward) are central differences of δ along the reference's own
-local quadratic model, exact to O(h²). The CLF then tracks a path that already goes around, keeping
+along-path distance to the closest approach s = −rᵀw/|w|, the miss vector m = r + τw (⟂ w); the bent
+reference is p_r + δ with δ = share·K·φ·ê, where K = softplus(ρ_b − mᵀê) is the lateral deficit,
+ρ_b = ρ + ``margin_m``, and ê ⟂ w the side: the reference's miss direction plus the vehicle's own offset
+across the path (so the side chosen sticks once the vehicle has moved) plus a keep-right tie-break
+(opposite world sides for two reciprocal drones, each taking share = ½). The bump φ is a **plateau**
+φ = 1 for |s| ≤ s0 with C¹ ramps φ = (1 − x²)³, x = (|s| − s0)/L_r, on each side: the ramp is as short as
+the bump's own lateral acceleration 6K(|w|/L_r)² ≤ ``acc_max_m_s2`` allows for the largest deficit, a
+direct hit K = ρ_b (L_r = |w|·√(6ρ_b/acc_max), at least ``width_factor``·ρ_b), and the plateau s0 is the
+shortest that keeps the bent path outside ρ_b for the straight-line prediction (tabulated s0/ρ_b against
+L_r/ρ_b, :data:`_PLATEAU`, above the exact values by ≥ 0.01). The shape along the path is fixed by ρ_b
+so that a deficit K that changes as a curved reference turns only scales the bump, without moving its
+ends (a K-dependent ramp made the bump start and end abruptly on the circles). The deviation from p_r
+thus lasts about (2s0 + 1.5L_r)/|w|, which at slow references is far shorter than the former
+(1 − x²)³ bump over W ≥ 2.5ρ_b (S2 family: 4 s back on track at 0.96 m/s before, docs/benchmarks.md).
+δ̇, δ̈ (feed-forward) are central differences of δ along the reference's own local quadratic model, exact
+to O(h²) (δ̈ jumps by a bounded amount where a ramp meets the plateau; the CLF sees a bounded input).
+The CLF then tracks a path that already goes around, keeping
 the along-path speed, so the barrier rarely has to brake.
 
 The bypass changes only the reference, before the barrier filter, so it cannot break safety; why, and
@@ -76,13 +84,11 @@ def _bend_offset(
         tau = -rw / w2
         mx, my, mz = rx + tau * wx, ry + tau * wy, rz + tau * wz
         mm = math.sqrt(mx * mx + my * my + mz * mz)
-        # Cheap rejects: mᵀê ≥ |m| − 2(|o| + 1e-3), so K ≈ 0 beyond; K ≤ K̄ = ρ_b + |m| + ε bounds
-        # the reach s0 + L_r ≤ 1.02 K̄ + max(ramp_min·ρ_b, |w|√(6K̄/acc_max)).
+        # Cheap rejects: mᵀê ≥ |m| − 2(|o| + 1e-3), so K ≈ 0 beyond; the reach is s0 + L_r (below).
         if mm - slack > rho_b:
             continue
         al = abs(rw) / wn
-        kbar = rho_b + mm + sm
-        if al >= 1.02 * kbar + max(ramp_min * rho_b, wn * math.sqrt(c6 * kbar)):
+        if al >= 1.02 * rho_b + max(ramp_min * rho_b, wn * math.sqrt(c6 * rho_b)):
             continue
         # Side: the reference's own miss direction, plus the vehicle's offset across the path (which
         # keeps the chosen side once the bump has moved the vehicle), plus a keep-right tie-break.
@@ -99,8 +105,10 @@ def _bend_offset(
         me = mx * ex + my * ey + mz * ez
         y = (rho_b - me) / sm
         k = sm * (y + math.log1p(math.exp(-y))) if y > 0.0 else sm * math.log1p(math.exp(y))
-        ramp = max(ramp_min * rho_b, wn * math.sqrt(c6 * k))
-        x = (al - _plateau(ramp / max(k, 1e-9)) * k) / ramp  # distance past the plateau, in ramps
+        # The shape along the path is fixed by ρ_b (the largest deficit K of a direct hit), so that a
+        # deficit that changes as the path turns scales the bump without moving its ends.
+        ramp = max(ramp_min * rho_b, wn * math.sqrt(c6 * rho_b))
+        x = (al - _plateau(ramp / rho_b) * rho_b) / ramp  # distance past the plateau, in ramps
         if x >= 1.0:
             continue
         u = 1.0 if x <= 0.0 else 1.0 - x * x

@@ -38,9 +38,10 @@ nominal: with h_j(0) ≥ 0 and β_j(0) ≥ 0 it gives β_j ≥ 0, then h_j ≥ 0
 keeps the most conflicting row under the budget condition of §3.4, max b_j ≤ γ1·v̄ + ā_j ≤ r_A, a
 condition on the barrier demand, not on the nominal. The bypass changes only the reference, hence only
 a_nom, before the filter; the filter is always applied last, so the bypass cannot break safety. It enters
-the budget only through v̄: the bent reference is faster than p_r by at most |δ̇| (S2: 1.9 vs 1.57 m/s),
-which must be counted in v̄ when choosing γ1 ≤ r_A/v̄. Liveness: δ is compactly supported along the path
-(|x| < 1; δ, x, W as in :mod:`onboard.control.bypass`), so once an obstacle is more than W behind, δ = 0
+the budget only through v̄: the bent reference is faster than p_r by at most |δ̇| (S2 with the plateau bump:
+2.15 vs 1.57 m/s), which must be counted in v̄ when choosing γ1 ≤ r_A/v̄. Liveness: δ is compactly
+supported along the path (|s| < s0 + L_r; as in :mod:`onboard.control.bypass`), so once an obstacle is
+more than s0 + L_r behind, δ = 0
 and V with respect to the original reference resumes V̇ = −k1|σ|² − k2|z|² < 0; during the encounter the
 bend and the barrier correction are bounded, transient inputs (ISS, §3.3). The bypass is a heuristic, not
 a planner: several obstacles just add their bends, and the barrier remains the guarantee. Not covered (as

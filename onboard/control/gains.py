@@ -31,8 +31,8 @@ class BypassParams:
     width_factor
         Shortest ramp of the bump, in units of ρ_b: L_r ≥ width_factor·ρ_b.
     acc_max_m_s2
-        Bound on the bump's own lateral acceleration 6K(|w|/L_r)², enforced by the ramp length
-        L_r ≥ |w|·√(6K/acc_max); the plateau is then as short as keeps the bent path outside ρ_b.
+        Bound on the bump's own lateral acceleration 6K(|w|/L_r)² (K ≤ ρ_b), enforced by the ramp length
+        L_r ≥ |w|·√(6ρ_b/acc_max); the plateau is then as short as keeps the bent path outside ρ_b.
     smooth_m
         Width of the smooth max that starts the bump when the reference's own miss distance is large, m.
     agents
@@ -42,7 +42,7 @@ class BypassParams:
     enabled: bool = True
     margin_m: float = 0.25
     width_factor: float = 0.3
-    acc_max_m_s2: float = 2.5
+    acc_max_m_s2: float = 3.0
     smooth_m: float = 0.02
     agents: bool = True
 
