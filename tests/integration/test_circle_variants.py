@@ -17,7 +17,7 @@ from skybid.scenario import ControllerKind
 pytestmark = [pytest.mark.integration, pytest.mark.timeout(300)]
 
 
-@pytest.mark.parametrize(("seed", "with_obstacle"), [(2, False), (0, True), (1, True)])
+@pytest.mark.parametrize(("seed", "with_obstacle"), [(2, False), (0, True), (6, True)])
 async def test_circle_variant_meets_targets(tmp_path: Path, seed: int, with_obstacle: bool) -> None:
     v = variant(seed, with_obstacle)
     path = tmp_path / f"{v.name}.toml"
