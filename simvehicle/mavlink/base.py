@@ -39,6 +39,7 @@ class Channel:
     next_due_s: dict[int, float] = field(default_factory=dict)
     out: bytearray = field(default_factory=bytearray)
     frames_not_for_us: int = 0
+    param_list_next: int = -1  # next index of a PARAM_REQUEST_LIST answer in progress (-1: none)
 
 
 class ServerBase:

@@ -159,6 +159,7 @@ class VehicleServer(Commands, Setpoints, ParamProtocol, MissionProtocol):
         position_valid = ap.position_valid(now)
         published = False
         for ch in self.channels.values():
+            self._param_stream(ch)
             for mid, interval in ch.intervals_s.items():
                 due = ch.next_due_s.get(mid, 0.0)
                 if now + 1e-9 < due:

@@ -14,7 +14,7 @@ from dataclasses import dataclass, field
 import pytest
 
 from simvehicle.autopilot.core import Autopilot
-from simvehicle.autopilot.factory import make_autopilot
+from simvehicle.autopilot.factory import autopilot_class, make_autopilot
 from simvehicle.autopilot.interface import (
     CurrentItemChanged,
     ItemReached,
@@ -112,7 +112,8 @@ def make(flavor: Flavor, home: Vec3 = (0.0, 0.0, 0.0), prearm_s: float = 1.0, **
 
 def build(flavor: Flavor, params: dict[str, float], home: Vec3 = (0.0, 0.0, 0.0),
           prearm_s: float = 1.0) -> PointMass:
-    table = ParamTable(flavor, sysid=1, overrides=params)
+    # A 2000 mAh pack, configured as the world does (the real tables boot with -1 / 3300 mAh and no thresholds).
+    table = ParamTable(flavor, sysid=1, overrides=autopilot_class(flavor).battery_params(2000.0) | params)
     ap = make_autopilot(flavor, table, home, 0.0, VehicleOptions(prearm_delay_s=prearm_s), ORIGIN)
     return PointMass(ap, home)
 

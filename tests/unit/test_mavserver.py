@@ -762,29 +762,42 @@ def test_param_read_by_name_and_index() -> None:
     assert pv0.param_index == 0 and pv0.param_count == count
 
 
-def test_unknown_param_name_gets_no_answer() -> None:
+def test_px4_answers_an_unknown_param_with_param_error_at_once() -> None:
     link = Link(PX4).ready()
+    for msg in (link.mav.param_request_read_encode(1, 1, b"NO_SUCH_PARAM", -1),
+                link.mav.param_request_read_encode(1, 1, b"", 9999),
+                link.mav.param_set_encode(1, 1, b"NO_SUCH_PARAM", 1.0, 9)):
+        (err,) = link.send(msg)
+        assert err.get_type() == "PARAM_ERROR" and err.error == 1  # MAV_PARAM_ERROR_DOES_NOT_EXIST
+
+
+def test_ardupilot_is_silent_on_unknown_params_and_nan() -> None:
+    link = Link(AP).ready()
     assert link.send(link.mav.param_request_read_encode(1, 1, b"NO_SUCH_PARAM", -1)) == []
     assert link.send(link.mav.param_request_read_encode(1, 1, b"", 9999)) == []
     assert link.send(link.mav.param_set_encode(1, 1, b"NO_SUCH_PARAM", 1.0, 9)) == []
+    assert link.send(link.mav.param_set_encode(1, 1, b"WPNAV_SPEED", math.nan, 9)) == []
+    assert link.vehicle.params.get("WPNAV_SPEED") == 1000.0
 
 
 @pytest.mark.parametrize("flavor", [PX4, AP])
 def test_param_list_serves_every_index(flavor: Flavor) -> None:
     link = Link(flavor).ready()
-    pvs = of(link.send(link.mav.param_request_list_encode(1, 1)), "PARAM_VALUE")
+    assert of(link.send(link.mav.param_request_list_encode(1, 1)), "PARAM_VALUE") == []  # streamed over ticks
+    pvs = of(link.step(0.6), "PARAM_VALUE")
+    assert len(link.vehicle.params) > 800
     assert [p.param_index for p in pvs] == list(range(len(link.vehicle.params)))
     assert {p.param_count for p in pvs} == {len(link.vehicle.params)}
 
 
-def test_px4_param_set_int_byte_wise_and_mavproxy_real32() -> None:
+def test_px4_param_set_int_byte_wise_and_real32_is_a_type_mismatch() -> None:
     link = Link(PX4).ready()
     wire = struct.unpack("<f", struct.pack("<i", 2))[0]
     pv = _param(link.send(link.mav.param_set_encode(1, 1, b"NAV_DLL_ACT", wire, 6)))
     assert link.vehicle.params.get("NAV_DLL_ACT") == 2.0
     assert struct.pack("<f", pv.param_value) == struct.pack("<i", 2) and pv.param_type == 6
-    pv = _param(link.send(link.mav.param_set_encode(1, 1, b"NAV_DLL_ACT", 3.0, 9)))  # MAVProxy's REAL32 set
-    assert link.vehicle.params.get("NAV_DLL_ACT") == 3.0 and pv.param_type == 6
+    (err,) = link.send(link.mav.param_set_encode(1, 1, b"NAV_DLL_ACT", 3.0, 9))  # as the real PX4 1.17
+    assert err.get_type() == "PARAM_ERROR" and err.error == 7 and link.vehicle.params.get("NAV_DLL_ACT") == 2.0
 
 
 def test_ardupilot_param_set_is_cast() -> None:

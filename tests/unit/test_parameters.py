@@ -9,7 +9,9 @@ import pytest
 from hypothesis import given
 from hypothesis import strategies as st
 
-from simvehicle.autopilot.parameters import ParamError, ParamTable, ParamType
+from simvehicle.autopilot.parameters import ParamError, ParamErrorCode, ParamTable, ParamType
+from simvehicle.autopilot.paramdata import load_table
+from simvehicle.autopilot.parameters import SKYBID_BOOT
 from skybid.flavors import Flavor
 
 
@@ -54,9 +56,12 @@ def test_px4_decodes_an_int32_set_byte_wise(px4: ParamTable) -> None:
     assert px4.decode_wire("NAV_DLL_ACT", _bits_as_float(3), ParamType.UINT8) == 3.0
 
 
-def test_px4_reads_mavproxys_real32_set_of_an_int_as_a_number(px4: ParamTable) -> None:
-    assert px4.decode_wire("NAV_DLL_ACT", 2.0, ParamType.REAL32) == 2.0
-    assert px4.decode_wire("COM_LOW_BAT_ACT", 2.9999, 9) == 3.0
+def test_px4_refuses_a_write_of_the_other_type_class(px4: ParamTable) -> None:
+    # Real PX4 1.17 answers PARAM_ERROR TYPE_MISMATCH (tests/fidelity fixture, param_set_int_as_real32).
+    for name, wire_type in (("NAV_DLL_ACT", ParamType.REAL32), ("MPC_XY_VEL_MAX", ParamType.INT32)):
+        with pytest.raises(ParamError, match=name) as err:
+            px4.decode_wire(name, 2.0, wire_type)
+        assert err.value.code is ParamErrorCode.TYPE_MISMATCH
 
 
 def test_ardupilot_ints_are_cast(ap: ParamTable) -> None:
@@ -70,7 +75,7 @@ def test_ardupilot_ints_are_cast(ap: ParamTable) -> None:
 
 def test_float_params_decode_as_numbers_in_both_flavours(px4: ParamTable, ap: ParamTable) -> None:
     assert px4.decode_wire("COM_OF_LOSS_T", 0.5, 9) == 0.5
-    assert ap.decode_wire("GUID_TIMEOUT", 1.25, 6) == 1.25  # a wrong type claim does not reinterpret floats
+    assert ap.decode_wire("GUID_TIMEOUT", 1.25, 6) == 1.25  # ArduPilot: a wrong type claim does not reinterpret
 
 
 @given(st.integers(-(2**31), 2**31 - 1).filter(lambda i: not _is_signalling_nan_pattern(i)))
@@ -131,7 +136,7 @@ def test_unknown_names(flavor: Flavor) -> None:
         ParamTable(flavor, sysid=1, overrides={"NO_SUCH_PARAM": 1.0})
 
 
-@pytest.mark.parametrize(("flavor", "name"), [(Flavor.PX4, "MAV_SYS_ID"), (Flavor.ARDUPILOT, "SYSID_THISMAV")])
+@pytest.mark.parametrize(("flavor", "name"), [(Flavor.PX4, "MAV_SYS_ID"), (Flavor.ARDUPILOT, "MAV_SYSID")])
 def test_sysid_and_overrides(flavor: Flavor, name: str) -> None:
     key = "MIS_TAKEOFF_ALT" if flavor is Flavor.PX4 else "GUID_TIMEOUT"
     t = ParamTable(flavor, sysid=7, overrides={key: 4.0})
@@ -161,3 +166,25 @@ def test_qgc_needs_these_px4_params(px4: ParamTable) -> None:
 def test_values_are_live(px4: ParamTable) -> None:
     px4.set("MIS_TAKEOFF_ALT", 7.5)
     assert px4.get("MIS_TAKEOFF_ALT") == 7.5 and px4.param_value("MIS_TAKEOFF_ALT").wire_value == 7.5
+
+
+@pytest.mark.parametrize(("flavor", "table"), [(Flavor.PX4, "px4"), (Flavor.ARDUPILOT, "ardupilot")])
+def test_serves_the_real_table(flavor: Flavor, table: str) -> None:
+    """Every name, index and wire type of the real autopilot, with its value as booted unless SKYBID_BOOT says."""
+    real = load_table(table)
+    t = ParamTable(flavor, sysid=1)
+    assert len(t) == len(real)
+    deviations = set(SKYBID_BOOT[flavor])
+    for rec in real:
+        assert t.index_of(rec.name) == rec.index and int(t.type_of(rec.name)) == int(rec.wire_type)
+        if rec.name not in deviations:
+            assert t.get(rec.name) == rec.value, rec.name
+    assert deviations <= {r.name for r in real}  # a deviation names a real parameter
+
+
+def test_px4_stores_nan_but_flies_with_the_booted_value(px4: ParamTable) -> None:
+    px4.set("MPC_XY_VEL_MAX", math.nan, allow_nan=True)
+    assert math.isnan(px4.param_value("MPC_XY_VEL_MAX").wire_value)  # served back as the real PX4 does
+    assert px4.get("MPC_XY_VEL_MAX") == 12.0
+    with pytest.raises(ParamError):
+        px4.set("NAV_DLL_ACT", math.nan, allow_nan=True)  # an integer has no NaN
