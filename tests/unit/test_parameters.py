@@ -9,9 +9,8 @@ import pytest
 from hypothesis import given
 from hypothesis import strategies as st
 
-from simvehicle.autopilot.parameters import ParamError, ParamErrorCode, ParamTable, ParamType
 from simvehicle.autopilot.paramdata import load_table
-from simvehicle.autopilot.parameters import SKYBID_BOOT
+from simvehicle.autopilot.parameters import SKYBID_BOOT, ParamError, ParamErrorCode, ParamTable, ParamType
 from skybid.flavors import Flavor
 
 
