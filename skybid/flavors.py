@@ -163,10 +163,13 @@ CAP_PARAM_FLOAT = 2
 CAP_MISSION_INT = 4
 CAP_COMMAND_INT = 8
 CAP_PARAM_ENCODE_BYTEWISE = 16
+CAP_FTP = 32  # not served by skybid
 CAP_SET_ATTITUDE_TARGET = 64
 CAP_SET_POSITION_TARGET_LOCAL_NED = 128
 CAP_SET_POSITION_TARGET_GLOBAL_INT = 256
+CAP_TERRAIN = 512  # not served by skybid
 CAP_FLIGHT_TERMINATION = 2048
+CAP_COMPASS_CALIBRATION = 4096  # not served by skybid
 CAP_MAVLINK2 = 8192
 CAP_MISSION_FENCE = 16384
 CAP_MISSION_RALLY = 32768
@@ -182,10 +185,14 @@ class FlavorIdentity:
 
 
 def identity(flavor: Flavor) -> FlavorIdentity:
+    """As the real PX4 1.17 (0xe8ff) and ArduCopter 4.7 (0xfbef) report, less what skybid does not serve and so
+    never claims (a client would wait on it): MAVLink FTP, and ArduPilot's TERRAIN and COMPASS_CALIBRATION.
+    PX4 claims no SET_POSITION_TARGET_GLOBAL_INT, ArduPilot 4.7 no PARAM_ENCODE_C_CAST bit (clients know its
+    encoding by the autopilot type)."""
     common = (CAP_MISSION_FLOAT | CAP_PARAM_FLOAT | CAP_MISSION_INT | CAP_COMMAND_INT
-              | CAP_SET_ATTITUDE_TARGET | CAP_SET_POSITION_TARGET_LOCAL_NED
-              | CAP_SET_POSITION_TARGET_GLOBAL_INT | CAP_FLIGHT_TERMINATION | CAP_MAVLINK2)
+              | CAP_SET_ATTITUDE_TARGET | CAP_SET_POSITION_TARGET_LOCAL_NED | CAP_FLIGHT_TERMINATION
+              | CAP_MAVLINK2 | CAP_MISSION_FENCE | CAP_MISSION_RALLY)
     if flavor is Flavor.PX4:
-        return FlavorIdentity(common | CAP_MISSION_FENCE | CAP_MISSION_RALLY | CAP_PARAM_ENCODE_BYTEWISE,
-                              0x010F00FF)
-    return FlavorIdentity(common | CAP_MISSION_FENCE | CAP_MISSION_RALLY | CAP_PARAM_ENCODE_C_CAST, 0x040507FF)
+        return FlavorIdentity(common | CAP_PARAM_ENCODE_BYTEWISE, 0x01110000)  # 1.17.0 dev
+    return FlavorIdentity(common | CAP_SET_POSITION_TARGET_GLOBAL_INT,
+                          0x04070000)  # 4.7.0 dev

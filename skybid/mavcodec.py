@@ -11,6 +11,7 @@ Adapters own the sockets; they feed ``receive_data`` and write what ``encode`` r
 from __future__ import annotations
 
 import enum
+import struct
 from collections.abc import Callable
 from dataclasses import dataclass, field
 from typing import Any, TypeAlias
@@ -312,3 +313,28 @@ def frame_ids(frame: bytes) -> tuple[int, int, int]:
 
 
 OnMessage = Callable[[MAVLinkMessage], None]
+
+
+class _ProtocolVersionMessage(mavlink.MAVLink_message):  # type: ignore[misc]
+    """PROTOCOL_VERSION (300), which no pymavlink dialect defines (CRC extra 217, from the message definition)."""
+
+    id = 300
+    msgname = "PROTOCOL_VERSION"
+    fieldnames = ["version", "min_version", "max_version", "spec_version_hash", "library_version_hash"]
+
+    def __init__(self, version: int, min_version: int, max_version: int) -> None:
+        super().__init__(300, "PROTOCOL_VERSION")
+        self._fieldnames = self.fieldnames
+        self.version, self.min_version, self.max_version = version, min_version, max_version
+        self.spec_version_hash = self.library_version_hash = bytes(8)
+
+    def pack(self, mav: Any, force_mavlink1: bool = False) -> bytes:
+        payload = struct.pack("<HHH8s8s", self.version, self.min_version, self.max_version,
+                              self.spec_version_hash, self.library_version_hash)
+        packed: bytes = self._pack(mav, 217, payload, force_mavlink1=force_mavlink1)
+        return packed
+
+
+def protocol_version_message(version: int, min_version: int, max_version: int) -> MAVLinkMessage:
+    """A PROTOCOL_VERSION message for `MavCodec.encode` (MAVLink versions as 100 x major + minor)."""
+    return _ProtocolVersionMessage(version, min_version, max_version)

@@ -19,6 +19,7 @@ All times are the caller's seconds, passed in (vehicle time in the simulator, wa
 from __future__ import annotations
 
 import enum
+from collections.abc import Callable
 from dataclasses import dataclass, field
 from typing import Any
 
@@ -35,6 +36,7 @@ class MissionResult(enum.IntEnum):
     UNSUPPORTED = 3
     NO_SPACE = 4
     INVALID = 5
+    INVALID_PARAM5_X = 10  # latitude
     INVALID_SEQUENCE = 13
     DENIED = 14
     OPERATION_CANCELLED = 15
@@ -116,9 +118,14 @@ class _Upload:
 class MissionServer:
     """Mission store of one vehicle plus the transfer state machine."""
 
-    def __init__(self) -> None:
+    def __init__(self, validate: Callable[[list[MissionItem]], MissionResult | None] | None = None,
+                 legacy_requests: bool = False) -> None:
         self.missions: dict[int, list[MissionItem]] = {0: [], 1: [], 2: []}
         self._upload: _Upload | None = None
+        #: Checks a complete upload; a result other than None rejects it (the stored mission stays).
+        self._validate = validate
+        #: Request items with legacy MISSION_REQUEST whatever the client sends (ArduCopter 4.7 does).
+        self._legacy_requests = legacy_requests
 
     @property
     def items(self) -> list[MissionItem]:
@@ -134,6 +141,7 @@ class MissionServer:
             self._upload = None
             self.missions[mission_type] = []
             return [Ack(MissionResult.ACCEPTED, mission_type, partner), Replaced(mission_type)]
+        legacy = legacy or self._legacy_requests
         self._upload = _Upload(partner, mission_type, count, legacy, started_s=now, last_request_s=now,
                                last_heard_s=now)
         return [RequestItem(0, mission_type, legacy, partner)]
@@ -154,8 +162,12 @@ class MissionServer:
         up.last_request_s = now
         if len(up.items) < up.count:
             return [RequestItem(len(up.items), up.mission_type, up.legacy, partner)]
-        self.missions[up.mission_type] = up.items
         self._upload = None
+        if up.mission_type == 0 and self._validate is not None:
+            rejected = self._validate(up.items)
+            if rejected is not None:
+                return [Ack(rejected, up.mission_type, partner)]
+        self.missions[up.mission_type] = up.items
         return [Ack(MissionResult.ACCEPTED, up.mission_type, partner), Replaced(up.mission_type)]
 
     def on_request_list(self, partner: tuple[int, int], mission_type: int) -> list[Output]:

@@ -35,6 +35,22 @@ class ArduPilotAutopilot(Autopilot):
     MISSION_DONE_TEXT = "Mission complete"
     GCS_LOST_TEXT = "GCS Failsafe"
     DEFAULT_PREARM_S = 8.0
+    BOOT_SYSTEM_STATUS = 1  # BOOT until the EKF is ready
+    UNKNOWN_MESSAGE_RESULT = MavResult.FAILED
+    UNKNOWN_INTERVAL_RESULT = MavResult.DENIED
+    PROTOCOL_VERSION_RESULT = MavResult.FAILED  # ArduCopter 4.7 does not produce PROTOCOL_VERSION
+    REPLY_BEFORE_ACK = frozenset({410})  # GET_HOME_POSITION only; REQUEST_MESSAGE and 520 ACK first
+    MISSION_FRAMES_STORED = {5: 0, 6: 3, 11: 10}  # AP_Mission keeps no _INT frames: served as the plain ones
+    VALIDATES_LATITUDE = True
+    HOME_IS_MISSION_ITEM_0 = True
+    # AP_Mission's copter commands: NAV_* (incl. SPLINE_WAYPOINT, GUIDED_ENABLE, DELAY, PAYLOAD_PLACE,
+    # SCRIPT_TIME, ATTITUDE_TIME), CONDITION_*, DO_* (jump, speed, home, relay, servo, ROI, camera, mount,
+    # gripper, fence, winch, sprayer, AUX function...).
+    MISSION_COMMANDS = frozenset({16, 17, 18, 19, 20, 21, 22, 30, 31, 42, 82, 92, 93, 94, 112, 113, 114, 115, 177,
+                                  178, 179, 180, 181, 182, 183, 184, 185, 189, 191, 194, 195, 196, 197, 200, 201,
+                                  202, 203, 204, 205, 206, 207, 211, 212, 213, 214, 215, 216, 217, 218, 219, 220,
+                                  221, 222, 223, 530, 531, 600, 601, 1000, 1001, 2000, 2001, 2500, 2501, 3000,
+                                  30001, 30002, 31000, 42600, 42703, 42704})
 
     @classmethod
     def battery_params(cls, capacity_mah: float) -> dict[str, float]:

@@ -52,7 +52,7 @@ from simvehicle.autopilot.interface import (
 from simvehicle.autopilot.parameters import ParamTable
 from skybid.flavors import FlightMode
 from skybid.frames import GeoOrigin, wrap_pi
-from skybid.missionproto import MissionItem
+from skybid.missionproto import GLOBAL_FRAMES, MissionItem, MissionResult
 
 __all__ = ["AttitudeTarget", "Autopilot", "CurrentItemChanged", "Event", "InnerCommand", "ItemReached",
            "LandedState", "MavResult", "SensedState", "Setpoint", "Severity", "StatusText", "VehicleOptions"]
@@ -276,6 +276,16 @@ class Autopilot(FlavorRules):
         self._mission = _Mission(current=seq)
         self.events.append(CurrentItemChanged(seq))
         return True
+
+    def validate_mission(self, items: list[MissionItem]) -> MissionResult | None:
+        """A complete upload as the real one checks it: an unknown command is UNSUPPORTED, and (ArduPilot) a
+        latitude off the Earth INVALID_PARAM5_X; None accepts it."""
+        for item in items:
+            if item.command not in self.MISSION_COMMANDS:
+                return MissionResult.UNSUPPORTED
+            if self.VALIDATES_LATITUDE and item.frame in GLOBAL_FRAMES and abs(item.x) > 900_000_000:
+                return MissionResult.INVALID_PARAM5_X
+        return None
 
     def replace_mission(self, items: list[MissionItem]) -> None:
         self.mission_items = items

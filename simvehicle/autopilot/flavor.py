@@ -28,12 +28,22 @@ class FlavorRules(ABC):
     OFFBOARD_TIMEOUT_PARAM: ClassVar[str]  # how long an external setpoint stays fresh [s]
     PREARM_DENIED: ClassVar[tuple[str, MavResult]]  # arming before the pre-arm period ends: text, result
     ARMED_TEXT: ClassVar[str]
-    TAKEOFF_DISARMED_RESULT: ClassVar[MavResult]  # NAV_TAKEOFF while disarmed
+    TAKEOFF_DISARMED_RESULT: ClassVar[MavResult]  # NAV_TAKEOFF while disarmed (the vehicle stays disarmed)
     NO_MISSION_RESULT: ClassVar[MavResult]  # MISSION mode without a mission
     FIRST_MISSION_SEQ: ClassVar[int]  # the first item AUTO flies (ArduPilot keeps home in item 0)
     MISSION_DONE_TEXT: ClassVar[str]
     GCS_LOST_TEXT: ClassVar[str]
     DEFAULT_PREARM_S: ClassVar[float]  # boot to pre-arm OK when a scenario does not say (GPS lock / EKF ready)
+    # -- protocol answers as the real one gives them (tests/fidelity fixtures) --
+    BOOT_SYSTEM_STATUS: ClassVar[int]  # HEARTBEAT system_status until the pre-arm period ends (MAV_STATE)
+    UNKNOWN_MESSAGE_RESULT: ClassVar[MavResult]  # REQUEST_MESSAGE of a message it cannot produce
+    UNKNOWN_INTERVAL_RESULT: ClassVar[MavResult]  # SET_MESSAGE_INTERVAL of a message it cannot produce
+    PROTOCOL_VERSION_RESULT: ClassVar[MavResult]  # REQUEST_MESSAGE(PROTOCOL_VERSION); ACCEPTED: it is sent
+    REPLY_BEFORE_ACK: ClassVar[frozenset[int]]  # commands whose reply message goes out before the COMMAND_ACK
+    MISSION_FRAMES_STORED: ClassVar[dict[int, int]]  # frame an uploaded item is stored (and downloaded) in
+    VALIDATES_LATITUDE: ClassVar[bool]  # a mission item with |lat| > 90 is rejected (INVALID_PARAM5_X)
+    HOME_IS_MISSION_ITEM_0: ClassVar[bool]  # an empty mission at boot is served as one item: home
+    MISSION_COMMANDS: ClassVar[frozenset[int]]  # MAV_CMDs a mission item may carry (others: UNSUPPORTED)
 
     @classmethod
     @abstractmethod

@@ -28,12 +28,25 @@ class Px4Autopilot(Autopilot):
     OFFBOARD_TIMEOUT_PARAM = "COM_OF_LOSS_T"
     PREARM_DENIED = ("Arming denied: system not ready", MavResult.TEMPORARILY_REJECTED)
     ARMED_TEXT = "Armed by external command"
-    TAKEOFF_DISARMED_RESULT = MavResult.DENIED
+    TAKEOFF_DISARMED_RESULT = MavResult.ACCEPTED  # PX4 1.17 ACKs it and stays disarmed
     NO_MISSION_RESULT = MavResult.DENIED
     FIRST_MISSION_SEQ = 0
     MISSION_DONE_TEXT = "Mission finished, loitering"
     GCS_LOST_TEXT = "Failsafe: GCS connection lost"
     DEFAULT_PREARM_S = 2.0
+    BOOT_SYSTEM_STATUS = 0  # UNINIT until the pre-flight checks pass
+    UNKNOWN_MESSAGE_RESULT = MavResult.DENIED
+    UNKNOWN_INTERVAL_RESULT = MavResult.FAILED
+    PROTOCOL_VERSION_RESULT = MavResult.ACCEPTED
+    REPLY_BEFORE_ACK = frozenset({410, 512, 520})  # GET_HOME_POSITION, REQUEST_MESSAGE, capabilities
+    MISSION_FRAMES_STORED: dict[int, int] = {}
+    VALIDATES_LATITUDE = False  # PX4 1.17 accepts latitude 123 in an upload
+    HOME_IS_MISSION_ITEM_0 = False
+    # NAV_WAYPOINT..NAV_TAKEOFF, LOITER_TO_ALT, DELAY, VTOL_TAKEOFF/LAND, DO_JUMP..DO_SET_ROI, DO_DIGICAM_*,
+    # DO_MOUNT_*, DO_SET_CAM_TRIGG_DIST, DO_VTOL_TRANSITION, DO_SET_ROI_*, IMAGE/VIDEO, SET_CAMERA_*, GIMBAL.
+    MISSION_COMMANDS = frozenset({16, 17, 18, 19, 20, 21, 22, 31, 84, 85, 93, 95, 112, 177, 178, 179, 183, 184, 189,
+                                  195, 196, 197, 201, 202, 203, 204, 205, 206, 211, 214, 3000, 2000, 2001, 2003,
+                                  2004, 2500, 2501, 530, 531, 532, 1000, 1001, 4000, 4001})
 
     @classmethod
     def battery_params(cls, capacity_mah: float) -> dict[str, float]:

@@ -16,7 +16,7 @@ from simvehicle.mavlink.link_faults import LinkFaultInjector
 from simvehicle.world.world import SimVehicle, Telemetry
 from skybid.frames import GeoOrigin
 from skybid.mavcodec import MavCodec, MAVLinkMessage, SigningConfig
-from skybid.missionproto import MissionServer
+from skybid.missionproto import MissionItem, MissionServer
 
 # Message ids the server uses (MAVLink common).
 HEARTBEAT, SYS_STATUS, SYSTEM_TIME, PING = 0, 1, 2, 4
@@ -24,6 +24,7 @@ GPS_RAW_INT, ATTITUDE, ATTITUDE_QUATERNION, LOCAL_POSITION_NED, GLOBAL_POSITION_
 MISSION_CURRENT, VFR_HUD, POSITION_TARGET_LOCAL_NED, TIMESYNC = 42, 74, 85, 111
 BATTERY_STATUS, AUTOPILOT_VERSION, HOME_POSITION, EXTENDED_SYS_STATE = 147, 148, 242, 245
 EKF_STATUS_REPORT = 193  # ArduPilot dialect
+PROTOCOL_VERSION = 300  # in no pymavlink dialect: `skybid.mavcodec.protocol_version_message`
 POSITION_MSGS = frozenset({LOCAL_POSITION_NED, GLOBAL_POSITION_INT})
 
 MAV_TYPE_QUADROTOR, MAV_TYPE_GCS, MAV_TYPE_ONBOARD_CONTROLLER = 2, 6, 18
@@ -53,7 +54,13 @@ class ServerBase:
         self.origin = origin
         self.signing = signing
         self.epoch_unix_s = epoch_unix_s
-        self.mission = MissionServer()
+        ap = vehicle.autopilot
+        self.mission = MissionServer(validate=ap.validate_mission, legacy_requests=ap.HOME_IS_MISSION_ITEM_0)
+        if ap.HOME_IS_MISSION_ITEM_0:
+            # ArduPilot keeps home in item 0: a fresh vehicle serves a one-item mission (cleared: none).
+            lat, lon, alt = origin.to_geodetic(ap.home_enu_m)
+            self.mission.missions[0] = [MissionItem(0, 0, 16, 0, 1, 0.0, 0.0, 0.0, 0.0, round(lat * 1e7),
+                                                    round(lon * 1e7), alt, 0)]
         self.channels: dict[int, Channel] = {}
         self._next_channel = 0
         self.answered_ms = -1

@@ -10,10 +10,18 @@ from dataclasses import dataclass
 
 from simvehicle.autopilot.interface import MavResult, Severity, StatusText
 from simvehicle.autopilot.parameters import ParamError
-from simvehicle.mavlink.base import AUTOPILOT_VERSION, HOME_POSITION, LOCAL_POSITION_NED, Channel
+from simvehicle.mavlink.base import (
+    AUTOPILOT_VERSION,
+    EKF_STATUS_REPORT,
+    HOME_POSITION,
+    LOCAL_POSITION_NED,
+    PROTOCOL_VERSION,
+    Channel,
+)
 from simvehicle.mavlink.streams import BUILDERS, Streams
 from skybid import flavors
-from skybid.mavcodec import MAVLinkMessage
+from skybid.flavors import Flavor
+from skybid.mavcodec import MAVLinkMessage, protocol_version_message
 
 # COMMAND ids.
 CMD_NAV_WAYPOINT, CMD_NAV_RTL, CMD_NAV_LAND, CMD_NAV_TAKEOFF = 16, 20, 21, 22
@@ -109,16 +117,21 @@ class Commands(Streams):
             self._send(ch, ch.codec.mav.message_interval_encode(mid, us))
             return MavResult.ACCEPTED
         if c == CMD_REQUEST_MESSAGE:
-            return self._request_message(ch, int(p[0]), now, cmd.source)
+            return self._request_message(ch, cmd, int(p[0]), now)
         if c == CMD_REQUEST_AUTOPILOT_CAPABILITIES:
-            self._ack(ch, cmd, MavResult.ACCEPTED)
-            self._send(ch, self._autopilot_version_msg(ch))
-            return None
+            return self._reply_and_ack(ch, cmd, self._autopilot_version_msg(ch))
         if c == CMD_GET_HOME_POSITION:
-            self._ack(ch, cmd, MavResult.ACCEPTED)
-            self._send(ch, self._home_msg(ch, now))
-            return None
+            return self._reply_and_ack(ch, cmd, self._home_msg(ch, now))
         return MavResult.UNSUPPORTED
+
+    def _reply_and_ack(self, ch: Channel, cmd: _Command, msg: MAVLinkMessage) -> None:
+        """An ACCEPTED command with a reply message, in the order the flavour sends them."""
+        if cmd.command in self.autopilot.REPLY_BEFORE_ACK:
+            self._send(ch, msg)
+            self._ack(ch, cmd, MavResult.ACCEPTED)
+        else:
+            self._ack(ch, cmd, MavResult.ACCEPTED)
+            self._send(ch, msg)
 
     def _do_set_mode(self, now: float, p: tuple[float, ...]) -> MavResult:
         if not math.isfinite(p[1]):
@@ -159,21 +172,23 @@ class Commands(Streams):
         self._home_announced = False
         return MavResult.ACCEPTED
 
-    def _request_message(self, ch: Channel, mid: int, now: float, source: tuple[int, int]) -> MavResult | None:
+    def _request_message(self, ch: Channel, cmd: _Command, mid: int, now: float) -> MavResult | None:
+        ap = self.autopilot
         if mid == AUTOPILOT_VERSION:
             msg = self._autopilot_version_msg(ch)
         elif mid == HOME_POSITION:
             msg = self._home_msg(ch, now)
-        elif mid in BUILDERS:
-            if mid == LOCAL_POSITION_NED and not self.autopilot.position_valid(now):
+        elif mid == PROTOCOL_VERSION:
+            if ap.PROTOCOL_VERSION_RESULT is not MavResult.ACCEPTED:
+                return ap.PROTOCOL_VERSION_RESULT
+            msg = protocol_version_message(200, 100, 200)
+        elif mid in BUILDERS and not (mid == EKF_STATUS_REPORT and self.flavor is Flavor.PX4):
+            if mid == LOCAL_POSITION_NED and not ap.position_valid(now):
                 return MavResult.TEMPORARILY_REJECTED
             msg = BUILDERS[mid](self, ch, now)
         else:
-            return MavResult.UNSUPPORTED
-        # ACK first (to the sender, like every ACK), then the message, as PX4 does.
-        self._send(ch, ch.codec.mav.command_ack_encode(CMD_REQUEST_MESSAGE, 0, 0, 0, source[0], source[1]))
-        self._send(ch, msg)
-        return None
+            return ap.UNKNOWN_MESSAGE_RESULT
+        return self._reply_and_ack(ch, cmd, msg)
 
     # modes (legacy) ---------------------------------------------------------------------------------
     def _on_set_mode(self, ch: Channel, m: MAVLinkMessage, src: tuple[int, int], now: float) -> None:

@@ -5,11 +5,13 @@ autopilot's mission.
 
 from __future__ import annotations
 
+import dataclasses
+
 from simvehicle.mavlink.base import Channel
 from simvehicle.mavlink.streams import Streams
 from skybid.mavcodec import MAVLinkMessage
+from skybid.missionproto import MissionItem, Replaced, encode_output, item_from_message
 from skybid.missionproto import Output as MissionOutput
-from skybid.missionproto import Replaced, encode_output, item_from_message
 
 
 class MissionProtocol(Streams):
@@ -20,10 +22,15 @@ class MissionProtocol(Streams):
         self._mission_out(ch, self.mission.on_count(src, m.count, m.mission_type, now))
 
     def _on_mission_item_int(self, ch: Channel, m: MAVLinkMessage, src: tuple[int, int], now: float) -> None:
-        self._mission_out(ch, self.mission.on_item(src, item_from_message(m), now, legacy=False))
+        self._mission_out(ch, self.mission.on_item(src, self._stored(item_from_message(m)), now, legacy=False))
 
     def _on_mission_item(self, ch: Channel, m: MAVLinkMessage, src: tuple[int, int], now: float) -> None:
-        self._mission_out(ch, self.mission.on_item(src, item_from_message(m), now, legacy=True))
+        self._mission_out(ch, self.mission.on_item(src, self._stored(item_from_message(m)), now, legacy=True))
+
+    def _stored(self, item: MissionItem) -> MissionItem:
+        """The item as the flavour stores it (ArduPilot keeps no _INT frames)."""
+        frame = self.autopilot.MISSION_FRAMES_STORED.get(item.frame, item.frame)
+        return item if frame == item.frame else dataclasses.replace(item, frame=frame)
 
     def _on_mission_request_list(self, ch: Channel, m: MAVLinkMessage, src: tuple[int, int], now: float) -> None:
         self._mission_out(ch, self.mission.on_request_list(src, m.mission_type))

@@ -77,7 +77,7 @@ class Streams(ServerBase):
     def _set_interval(self, ch: Channel, mid: int, interval_us: float, now: float) -> MavResult:
         if mid not in BUILDERS or (mid == EKF_STATUS_REPORT and self.flavor is Flavor.PX4):
             log.info("vehicle %d: SET_MESSAGE_INTERVAL for message %d, which it does not produce", self.sysid, mid)
-            return MavResult.DENIED
+            return self.autopilot.UNKNOWN_INTERVAL_RESULT
         if not math.isfinite(interval_us) or interval_us < -1:
             return MavResult.DENIED
         if interval_us == -1:
@@ -100,6 +100,8 @@ class Streams(ServerBase):
             status = MAV_STATE_EMERGENCY
         elif ap.armed:
             status = MAV_STATE_ACTIVE
+        elif not ap.prearm_ok(now):
+            status = ap.BOOT_SYSTEM_STATUS  # PX4 UNINIT, ArduPilot BOOT until ready
         else:
             status = MAV_STATE_STANDBY
         return ch.codec.mav.heartbeat_encode(MAV_TYPE_QUADROTOR, self.flavor.mav_autopilot,

@@ -28,16 +28,13 @@ pytestmark = [pytest.mark.integration, pytest.mark.timeout(120)]
 # Served by skybid under a name or wire type the real autopilot does not have.
 KNOWN_NOT_REAL: dict[str, dict[str, str]] = {
     "px4": {},
-    "ardupilot": {"SYSID_THISMAV": "renamed MAV_SYSID in ArduCopter 4.7",
-                  "RTL_ALT_FINAL": "INT32 on skybid, INT16 on the real one"},
+    "ardupilot": {},
 }
 # Served with a value other than the real one as booted (PX4 SIH defaults; ArduCopter with copter.parm).
 KNOWN_VALUE_DIFFERENCES: dict[str, dict[str, str]] = {
-    "px4": {"NAV_RCL_ACT": "real 2 (Land), skybid 0", "COM_LOW_BAT_ACT": "real 3, skybid 2",
-            "COM_RC_IN_MODE": "real 1, skybid 4", "BAT1_CAPACITY": "real -1 (unknown), skybid 2000 mAh"},
+    "px4": {"BAT1_CAPACITY": "real -1 (unknown), skybid the pack's capacity (its --battery-ah)"},
     "ardupilot": {"FRAME_TYPE": "copter.parm sets 0 (plus); skybid flies an X frame (1)",
-                  "WPNAV_SPEED": "real 1000 cm/s, skybid 500",
-                  "BATT_CAPACITY": "real 3300 mAh, skybid 2000 (its --battery-ah)",
+                  "BATT_CAPACITY": "real 3300 mAh, skybid the pack's (its --battery-ah)",
                   "BATT_LOW_MAH": "real 0, skybid 300", "BATT_CRT_MAH": "real 0, skybid 140",
                   "BATT_FS_CRT_ACT": "real 0, skybid 1"},
 }

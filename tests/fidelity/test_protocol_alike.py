@@ -58,19 +58,6 @@ KNOWN_DIFFERENCES: dict[tuple[str, str], str] = {
                                               "link (about 100 Hz); skybid's default is 10 Hz",
     ("px4", "set_interval_unknown_message"): "real PX4 answers SET_MESSAGE_INTERVAL of an unknown id FAILED; "
                                              "skybid DENIED",
-    ("px4", "param_read_index_0"): _PX4_TABLE + " (real index 0 is ASPD_SCALE_1)",
-    ("px4", "param_read_unknown_name"): "real PX4 answers an unknown name at once with PARAM_ERROR (345, "
-                                        "DOES_NOT_EXIST); skybid stays silent",
-    ("px4", "param_read_unknown_index"): "real PX4 answers an unknown index at once with PARAM_ERROR; skybid "
-                                         "stays silent",
-    ("px4", "param_set_unknown"): "real PX4 answers PARAM_SET of an unknown name with PARAM_ERROR; skybid stays "
-                                  "silent",
-    ("px4", "param_set_int"): _PX4_TABLE + " (COM_ARM_MAG_ANG is missing)",
-    ("px4", "param_set_int_as_int32"): _PX4_TABLE + " (COM_ARM_MAG_ANG is missing)",
-    ("px4", "param_set_int_as_real32"): "real PX4 rejects a REAL32 write to an INT32 parameter with PARAM_ERROR "
-                                        "TYPE_MISMATCH (7); skybid does not serve COM_ARM_MAG_ANG",
-    ("px4", "param_set_nan"): "real PX4 stores a NaN float; skybid rejects it and echoes the old value",
-    ("px4", "param_list"): _PX4_TABLE,
     ("px4", "mission_upload_unknown_command"): "real PX4 rejects an item with an unknown command (MISSION_ACK "
                                                "UNSUPPORTED); skybid accepts it",
     ("px4", "home_position"): "real PX4 sends HOME_POSITION before the COMMAND_ACK; skybid after",
@@ -86,16 +73,6 @@ KNOWN_DIFFERENCES: dict[tuple[str, str], str] = {
                                       "modes; skybid UNSUPPORTED",
     ("ardupilot", "request_unknown_message"): "real ArduCopter answers REQUEST_MESSAGE of an unknown id FAILED; "
                                               "skybid UNSUPPORTED",
-    ("ardupilot", "param_read_known"): "WPNAV_SPEED: real 1000 cm/s as booted with copter.parm; skybid 500",
-    ("ardupilot", "param_read_index_0"): _AP_TABLE + " (real index 0 is FORMAT_VERSION)",
-    ("ardupilot", "param_set_float"): "WPNAV_SPEED before the write: real 1000, skybid 500",
-    ("ardupilot", "param_set_out_of_range"): "WPNAV_SPEED before the write: real 1000, skybid 500 (both store "
-                                             "the out-of-range value)",
-    ("ardupilot", "param_set_nan"): "real ArduCopter ignores a NaN write without an answer; skybid echoes the "
-                                    "old value",
-    ("ardupilot", "param_set_read_only"): _AP_TABLE + " (STAT_BOOTCNT is missing; the real one accepts the write "
-                                                      "despite its @ReadOnly documentation)",
-    ("ardupilot", "param_list"): _AP_TABLE,
     ("ardupilot", "mission_count_initial"): "real ArduCopter reports an empty mission as count 1: home at seq 0; "
                                             "skybid count 0",
     ("ardupilot", "mission_upload_good"): "real ArduCopter requests items with legacy MISSION_REQUEST even when "

@@ -261,10 +261,11 @@ def test_px4_takeoff_param7_is_amsl() -> None:
     assert v.alt == pytest.approx(4.0, abs=0.1)
 
 
-def test_px4_takeoff_disarmed_is_denied() -> None:
+def test_px4_takeoff_disarmed_is_acked_and_stays_disarmed() -> None:
     v = make(PX4)
     v.run(1.0)
-    assert v.ap.takeoff(v.t, math.nan) is MavResult.DENIED and v.ap.mode is FlightMode.HOLD
+    assert v.ap.takeoff(v.t, math.nan) is MavResult.ACCEPTED  # as PX4 1.17 (tests/fidelity fixture)
+    assert v.ap.mode is FlightMode.HOLD and not v.ap.armed
 
 
 def test_ardupilot_takeoff_needs_guided_and_armed() -> None:

@@ -363,24 +363,24 @@ def test_get_message_interval() -> None:
     assert mi.interval_us == -1
 
 
-@pytest.mark.parametrize(("flavor", "mid", "result"), [(PX4, 9999, 2), (PX4, 193, 2), (AP, 193, 0)])
+@pytest.mark.parametrize(("flavor", "mid", "result"), [(PX4, 9999, 4), (PX4, 193, 4), (AP, 193, 0), (AP, 9999, 2)])  # as the real ones
 def test_set_message_interval_for_messages_we_do_not_make(flavor: Flavor, mid: int, result: int) -> None:
     assert Link(flavor).ready().ack(511, float(mid), 1e6).result == result
 
 
-@pytest.mark.parametrize(("flavor", "caps", "version"), [(PX4, 0xE9DF, 0x010F00FF), (AP, 0x2E9CF, 0x040507FF)])
+@pytest.mark.parametrize(("flavor", "caps", "version"), [(PX4, 0xE8DF, 0x01110000), (AP, 0xE9CF, 0x04070000)])
 def test_request_autopilot_version(flavor: Flavor, caps: int, version: int) -> None:
     link = Link(flavor, client_ids=(42, 17)).ready()
     replies = link.command(512, 148.0)
-    assert [m.get_type() for m in replies] == ["COMMAND_ACK", "AUTOPILOT_VERSION"]  # ACK first, as PX4 does
-    ack, av = replies
+    order = ["AUTOPILOT_VERSION", "COMMAND_ACK"] if flavor is PX4 else ["COMMAND_ACK", "AUTOPILOT_VERSION"]
+    assert [m.get_type() for m in replies] == order  # as the real ones (tests/fidelity fixtures)
+    ack, av = replies if flavor is AP else replies[::-1]
     assert (ack.command, ack.result, ack.target_system, ack.target_component) == (512, 0, 42, 17)
     assert av.capabilities & mavlink.MAV_PROTOCOL_CAPABILITY_MISSION_INT
     bytewise = bool(av.capabilities & mavlink.MAV_PROTOCOL_CAPABILITY_PARAM_ENCODE_BYTEWISE)
     c_cast = bool(av.capabilities & mavlink.MAV_PROTOCOL_CAPABILITY_PARAM_ENCODE_C_CAST)
-    assert (bytewise, c_cast) == ((True, False) if flavor is PX4 else (False, True))
-    for name in ("SET_ATTITUDE_TARGET", "SET_POSITION_TARGET_LOCAL_NED", "SET_POSITION_TARGET_GLOBAL_INT",
-                 "COMMAND_INT", "MAVLINK2"):
+    assert (bytewise, c_cast) == ((True, False) if flavor is PX4 else (False, False))  # 4.7 claims no C_CAST
+    for name in ("SET_ATTITUDE_TARGET", "SET_POSITION_TARGET_LOCAL_NED", "COMMAND_INT", "MAVLINK2"):
         assert av.capabilities & getattr(mavlink, f"MAV_PROTOCOL_CAPABILITY_{name}"), name
     for name in ("TERRAIN", "FTP"):  # not implemented, so never claimed
         assert not av.capabilities & getattr(mavlink, f"MAV_PROTOCOL_CAPABILITY_{name}"), name
@@ -396,11 +396,21 @@ def test_request_home_position_both_ways() -> None:
     assert (home.latitude, home.longitude, home.altitude) == (
         round(origin.lat_deg * 1e7), round(origin.lon_deg * 1e7), round(origin.alt_amsl_m * 1000))
     replies = link.command(410)  # MAVProxy's GET_HOME_POSITION
-    assert [m.get_type() for m in replies] == ["COMMAND_ACK", "HOME_POSITION"]
+    assert [m.get_type() for m in replies] == ["HOME_POSITION", "COMMAND_ACK"]  # reply first, as PX4 1.17
 
 
-def test_request_message_unknown_is_unsupported() -> None:
-    assert Link(PX4).ready().ack(512, 9999.0).result == 3
+@pytest.mark.parametrize(("flavor", "result"), [(PX4, 2), (AP, 4)])  # DENIED / FAILED, as the real ones
+def test_request_message_unknown(flavor: Flavor, result: int) -> None:
+    assert Link(flavor).ready().ack(512, 9999.0).result == result
+
+
+def test_protocol_version_px4_only() -> None:
+    link = Link(PX4).ready()
+    before = link.gcs.stats.dropped[Drop.UNKNOWN_MESSAGE]
+    assert link.ack(512, 300.0).result == 0
+    # PROTOCOL_VERSION is in no pymavlink dialect: the client's codec counts one well-framed unknown message.
+    assert link.gcs.stats.dropped[Drop.UNKNOWN_MESSAGE] == before + 1
+    assert Link(AP).ready().ack(512, 300.0).result == 4
 
 
 # -- default streams -----------------------------------------------------------------------------------
