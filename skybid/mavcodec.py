@@ -14,7 +14,7 @@ import enum
 import struct
 from collections.abc import Callable
 from dataclasses import dataclass, field
-from typing import Any, TypeAlias
+from typing import Any, ClassVar, TypeAlias
 
 # ArduPilot's dialect is a superset of common.xml; it adds what the ArduPilot flavour speaks (EKF_STATUS_REPORT).
 from pymavlink.dialects.v20 import ardupilotmega as mavlink
@@ -320,7 +320,8 @@ class _ProtocolVersionMessage(mavlink.MAVLink_message):  # type: ignore[misc]
 
     id = 300
     msgname = "PROTOCOL_VERSION"
-    fieldnames = ["version", "min_version", "max_version", "spec_version_hash", "library_version_hash"]
+    fieldnames: ClassVar[list[str]] = ["version", "min_version", "max_version", "spec_version_hash",
+                                       "library_version_hash"]
 
     def __init__(self, version: int, min_version: int, max_version: int) -> None:
         super().__init__(300, "PROTOCOL_VERSION")

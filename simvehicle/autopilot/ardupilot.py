@@ -14,6 +14,7 @@
 from __future__ import annotations
 
 import math
+from typing import ClassVar
 
 from simvehicle.autopilot.core import Autopilot
 from simvehicle.autopilot.guidance import SpeedLimits, Target
@@ -40,7 +41,8 @@ class ArduPilotAutopilot(Autopilot):
     UNKNOWN_INTERVAL_RESULT = MavResult.DENIED
     PROTOCOL_VERSION_RESULT = MavResult.FAILED  # ArduCopter 4.7 does not produce PROTOCOL_VERSION
     REPLY_BEFORE_ACK = frozenset({410})  # GET_HOME_POSITION only; REQUEST_MESSAGE and 520 ACK first
-    MISSION_FRAMES_STORED = {5: 0, 6: 3, 11: 10}  # AP_Mission keeps no _INT frames: served as the plain ones
+    # AP_Mission keeps no _INT frames: they are stored and served as the plain ones.
+    MISSION_FRAMES_STORED: ClassVar[dict[int, int]] = {5: 0, 6: 3, 11: 10}
     VALIDATES_LATITUDE = True
     HOME_IS_MISSION_ITEM_0 = True
     # AP_Mission's copter commands: NAV_* (incl. SPLINE_WAYPOINT, GUIDED_ENABLE, DELAY, PAYLOAD_PLACE,

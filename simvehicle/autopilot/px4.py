@@ -13,6 +13,7 @@
 from __future__ import annotations
 
 import math
+from typing import ClassVar
 
 from simvehicle.autopilot.core import Autopilot
 from simvehicle.autopilot.guidance import SpeedLimits, Target
@@ -39,7 +40,7 @@ class Px4Autopilot(Autopilot):
     UNKNOWN_INTERVAL_RESULT = MavResult.FAILED
     PROTOCOL_VERSION_RESULT = MavResult.ACCEPTED
     REPLY_BEFORE_ACK = frozenset({410, 512, 520})  # GET_HOME_POSITION, REQUEST_MESSAGE, capabilities
-    MISSION_FRAMES_STORED: dict[int, int] = {}
+    MISSION_FRAMES_STORED: ClassVar[dict[int, int]] = {}
     VALIDATES_LATITUDE = False  # PX4 1.17 accepts latitude 123 in an upload
     HOME_IS_MISSION_ITEM_0 = False
     # NAV_WAYPOINT..NAV_TAKEOFF, LOITER_TO_ALT, DELAY, VTOL_TAKEOFF/LAND, DO_JUMP..DO_SET_ROI, DO_DIGICAM_*,

@@ -119,9 +119,11 @@ class Commands(Streams):
         if c == CMD_REQUEST_MESSAGE:
             return self._request_message(ch, cmd, int(p[0]), now)
         if c == CMD_REQUEST_AUTOPILOT_CAPABILITIES:
-            return self._reply_and_ack(ch, cmd, self._autopilot_version_msg(ch))
+            self._reply_and_ack(ch, cmd, self._autopilot_version_msg(ch))
+            return None
         if c == CMD_GET_HOME_POSITION:
-            return self._reply_and_ack(ch, cmd, self._home_msg(ch, now))
+            self._reply_and_ack(ch, cmd, self._home_msg(ch, now))
+            return None
         return MavResult.UNSUPPORTED
 
     def _reply_and_ack(self, ch: Channel, cmd: _Command, msg: MAVLinkMessage) -> None:
@@ -188,7 +190,8 @@ class Commands(Streams):
             msg = BUILDERS[mid](self, ch, now)
         else:
             return ap.UNKNOWN_MESSAGE_RESULT
-        return self._reply_and_ack(ch, cmd, msg)
+        self._reply_and_ack(ch, cmd, msg)
+        return None
 
     # modes (legacy) ---------------------------------------------------------------------------------
     def _on_set_mode(self, ch: Channel, m: MAVLinkMessage, src: tuple[int, int], now: float) -> None:

@@ -363,7 +363,8 @@ def test_get_message_interval() -> None:
     assert mi.interval_us == -1
 
 
-@pytest.mark.parametrize(("flavor", "mid", "result"), [(PX4, 9999, 4), (PX4, 193, 4), (AP, 193, 0), (AP, 9999, 2)])  # as the real ones
+@pytest.mark.parametrize(("flavor", "mid", "result"),  # FAILED / DENIED, as the real ones
+                         [(PX4, 9999, 4), (PX4, 193, 4), (AP, 193, 0), (AP, 9999, 2)])
 def test_set_message_interval_for_messages_we_do_not_make(flavor: Flavor, mid: int, result: int) -> None:
     assert Link(flavor).ready().ack(511, float(mid), 1e6).result == result
 
