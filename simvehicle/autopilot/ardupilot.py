@@ -84,6 +84,9 @@ class ArduPilotAutopilot(Autopilot):
         pass  # the mode stays what it was
 
     def _disarm_delay_s(self) -> float:
+        if self._has_flown and self.mode in (FlightMode.LAND, FlightMode.RTL, FlightMode.MISSION):
+            # LAND (and RTL's and AUTO's landing) disarms once land_complete holds: its detector's 1 s.
+            return 1.0
         return self.params.get("DISARM_DELAY")
 
     # -- modes and take-off --------------------------------------------------------------------------

@@ -317,8 +317,8 @@ def test_armed_on_the_ground_without_takeoff_idles() -> None:
 @pytest.mark.parametrize(("flavor", "params", "speed", "delay"), [
     (PX4, {}, 0.7, 2.0),
     (PX4, {"COM_DISARM_LAND": 4.0, "MPC_LAND_SPEED": 1.0}, 1.0, 4.0),
-    (AP, {}, 0.5, 10.0),
-    (AP, {"DISARM_DELAY": 3, "LAND_SPEED": 80}, 0.8, 3.0),
+    (AP, {}, 0.5, 1.0),  # ArduCopter's LAND disarms at land_complete (its 1 s detector), not after DISARM_DELAY
+    (AP, {"DISARM_DELAY": 3, "LAND_SPEED": 80}, 0.8, 1.0),
 ])
 def test_land_then_auto_disarm_after_the_flavours_delay(flavor: Flavor, params: dict[str, float], speed: float,
                                                         delay: float) -> None:
@@ -827,7 +827,7 @@ def test_finished_mission_on_the_ground_idles_and_disarms(flavor: Flavor) -> Non
     cmd = v.ap.update(v.t, s)
     assert cmd.idle and cmd.motors_on  # not a hover command on the ground
     t = v.run_until(lambda s: not s.ap.armed, 12.0)
-    delay = v.ap.params.get("COM_DISARM_LAND" if flavor is PX4 else "DISARM_DELAY")
+    delay = v.ap.params.get("COM_DISARM_LAND") if flavor is PX4 else 1.0  # AUTO's NAV_LAND: land_complete
     assert t - t_down == pytest.approx(delay, abs=0.1)
 
 
