@@ -29,62 +29,27 @@ pytestmark = [pytest.mark.integration, pytest.mark.timeout(300)]
 FIXTURES = Path(__file__).resolve().parent / "fixtures"
 FIXTURE_FILES = {"px4": "px4_protocol.json", "ardupilot": "arducopter_protocol.json"}
 
-_PX4_CAPS = ("real PX4 1.17 reports capabilities 0xe8ff (FTP, no SET_POSITION_TARGET_GLOBAL_INT) and version 1.17, "
-             "and sends AUTOPILOT_VERSION before the COMMAND_ACK; skybid 0xe9df, 1.15, after the ACK")
-_AP_CAPS = ("real ArduCopter 4.7 reports capabilities 0xfbef (FTP, TERRAIN, COMPASS_CALIBRATION, and no "
-            "PARAM_ENCODE_C_CAST bit) and version 4.7; skybid 0x2e9cf and 4.5")
-_PX4_TABLE = "skybid px4 serves 32 parameters of its own, not the real table of 898 (simvehicle/data/px4_params)"
-_AP_TABLE = ("skybid ardupilot serves 23 parameters of its own, not the real table of 1354 "
-             "(simvehicle/data/arducopter_params)")
-_AP_FRAME = ("real ArduCopter returns mission items uploaded in frame 6 (GLOBAL_RELATIVE_ALT_INT) as frame 3 "
-             "(GLOBAL_RELATIVE_ALT); skybid returns frame 6")
+_PX4_CAPS = ("kept on purpose: real PX4 1.17 claims MAVLink FTP (0xe8ff), which skybid does not serve, so it claims "
+             "0xe8df (otherwise alike: version 1.17, reply before the ACK)")
+_AP_CAPS = ("kept on purpose: real ArduCopter 4.7 claims FTP, TERRAIN and COMPASS_CALIBRATION (0xfbef), which skybid "
+            "does not serve, so it claims 0xe9cf (otherwise alike: version 4.7, ACK first, no C_CAST bit)")
+_MODES = ("kept on purpose: AVAILABLE_MODES is in pymavlink's development dialect only and skybid flies fewer modes "
+          "than the real {n}; skybid answers UNSUPPORTED rather than list modes it does not fly")
 
-# (flavour, step id) -> why skybid's answer differs from the real autopilot's today (recorded 2026-12-22).
+# (flavour, step id) -> why skybid's answer differs from the real autopilot's (recorded 2026-12-22). Every entry
+# is kept on purpose; docs/fidelity.md has the table.
 KNOWN_DIFFERENCES: dict[tuple[str, str], str] = {
-    ("px4", "heartbeat_at_boot"): "real PX4 sends system_status UNINIT (0) until its pre-flight checks pass; "
-                                  "skybid STANDBY (3) from boot",
-    ("px4", "takeoff_disarmed"): "real PX4 ACKs NAV_TAKEOFF while disarmed with ACCEPTED (then denies the arming "
-                                 "it triggers); skybid DENIED",
     ("px4", "autopilot_version"): _PX4_CAPS,
     ("px4", "request_autopilot_capabilities"): _PX4_CAPS,
     ("px4", "target_component_0"): _PX4_CAPS,
-    ("px4", "protocol_version"): "real PX4 answers REQUEST_MESSAGE(PROTOCOL_VERSION) ACCEPTED with the message "
-                                 "(before the ACK); skybid UNSUPPORTED",
-    ("px4", "available_modes"): "real PX4 answers REQUEST_MESSAGE(AVAILABLE_MODES) ACCEPTED with 26 modes; skybid "
-                                "UNSUPPORTED",
-    ("px4", "request_unknown_message"): "real PX4 answers REQUEST_MESSAGE of an unknown id DENIED; skybid "
-                                        "UNSUPPORTED",
-    ("px4", "set_interval_attitude_default"): "interval 0 restores PX4's default ATTITUDE rate on the onboard "
-                                              "link (about 100 Hz); skybid's default is 10 Hz",
-    ("px4", "set_interval_unknown_message"): "real PX4 answers SET_MESSAGE_INTERVAL of an unknown id FAILED; "
-                                             "skybid DENIED",
-    ("px4", "mission_upload_unknown_command"): "real PX4 rejects an item with an unknown command (MISSION_ACK "
-                                               "UNSUPPORTED); skybid accepts it",
-    ("px4", "home_position"): "real PX4 sends HOME_POSITION before the COMMAND_ACK; skybid after",
-    ("px4", "get_home_position"): "real PX4 sends HOME_POSITION before the COMMAND_ACK; skybid after",
-    ("ardupilot", "heartbeat_at_boot"): "real ArduCopter's first heartbeats say system_status BOOT (1); skybid "
-                                        "STANDBY (3) from boot",
+    ("px4", "available_modes"): _MODES.format(n=26),
+    ("px4", "set_interval_attitude_default"): "kept on purpose: interval 0 restores PX4's default ATTITUDE rate on "
+                                              "the onboard link (about 100 Hz); skybid's default is 10 Hz, which keeps "
+                                              "many simulated vehicles cheap",
     ("ardupilot", "autopilot_version"): _AP_CAPS,
     ("ardupilot", "request_autopilot_capabilities"): _AP_CAPS,
     ("ardupilot", "target_component_0"): _AP_CAPS,
-    ("ardupilot", "protocol_version"): "real ArduCopter answers REQUEST_MESSAGE(PROTOCOL_VERSION) FAILED; skybid "
-                                       "UNSUPPORTED",
-    ("ardupilot", "available_modes"): "real ArduCopter answers REQUEST_MESSAGE(AVAILABLE_MODES) ACCEPTED with 24 "
-                                      "modes; skybid UNSUPPORTED",
-    ("ardupilot", "request_unknown_message"): "real ArduCopter answers REQUEST_MESSAGE of an unknown id FAILED; "
-                                              "skybid UNSUPPORTED",
-    ("ardupilot", "mission_count_initial"): "real ArduCopter reports an empty mission as count 1: home at seq 0; "
-                                            "skybid count 0",
-    ("ardupilot", "mission_upload_good"): "real ArduCopter requests items with legacy MISSION_REQUEST even when "
-                                          "they come as MISSION_ITEM_INT; skybid MISSION_REQUEST_INT",
-    ("ardupilot", "mission_download_good"): _AP_FRAME,
-    ("ardupilot", "mission_upload_unknown_command"): "real ArduCopter rejects an item with an unknown command "
-                                                     "(MISSION_ACK UNSUPPORTED); skybid accepts it",
-    ("ardupilot", "mission_upload_bad_latitude"): "real ArduCopter rejects latitude 123 (MISSION_ACK "
-                                                  "INVALID_PARAM5_X); skybid accepts it",
-    ("ardupilot", "mission_download_after_rejects"): _AP_FRAME + " (and skybid kept the bad-latitude mission)",
-    ("ardupilot", "get_home_position"): "real ArduCopter sends HOME_POSITION before the COMMAND_ACK of "
-                                        "GET_HOME_POSITION; skybid after",
+    ("ardupilot", "available_modes"): _MODES.format(n=24),
 }
 
 
