@@ -1,0 +1,99 @@
+"""Differential suite, MAVSDK side (issue #16): skybid's simulated flavour answers the MAVSDK scenario
+(tests/fidelity/mavsdk_scenario.py) step by step like the real autopilot did when its fixture was recorded.
+
+The real side is the fixture (fixtures/*_mavsdk.json, recorded by ``python -m tests.fidelity.record_mavsdk``),
+so the default suite needs no binary; the skybid side is one real ``skybid sim`` per flavour, driven by the real
+MAVSDK. Steps that differ are in ``KNOWN_DIFFERENCES`` with the reason, as xfail(strict=True). The opt-in
+autopilot tier re-records and checks the fixture still describes the real autopilot.
+"""
+
+from __future__ import annotations
+
+import asyncio
+import json
+import os
+from collections.abc import Callable, Iterator
+from pathlib import Path
+from typing import Any
+
+import pytest
+
+from skybid.testing import launch_world
+from tests.fidelity.mavsdk_scenario import STEPS, connect, run_scenario
+
+pytestmark = [pytest.mark.integration, pytest.mark.timeout(300)]
+
+FIXTURES = Path(__file__).resolve().parent / "fixtures"
+FIXTURE_FILES = {"px4": "px4_mavsdk.json", "ardupilot": "arducopter_mavsdk.json"}
+SPEED = "4"  # skybid's speed-up (MAVSDK's timers run on the wall clock; the answers do not depend on it)
+
+# (flavour, step id) -> why skybid's answer differs from the real autopilot's.
+KNOWN_DIFFERENCES: dict[tuple[str, str], str] = {}
+
+
+def _fixture(flavor: str) -> dict[str, Any]:
+    doc: dict[str, Any] = json.loads((FIXTURES / FIXTURE_FILES[flavor]).read_text())
+    return doc
+
+
+def _cases() -> Iterator[Any]:
+    for flavor in FIXTURE_FILES:
+        for s in _fixture(flavor)["steps"]:
+            sid = s["step"]["id"]
+            reason = KNOWN_DIFFERENCES.get((flavor, sid))
+            marks = [pytest.mark.xfail(reason=reason, strict=True)] if reason else []
+            yield pytest.param(flavor, sid, marks=marks, id=f"{flavor}-{sid}")
+
+
+async def _run_on_skybid(flavor: str) -> list[dict[str, Any]]:
+    async with launch_world(1, flavor, SPEED) as world:
+        m, drone = await connect(world.vehicles[0].mavsdk_url, flavor)
+        try:
+            return await run_scenario(drone, flavor, float(SPEED))
+        finally:
+            m.destroy()
+
+
+@pytest.fixture(scope="module")
+def skybid_outcomes() -> Callable[[str], dict[str, dict[str, Any]]]:
+    """The scenario's outcome per step on skybid (one ``skybid sim`` and one MAVSDK per flavour per module)."""
+    cache: dict[str, dict[str, dict[str, Any]]] = {}
+
+    def get(flavor: str) -> dict[str, dict[str, Any]]:
+        if flavor not in cache:
+            cache[flavor] = {r["step"]["id"]: r for r in asyncio.run(_run_on_skybid(flavor))}
+        return cache[flavor]
+
+    return get
+
+
+@pytest.mark.parametrize("flavor", list(FIXTURE_FILES))
+def test_fixture_is_of_this_scenario(flavor: str) -> None:
+    """A changed scenario needs new fixtures (python -m tests.fidelity.record_mavsdk)."""
+    assert [s["step"]["id"] for s in _fixture(flavor)["steps"]] == [s.id for s in STEPS]
+
+
+@pytest.mark.parametrize(("flavor", "step_id"), list(_cases()))
+def test_step_alike(flavor: str, step_id: str, skybid_outcomes: Callable[[str], dict[str, dict[str, Any]]]) -> None:
+    real = next(s for s in _fixture(flavor)["steps"] if s["step"]["id"] == step_id)
+    sim = skybid_outcomes(flavor).get(step_id)
+    assert sim is not None, f"{flavor} {step_id}: skybid's run stopped before this step"
+    assert sim["observed"] == real["observed"], f"{flavor} {step_id}: real {real}, skybid {sim}"
+
+
+@pytest.mark.autopilot
+@pytest.mark.slow
+@pytest.mark.parametrize(("flavor", "env"), [("ardupilot", "SKYBID_ARDUCOPTER"), ("px4", "SKYBID_PX4")])
+def test_real_autopilot_still_matches_fixture(flavor: str, env: str, var_tmp: Path) -> None:
+    if not os.environ.get(env):
+        pytest.skip(f"{env} is not set (path of the real {flavor} SITL binary)")
+    if os.geteuid() != 0:
+        pytest.skip("the recorder needs root (private namespaces for the autopilot's fixed ports)")
+    from tests.fidelity import record_mavsdk
+
+    which = "arducopter" if flavor == "ardupilot" else "px4"
+    assert record_mavsdk.main(["--autopilot", which, "--workdir", str(var_tmp), "--out", str(var_tmp)]) == 0
+    live = json.loads((var_tmp / FIXTURE_FILES[flavor]).read_text())["steps"]
+    differ = [(a["step"]["id"], a["observed"], b["observed"])
+              for a, b in zip(_fixture(flavor)["steps"], live, strict=True) if a["observed"] != b["observed"]]
+    assert not differ, f"the real {flavor} now answers differently: {differ}"
