@@ -687,6 +687,44 @@ def test_mission_upload_download_clear_through_bytes() -> None:
     assert ack.type == 0  # count 0: accepted at once
 
 
+@pytest.mark.parametrize("flavor", [PX4, AP])
+def test_mission_with_an_unknown_command_is_unsupported_and_keeps_the_old_one(flavor: Flavor) -> None:
+    link = Link(flavor).ready()
+    good = [_item_int(link, 0, 16, (0, 0, 5)), _item_int(link, 1, 16, (20, 0, 5))]
+    bad = [good[0], _item_int(link, 1, 31999, (20, 0, 5))]
+    for items, result in ((good, 0), (bad, 3)):
+        replies = link.send(link.mav.mission_count_encode(1, 1, len(items), 0))
+        for _ in items:
+            (req,) = replies
+            replies = link.send(items[req.seq])
+        (ack,) = replies
+        assert ack.type == result
+    assert [it.command for it in link.ap.mission_items] == [16, 16]
+
+
+def test_ardupilot_mission_latitude_home_item_frames_and_legacy_requests() -> None:
+    link = Link(AP).ready()
+    (count,) = link.send(link.mav.mission_request_list_encode(1, 1, 0))
+    assert count.count == 1  # home at seq 0, as ArduCopter serves a fresh vehicle's mission
+    (home,) = link.send(link.mav.mission_request_int_encode(1, 1, 0, 0))
+    assert (home.command, home.frame) == (16, 0)
+    items = [_item_int(link, 0, 16, (0, 0, 0), frame=0), _item_int(link, 1, 16, (20, 0, 5))]
+    replies = link.send(link.mav.mission_count_encode(1, 1, 2, 0))
+    for _ in items:
+        (req,) = replies
+        assert req.get_type() == "MISSION_REQUEST"  # legacy requests for MISSION_ITEM_INT uploads too
+        replies = link.send(items[req.seq])
+    (ack,) = replies
+    assert ack.type == 0
+    (got,) = link.send(link.mav.mission_request_int_encode(1, 1, 1, 0))
+    assert got.frame == 3  # GLOBAL_RELATIVE_ALT_INT stored as GLOBAL_RELATIVE_ALT
+    off_earth = link.mav.mission_item_int_encode(1, 1, 1, 6, 16, 0, 1, 0, 0, 0, 0, 1_230_000_000, 0, 5.0, 0)
+    link.send(link.mav.mission_count_encode(1, 1, 2, 0))
+    link.send(items[0])
+    (ack,) = link.send(off_earth)
+    assert ack.type == 10  # MAV_MISSION_INVALID_PARAM5_X
+
+
 def test_mission_types_are_kept_apart_through_bytes() -> None:
     link = Link(PX4).ready()
     _upload(link, [_item_int(link, 0, 16, (5, 5, 5))])
