@@ -14,6 +14,7 @@
 from __future__ import annotations
 
 import math
+from typing import ClassVar
 
 from simvehicle.autopilot.core import Autopilot
 from simvehicle.autopilot.guidance import SpeedLimits, Target
@@ -35,6 +36,23 @@ class ArduPilotAutopilot(Autopilot):
     MISSION_DONE_TEXT = "Mission complete"
     GCS_LOST_TEXT = "GCS Failsafe"
     DEFAULT_PREARM_S = 8.0
+    BOOT_SYSTEM_STATUS = 1  # BOOT until the EKF is ready
+    UNKNOWN_MESSAGE_RESULT = MavResult.FAILED
+    UNKNOWN_INTERVAL_RESULT = MavResult.DENIED
+    PROTOCOL_VERSION_RESULT = MavResult.FAILED  # ArduCopter 4.7 does not produce PROTOCOL_VERSION
+    REPLY_BEFORE_ACK = frozenset({410})  # GET_HOME_POSITION only; REQUEST_MESSAGE and 520 ACK first
+    # AP_Mission keeps no _INT frames: they are stored and served as the plain ones.
+    MISSION_FRAMES_STORED: ClassVar[dict[int, int]] = {5: 0, 6: 3, 11: 10}
+    VALIDATES_LATITUDE = True
+    HOME_IS_MISSION_ITEM_0 = True
+    # AP_Mission's copter commands: NAV_* (incl. SPLINE_WAYPOINT, GUIDED_ENABLE, DELAY, PAYLOAD_PLACE,
+    # SCRIPT_TIME, ATTITUDE_TIME), CONDITION_*, DO_* (jump, speed, home, relay, servo, ROI, camera, mount,
+    # gripper, fence, winch, sprayer, AUX function...).
+    MISSION_COMMANDS = frozenset({16, 17, 18, 19, 20, 21, 22, 30, 31, 42, 82, 92, 93, 94, 112, 113, 114, 115, 177,
+                                  178, 179, 180, 181, 182, 183, 184, 185, 189, 191, 194, 195, 196, 197, 200, 201,
+                                  202, 203, 204, 205, 206, 207, 211, 212, 213, 214, 215, 216, 217, 218, 219, 220,
+                                  221, 222, 223, 530, 531, 600, 601, 1000, 1001, 2000, 2001, 2500, 2501, 3000,
+                                  30001, 30002, 31000, 42600, 42703, 42704})
 
     @classmethod
     def battery_params(cls, capacity_mah: float) -> dict[str, float]:
@@ -66,6 +84,9 @@ class ArduPilotAutopilot(Autopilot):
         pass  # the mode stays what it was
 
     def _disarm_delay_s(self) -> float:
+        if self._has_flown and self.mode in (FlightMode.LAND, FlightMode.RTL, FlightMode.MISSION):
+            # LAND (and RTL's and AUTO's landing) disarms once land_complete holds: its detector's 1 s.
+            return 1.0
         return self.params.get("DISARM_DELAY")
 
     # -- modes and take-off --------------------------------------------------------------------------

@@ -14,7 +14,7 @@ from dataclasses import dataclass, field
 import pytest
 
 from simvehicle.autopilot.core import Autopilot
-from simvehicle.autopilot.factory import make_autopilot
+from simvehicle.autopilot.factory import autopilot_class, make_autopilot
 from simvehicle.autopilot.interface import (
     CurrentItemChanged,
     ItemReached,
@@ -112,7 +112,8 @@ def make(flavor: Flavor, home: Vec3 = (0.0, 0.0, 0.0), prearm_s: float = 1.0, **
 
 def build(flavor: Flavor, params: dict[str, float], home: Vec3 = (0.0, 0.0, 0.0),
           prearm_s: float = 1.0) -> PointMass:
-    table = ParamTable(flavor, sysid=1, overrides=params)
+    # A 2000 mAh pack, configured as the world does (the real tables boot with -1 / 3300 mAh and no thresholds).
+    table = ParamTable(flavor, sysid=1, overrides=autopilot_class(flavor).battery_params(2000.0) | params)
     ap = make_autopilot(flavor, table, home, 0.0, VehicleOptions(prearm_delay_s=prearm_s), ORIGIN)
     return PointMass(ap, home)
 
@@ -260,10 +261,11 @@ def test_px4_takeoff_param7_is_amsl() -> None:
     assert v.alt == pytest.approx(4.0, abs=0.1)
 
 
-def test_px4_takeoff_disarmed_is_denied() -> None:
+def test_px4_takeoff_disarmed_is_acked_and_stays_disarmed() -> None:
     v = make(PX4)
     v.run(1.0)
-    assert v.ap.takeoff(v.t, math.nan) is MavResult.DENIED and v.ap.mode is FlightMode.HOLD
+    assert v.ap.takeoff(v.t, math.nan) is MavResult.ACCEPTED  # as PX4 1.17 (tests/fidelity fixture)
+    assert v.ap.mode is FlightMode.HOLD and not v.ap.armed
 
 
 def test_ardupilot_takeoff_needs_guided_and_armed() -> None:
@@ -315,8 +317,8 @@ def test_armed_on_the_ground_without_takeoff_idles() -> None:
 @pytest.mark.parametrize(("flavor", "params", "speed", "delay"), [
     (PX4, {}, 0.7, 2.0),
     (PX4, {"COM_DISARM_LAND": 4.0, "MPC_LAND_SPEED": 1.0}, 1.0, 4.0),
-    (AP, {}, 0.5, 10.0),
-    (AP, {"DISARM_DELAY": 3, "LAND_SPEED": 80}, 0.8, 3.0),
+    (AP, {}, 0.5, 1.0),  # ArduCopter's LAND disarms at land_complete (its 1 s detector), not after DISARM_DELAY
+    (AP, {"DISARM_DELAY": 3, "LAND_SPEED": 80}, 0.8, 1.0),
 ])
 def test_land_then_auto_disarm_after_the_flavours_delay(flavor: Flavor, params: dict[str, float], speed: float,
                                                         delay: float) -> None:
@@ -825,7 +827,7 @@ def test_finished_mission_on_the_ground_idles_and_disarms(flavor: Flavor) -> Non
     cmd = v.ap.update(v.t, s)
     assert cmd.idle and cmd.motors_on  # not a hover command on the ground
     t = v.run_until(lambda s: not s.ap.armed, 12.0)
-    delay = v.ap.params.get("COM_DISARM_LAND" if flavor is PX4 else "DISARM_DELAY")
+    delay = v.ap.params.get("COM_DISARM_LAND") if flavor is PX4 else 1.0  # AUTO's NAV_LAND: land_complete
     assert t - t_down == pytest.approx(delay, abs=0.1)
 
 

@@ -363,24 +363,25 @@ def test_get_message_interval() -> None:
     assert mi.interval_us == -1
 
 
-@pytest.mark.parametrize(("flavor", "mid", "result"), [(PX4, 9999, 2), (PX4, 193, 2), (AP, 193, 0)])
+@pytest.mark.parametrize(("flavor", "mid", "result"),  # FAILED / DENIED, as the real ones
+                         [(PX4, 9999, 4), (PX4, 193, 4), (AP, 193, 0), (AP, 9999, 2)])
 def test_set_message_interval_for_messages_we_do_not_make(flavor: Flavor, mid: int, result: int) -> None:
     assert Link(flavor).ready().ack(511, float(mid), 1e6).result == result
 
 
-@pytest.mark.parametrize(("flavor", "caps", "version"), [(PX4, 0xE9DF, 0x010F00FF), (AP, 0x2E9CF, 0x040507FF)])
+@pytest.mark.parametrize(("flavor", "caps", "version"), [(PX4, 0xE8DF, 0x01110000), (AP, 0xE9CF, 0x04070000)])
 def test_request_autopilot_version(flavor: Flavor, caps: int, version: int) -> None:
     link = Link(flavor, client_ids=(42, 17)).ready()
     replies = link.command(512, 148.0)
-    assert [m.get_type() for m in replies] == ["COMMAND_ACK", "AUTOPILOT_VERSION"]  # ACK first, as PX4 does
-    ack, av = replies
+    order = ["AUTOPILOT_VERSION", "COMMAND_ACK"] if flavor is PX4 else ["COMMAND_ACK", "AUTOPILOT_VERSION"]
+    assert [m.get_type() for m in replies] == order  # as the real ones (tests/fidelity fixtures)
+    ack, av = replies if flavor is AP else replies[::-1]
     assert (ack.command, ack.result, ack.target_system, ack.target_component) == (512, 0, 42, 17)
     assert av.capabilities & mavlink.MAV_PROTOCOL_CAPABILITY_MISSION_INT
     bytewise = bool(av.capabilities & mavlink.MAV_PROTOCOL_CAPABILITY_PARAM_ENCODE_BYTEWISE)
     c_cast = bool(av.capabilities & mavlink.MAV_PROTOCOL_CAPABILITY_PARAM_ENCODE_C_CAST)
-    assert (bytewise, c_cast) == ((True, False) if flavor is PX4 else (False, True))
-    for name in ("SET_ATTITUDE_TARGET", "SET_POSITION_TARGET_LOCAL_NED", "SET_POSITION_TARGET_GLOBAL_INT",
-                 "COMMAND_INT", "MAVLINK2"):
+    assert (bytewise, c_cast) == ((True, False) if flavor is PX4 else (False, False))  # 4.7 claims no C_CAST
+    for name in ("SET_ATTITUDE_TARGET", "SET_POSITION_TARGET_LOCAL_NED", "COMMAND_INT", "MAVLINK2"):
         assert av.capabilities & getattr(mavlink, f"MAV_PROTOCOL_CAPABILITY_{name}"), name
     for name in ("TERRAIN", "FTP"):  # not implemented, so never claimed
         assert not av.capabilities & getattr(mavlink, f"MAV_PROTOCOL_CAPABILITY_{name}"), name
@@ -396,11 +397,21 @@ def test_request_home_position_both_ways() -> None:
     assert (home.latitude, home.longitude, home.altitude) == (
         round(origin.lat_deg * 1e7), round(origin.lon_deg * 1e7), round(origin.alt_amsl_m * 1000))
     replies = link.command(410)  # MAVProxy's GET_HOME_POSITION
-    assert [m.get_type() for m in replies] == ["COMMAND_ACK", "HOME_POSITION"]
+    assert [m.get_type() for m in replies] == ["HOME_POSITION", "COMMAND_ACK"]  # reply first, as PX4 1.17
 
 
-def test_request_message_unknown_is_unsupported() -> None:
-    assert Link(PX4).ready().ack(512, 9999.0).result == 3
+@pytest.mark.parametrize(("flavor", "result"), [(PX4, 2), (AP, 4)])  # DENIED / FAILED, as the real ones
+def test_request_message_unknown(flavor: Flavor, result: int) -> None:
+    assert Link(flavor).ready().ack(512, 9999.0).result == result
+
+
+def test_protocol_version_px4_only() -> None:
+    link = Link(PX4).ready()
+    before = link.gcs.stats.dropped[Drop.UNKNOWN_MESSAGE]
+    assert link.ack(512, 300.0).result == 0
+    # PROTOCOL_VERSION is in no pymavlink dialect: the client's codec counts one well-framed unknown message.
+    assert link.gcs.stats.dropped[Drop.UNKNOWN_MESSAGE] == before + 1
+    assert Link(AP).ready().ack(512, 300.0).result == 4
 
 
 # -- default streams -----------------------------------------------------------------------------------
@@ -676,6 +687,44 @@ def test_mission_upload_download_clear_through_bytes() -> None:
     assert ack.type == 0  # count 0: accepted at once
 
 
+@pytest.mark.parametrize("flavor", [PX4, AP])
+def test_mission_with_an_unknown_command_is_unsupported_and_keeps_the_old_one(flavor: Flavor) -> None:
+    link = Link(flavor).ready()
+    good = [_item_int(link, 0, 16, (0, 0, 5)), _item_int(link, 1, 16, (20, 0, 5))]
+    bad = [good[0], _item_int(link, 1, 31999, (20, 0, 5))]
+    for items, result in ((good, 0), (bad, 3)):
+        replies = link.send(link.mav.mission_count_encode(1, 1, len(items), 0))
+        for _ in items:
+            (req,) = replies
+            replies = link.send(items[req.seq])
+        (ack,) = replies
+        assert ack.type == result
+    assert [it.command for it in link.ap.mission_items] == [16, 16]
+
+
+def test_ardupilot_mission_latitude_home_item_frames_and_legacy_requests() -> None:
+    link = Link(AP).ready()
+    (count,) = link.send(link.mav.mission_request_list_encode(1, 1, 0))
+    assert count.count == 1  # home at seq 0, as ArduCopter serves a fresh vehicle's mission
+    (home,) = link.send(link.mav.mission_request_int_encode(1, 1, 0, 0))
+    assert (home.command, home.frame) == (16, 0)
+    items = [_item_int(link, 0, 16, (0, 0, 0), frame=0), _item_int(link, 1, 16, (20, 0, 5))]
+    replies = link.send(link.mav.mission_count_encode(1, 1, 2, 0))
+    for _ in items:
+        (req,) = replies
+        assert req.get_type() == "MISSION_REQUEST"  # legacy requests for MISSION_ITEM_INT uploads too
+        replies = link.send(items[req.seq])
+    (ack,) = replies
+    assert ack.type == 0
+    (got,) = link.send(link.mav.mission_request_int_encode(1, 1, 1, 0))
+    assert got.frame == 3  # GLOBAL_RELATIVE_ALT_INT stored as GLOBAL_RELATIVE_ALT
+    off_earth = link.mav.mission_item_int_encode(1, 1, 1, 6, 16, 0, 1, 0, 0, 0, 0, 1_230_000_000, 0, 5.0, 0)
+    link.send(link.mav.mission_count_encode(1, 1, 2, 0))
+    link.send(items[0])
+    (ack,) = link.send(off_earth)
+    assert ack.type == 10  # MAV_MISSION_INVALID_PARAM5_X
+
+
 def test_mission_types_are_kept_apart_through_bytes() -> None:
     link = Link(PX4).ready()
     _upload(link, [_item_int(link, 0, 16, (5, 5, 5))])
@@ -762,29 +811,42 @@ def test_param_read_by_name_and_index() -> None:
     assert pv0.param_index == 0 and pv0.param_count == count
 
 
-def test_unknown_param_name_gets_no_answer() -> None:
+def test_px4_answers_an_unknown_param_with_param_error_at_once() -> None:
     link = Link(PX4).ready()
+    for msg in (link.mav.param_request_read_encode(1, 1, b"NO_SUCH_PARAM", -1),
+                link.mav.param_request_read_encode(1, 1, b"", 9999),
+                link.mav.param_set_encode(1, 1, b"NO_SUCH_PARAM", 1.0, 9)):
+        (err,) = link.send(msg)
+        assert err.get_type() == "PARAM_ERROR" and err.error == 1  # MAV_PARAM_ERROR_DOES_NOT_EXIST
+
+
+def test_ardupilot_is_silent_on_unknown_params_and_nan() -> None:
+    link = Link(AP).ready()
     assert link.send(link.mav.param_request_read_encode(1, 1, b"NO_SUCH_PARAM", -1)) == []
     assert link.send(link.mav.param_request_read_encode(1, 1, b"", 9999)) == []
     assert link.send(link.mav.param_set_encode(1, 1, b"NO_SUCH_PARAM", 1.0, 9)) == []
+    assert link.send(link.mav.param_set_encode(1, 1, b"WPNAV_SPEED", math.nan, 9)) == []
+    assert link.vehicle.params.get("WPNAV_SPEED") == 1000.0
 
 
 @pytest.mark.parametrize("flavor", [PX4, AP])
 def test_param_list_serves_every_index(flavor: Flavor) -> None:
     link = Link(flavor).ready()
-    pvs = of(link.send(link.mav.param_request_list_encode(1, 1)), "PARAM_VALUE")
+    assert of(link.send(link.mav.param_request_list_encode(1, 1)), "PARAM_VALUE") == []  # streamed over ticks
+    pvs = of(link.step(0.6), "PARAM_VALUE")
+    assert len(link.vehicle.params) > 800
     assert [p.param_index for p in pvs] == list(range(len(link.vehicle.params)))
     assert {p.param_count for p in pvs} == {len(link.vehicle.params)}
 
 
-def test_px4_param_set_int_byte_wise_and_mavproxy_real32() -> None:
+def test_px4_param_set_int_byte_wise_and_real32_is_a_type_mismatch() -> None:
     link = Link(PX4).ready()
     wire = struct.unpack("<f", struct.pack("<i", 2))[0]
     pv = _param(link.send(link.mav.param_set_encode(1, 1, b"NAV_DLL_ACT", wire, 6)))
     assert link.vehicle.params.get("NAV_DLL_ACT") == 2.0
     assert struct.pack("<f", pv.param_value) == struct.pack("<i", 2) and pv.param_type == 6
-    pv = _param(link.send(link.mav.param_set_encode(1, 1, b"NAV_DLL_ACT", 3.0, 9)))  # MAVProxy's REAL32 set
-    assert link.vehicle.params.get("NAV_DLL_ACT") == 3.0 and pv.param_type == 6
+    (err,) = link.send(link.mav.param_set_encode(1, 1, b"NAV_DLL_ACT", 3.0, 9))  # as the real PX4 1.17
+    assert err.get_type() == "PARAM_ERROR" and err.error == 7 and link.vehicle.params.get("NAV_DLL_ACT") == 2.0
 
 
 def test_ardupilot_param_set_is_cast() -> None:
