@@ -18,7 +18,7 @@ from typing import Any
 
 import pytest
 
-from simvehicle.paramdata import WireType, load_table
+from simvehicle.autopilot.paramdata import WireType, load_table
 from skybid.testing import launch_world
 from tests.fidelity.mav import MavClient
 from tests.fidelity.record_params import _decode, fetch_param_list

@@ -10,7 +10,7 @@ from pathlib import Path
 
 import pytest
 
-from simvehicle.paramdata import ParamDataError, ParamRecord, WireType, load_table, parse_table
+from simvehicle.autopilot.paramdata import ParamDataError, ParamRecord, WireType, load_table, parse_table
 
 REPO = Path(__file__).resolve().parents[2]
 
