@@ -179,7 +179,8 @@ def _waypoint_result(scenario: Scenario, out: Path, obstacles: list[tuple[metric
             "min_soc": round(min(socs), 4) if socs else None, "final_soc": round(socs[-1], 4) if socs else None,
             "depleted": any(r["depleted"] == "1" for r in by_drone.get(d.drone_id, [])),
         })
-    consensus = [doc.get("consensus", {}) for doc in onboard.values()]
+    # A drone a [faults] failure killed wrote no summary: the others' agreement is what is asked of them.
+    consensus = [doc.get("consensus", {}) for k, doc in onboard.items() if k not in failed]
     disagreed = disagreeing_epochs(drone_events)
     last_visit = max((v[1] for v in visits.values()), default=None)
     _waypoint_plots(scenario, out, pos, by_drone, obstacles, onboard, t0, drone_events)
