@@ -336,7 +336,9 @@ def test_a_mission_that_ends_with_land_stays_landed_and_disarms(flavor: Flavor) 
         if not ap.in_air and v.telemetry is not None and v.telemetry.on_ground and w.t_s > 5.0:
             break
     t_down = w.t_s
-    delay = ap.params.get("COM_DISARM_LAND" if flavor is PX4 else "DISARM_DELAY")
+    # PX4 disarms COM_DISARM_LAND after touchdown; ArduCopter's mission landing once its land detector has held
+    # land_complete for 1 s (not DISARM_DELAY, which is for a vehicle armed on the ground and left idle).
+    delay = ap.params.get("COM_DISARM_LAND") if flavor is PX4 else 1.0
     states = set()
     for _ in range(round((delay + 1.0) / w.config.tick_s)):
         w.step()
