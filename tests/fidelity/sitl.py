@@ -18,7 +18,9 @@ from collections.abc import Iterator, Sequence
 from dataclasses import dataclass
 from pathlib import Path
 
-SITL_DIR = Path(os.environ.get("SKYBID_SITL_DIR", "/work/shared/sitl"))
+# The SITL builds beside the checkout (../shared/sitl), as in CI; SKYBID_SITL_DIR or the binaries' own variables
+# point elsewhere.
+SITL_DIR = Path(os.environ.get("SKYBID_SITL_DIR", Path(__file__).resolve().parents[3] / "shared" / "sitl"))
 ARDUCOPTER_BIN = Path(os.environ.get("SKYBID_ARDUCOPTER", SITL_DIR / "arducopter" / "arducopter"))
 PX4_BIN = Path(os.environ.get("SKYBID_PX4", SITL_DIR / "px4" / "bin" / "px4"))
 INSIDE_ENV = "SKYBID_FIDELITY_INSIDE_NS"
