@@ -210,6 +210,7 @@ async def _run(args: argparse.Namespace, config: WorldConfig, signing: dict[int,
     if args.inject_faults:
         runner.on_tick = sim_faults.install(load_scenario(args.scenario).faults, world, servers, recorder,
                                             runner.on_tick)
+    world.warm_up()  # before the ports are announced: a client that connects finds a world that ticks
     if args.ports_file is not None:
         runner.write_ports_file(args.ports_file)
     for ep in runner.endpoints:

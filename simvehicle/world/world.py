@@ -209,6 +209,18 @@ class World:
     def time_boot_ms(self) -> int:
         return int(round(self.t_s * 1000.0))
 
+    def warm_up(self) -> None:
+        """Compile the kernels once, on scratch copies (the simulation's own arrays are untouched), so that a
+        world that announces its ports can tick at once: on a cold numba cache the first tick took seconds, in
+        which a client saw no HEARTBEAT."""
+        cmd, out = self._cmd.copy(), self._out.copy()
+        physics.commands_from_demands(self._demand.copy(), self._params, cmd)
+        physics.advance(self._state.copy(), self._filt.copy(), cmd, self._params, self._ground, self.config.dt_s,
+                        self.config.steps_per_tick, out)
+        contacts.find_contacts(self._state[:, physics.POS].copy(), self._radii, self._obstacle_centers,
+                               self._obstacle_radii, out[:, physics.OUT_IMPACT_SPEED_M_S],
+                               self.config.ground_impact_m_s, self._contacts.copy())
+
     def step(self) -> list[Collision]:
         """Advance one control tick; return the collisions that began during it."""
         now = self.t_s
