@@ -9,7 +9,6 @@ autopilot tier re-records and checks the fixture still describes the real autopi
 
 from __future__ import annotations
 
-import asyncio
 import json
 import os
 from collections.abc import Callable, Iterator
@@ -20,6 +19,7 @@ import pytest
 
 from skybid.testing import launch_world
 from tests.fidelity.mavsdk_scenario import STEPS, connect, run_scenario
+from tests.fidelity.outcomes import Outcomes, outcomes_by_flavour
 
 pytestmark = [pytest.mark.integration, pytest.mark.timeout(300)]
 
@@ -55,16 +55,9 @@ async def _run_on_skybid(flavor: str) -> list[dict[str, Any]]:
 
 
 @pytest.fixture(scope="module")
-def skybid_outcomes() -> Callable[[str], dict[str, dict[str, Any]]]:
+def skybid_outcomes() -> Callable[[str], Outcomes]:
     """The scenario's outcome per step on skybid (one ``skybid sim`` and one MAVSDK per flavour per module)."""
-    cache: dict[str, dict[str, dict[str, Any]]] = {}
-
-    def get(flavor: str) -> dict[str, dict[str, Any]]:
-        if flavor not in cache:
-            cache[flavor] = {r["step"]["id"]: r for r in asyncio.run(_run_on_skybid(flavor))}
-        return cache[flavor]
-
-    return get
+    return outcomes_by_flavour(_run_on_skybid)
 
 
 @pytest.mark.parametrize("flavor", list(FIXTURE_FILES))

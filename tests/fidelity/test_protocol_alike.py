@@ -22,6 +22,7 @@ import pytest
 
 from skybid.testing import launch_world
 from tests.fidelity.mav import MavClient
+from tests.fidelity.outcomes import Outcomes, outcomes_by_flavour
 from tests.fidelity.protocol_scenario import run_scenario, scenario
 
 pytestmark = [pytest.mark.integration, pytest.mark.timeout(300)]
@@ -90,16 +91,9 @@ async def _run_on_skybid(flavor: str) -> list[dict[str, Any]]:
 
 
 @pytest.fixture(scope="module")
-def skybid_outcomes() -> Callable[[str], dict[str, dict[str, Any]]]:
+def skybid_outcomes() -> Callable[[str], Outcomes]:
     """The scenario's outcome per step on skybid's flavour (one ``skybid sim`` run per flavour per module)."""
-    cache: dict[str, dict[str, dict[str, Any]]] = {}
-
-    def get(flavor: str) -> dict[str, dict[str, Any]]:
-        if flavor not in cache:
-            cache[flavor] = {r["step"]["id"]: r for r in asyncio.run(_run_on_skybid(flavor))}
-        return cache[flavor]
-
-    return get
+    return outcomes_by_flavour(_run_on_skybid)
 
 
 @pytest.mark.parametrize("flavor", list(FIXTURE_FILES))
