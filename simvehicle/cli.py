@@ -115,6 +115,12 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
     p.add_argument("--battery-ah", type=float, default=2.0, metavar="AH", help="battery capacity (default 2.0)")
     p.add_argument("--prearm-delay", type=float, default=None, metavar="S",
                    help="seconds after boot before the vehicle is armable (default: px4 2, ardupilot 8)")
+    p.add_argument("--boot-timeline", choices=("fast", "real"), default="fast",
+                   help="fast (default): MAVLink at once, ready after --prearm-delay. real: the real autopilots' "
+                        "boot in vehicle time, as measured on their SITL at 1x: PX4 streams from 0.5 s, armable "
+                        "at 4.2 s; ArduCopter HEARTBEAT at 0.9 s, EKF origin and home at 19.8 s, armable at 23.4 s "
+                        "in modes that need no position, position (LOCAL_POSITION_NED, arming in GUIDED/LOITER/"
+                        "AUTO/RTL) at 41.4 s (docs/fidelity.md)")
     p.add_argument("--signing-key", type=Path, action="append", default=[], metavar="[SYSID=]FILE",
                    help="MAVLink 2 signing key file (for all vehicles, or SYSID=FILE per vehicle)")
     p.add_argument("--require-signing", action="store_true",
@@ -136,6 +142,16 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
 
 
 def build_world(args: argparse.Namespace) -> WorldConfig:
+    real_boot = getattr(args, "boot_timeline", "fast") == "real"
+    if real_boot and args.prearm_delay is not None:
+        raise ConfigError("--prearm-delay and --boot-timeline real both set the boot delays; give one")
+    world = _build_world(args)
+    if not real_boot:
+        return world
+    return dataclasses.replace(world, vehicles=tuple(dataclasses.replace(v, real_boot=True) for v in world.vehicles))
+
+
+def _build_world(args: argparse.Namespace) -> WorldConfig:
     flavors = args.flavor or [Flavor.PX4]
     if args.scenario is not None:
         world = load_world(args.scenario)

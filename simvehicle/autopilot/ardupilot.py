@@ -18,7 +18,7 @@ from typing import ClassVar
 
 from simvehicle.autopilot.core import Autopilot
 from simvehicle.autopilot.guidance import SpeedLimits, Target
-from simvehicle.autopilot.interface import MavResult, SensedState, Setpoint, Severity, Vec3
+from simvehicle.autopilot.interface import BootTimeline, MavResult, SensedState, Setpoint, Severity, Vec3
 from skybid import flavors
 from skybid.flavors import Flavor, FlightMode
 
@@ -36,6 +36,13 @@ class ArduPilotAutopilot(Autopilot):
     MISSION_DONE_TEXT = "Mission complete"
     GCS_LOST_TEXT = "GCS Failsafe"
     DEFAULT_PREARM_S = 8.0
+    # ArduCopter 4.7 SITL at 1x, in its own time_boot_ms (docs/fidelity.md): HEARTBEAT at 0.9 s, STANDBY at
+    # 2.8 s, EKF origin and home at 19.8 s, arming checks pass at 23.4 s (in modes that need no position), EKF
+    # position ("is using GPS", LOCAL_POSITION_NED) at 41.4 s.
+    REAL_BOOT = BootTimeline(link_s=0.9, standby_s=2.8, origin_s=19.8, armable_s=23.4, position_s=41.4)
+    # Modes whose requires_position() is true (ArduCopter mode.h): arming in them needs a position estimate.
+    POSITION_MODES: ClassVar[frozenset[FlightMode]] = frozenset({
+        FlightMode.OFFBOARD, FlightMode.HOLD, FlightMode.MISSION, FlightMode.RTL, FlightMode.POSCTL, FlightMode.BRAKE})
     BOOT_SYSTEM_STATUS = 1  # BOOT until the EKF is ready
     UNKNOWN_MESSAGE_RESULT = MavResult.FAILED
     UNKNOWN_INTERVAL_RESULT = MavResult.DENIED
@@ -74,11 +81,14 @@ class ArduPilotAutopilot(Autopilot):
 
     # -- status and arming ---------------------------------------------------------------------------
     def position_valid(self, now: float) -> bool:
-        """ArduPilot's EKF has no position (and sends no LOCAL_POSITION_NED) until the pre-arm period ends."""
-        return self.prearm_ok(now)
+        """ArduPilot's EKF has no position (and sends no LOCAL_POSITION_NED) until its boot gets one."""
+        return now >= self.boot.position_s
 
-    def _arming_blocked_by_mode(self, now: float) -> bool:
-        return False
+    def _arming_refused_by_mode(self, now: float) -> MavResult | None:
+        if self.mode in self.POSITION_MODES and not self.position_valid(now):
+            self._say(Severity.CRITICAL, "Arm: Need Position Estimate")
+            return MavResult.FAILED
+        return None
 
     def _after_disarm(self) -> None:
         pass  # the mode stays what it was

@@ -36,6 +36,7 @@ from simvehicle.autopilot.flavor import FlavorRules
 from simvehicle.autopilot.guidance import SpeedLimits, Target, horizontal_distance, track
 from simvehicle.autopilot.interface import (
     AttitudeTarget,
+    BootTimeline,
     CurrentItemChanged,
     Event,
     InnerCommand,
@@ -95,6 +96,7 @@ class Autopilot(FlavorRules):
         self.origin = origin
         self.params = params
         self.options = options
+        self.boot = options.boot if options.boot is not None else BootTimeline.fast(options.prearm_delay_s)
         self.home_enu_m = home_enu_m
         self.home_yaw_rad = home_yaw_rad
         self.mode = self.INITIAL_MODE
@@ -126,7 +128,18 @@ class Autopilot(FlavorRules):
 
     # -- status -------------------------------------------------------------------------------------
     def prearm_ok(self, now: float) -> bool:
-        return now >= self.options.prearm_delay_s
+        return now >= self.boot.armable_s
+
+    def link_up(self, now: float) -> bool:
+        """Booted far enough to speak MAVLink (before, the vehicle is silent and deaf)."""
+        return now >= self.boot.link_s
+
+    def booting(self, now: float) -> bool:
+        """HEARTBEAT system_status still BOOT / UNINIT."""
+        return now < self.boot.standby_s
+
+    def origin_set(self, now: float) -> bool:
+        return now >= self.boot.origin_s
 
     def soc_frac(self) -> float:
         used = self._sensed.charge_used_ah if self._sensed else 0.0
@@ -188,8 +201,9 @@ class Autopilot(FlavorRules):
             if self.mode in (FlightMode.LAND, FlightMode.RTL, FlightMode.TAKEOFF):
                 self._say(Severity.CRITICAL, f"Arming denied: not in {self.mode.name} mode")
                 return MavResult.DENIED
-            if self._arming_blocked_by_mode(now):
-                return MavResult.DENIED
+            refused = self._arming_refused_by_mode(now)
+            if refused is not None:
+                return refused
         self.armed = True
         self._armed_at_s = now
         self._has_flown = False

@@ -15,7 +15,7 @@ from abc import ABC, abstractmethod
 from typing import ClassVar
 
 from simvehicle.autopilot.guidance import SpeedLimits, Target
-from simvehicle.autopilot.interface import MavResult, SensedState, Setpoint, Vec3
+from simvehicle.autopilot.interface import BootTimeline, MavResult, SensedState, Setpoint, Vec3
 from skybid.flavors import Flavor, FlightMode
 
 
@@ -34,6 +34,7 @@ class FlavorRules(ABC):
     MISSION_DONE_TEXT: ClassVar[str]
     GCS_LOST_TEXT: ClassVar[str]
     DEFAULT_PREARM_S: ClassVar[float]  # boot to pre-arm OK when a scenario does not say (GPS lock / EKF ready)
+    REAL_BOOT: ClassVar[BootTimeline]  # the real autopilot's boot, measured (``--boot-timeline real``)
     # -- protocol answers as the real one gives them (tests/fidelity fixtures) --
     BOOT_SYSTEM_STATUS: ClassVar[int]  # HEARTBEAT system_status until the pre-arm period ends (MAV_STATE)
     UNKNOWN_MESSAGE_RESULT: ClassVar[MavResult]  # REQUEST_MESSAGE of a message it cannot produce
@@ -64,8 +65,8 @@ class FlavorRules(ABC):
         """Does the estimator have a position (and send LOCAL_POSITION_NED)?"""
 
     @abstractmethod
-    def _arming_blocked_by_mode(self, now: float) -> bool:
-        """A flavour's extra arming check on the current mode (after the common ones)."""
+    def _arming_refused_by_mode(self, now: float) -> MavResult | None:
+        """A flavour's extra arming check on the current mode (after the common ones): its result, or None."""
 
     @abstractmethod
     def _after_disarm(self) -> None:

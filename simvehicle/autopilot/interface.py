@@ -83,9 +83,26 @@ class InnerCommand:
 
 
 @dataclass(frozen=True, slots=True)
+class BootTimeline:
+    """Vehicle seconds from power-on to each stage of an autopilot's boot (``skybid sim --boot-timeline``)."""
+
+    link_s: float  # first MAVLink output; before it the vehicle is silent and ignores what it is sent
+    standby_s: float  # HEARTBEAT system_status leaves BOOT (ArduPilot) / UNINIT (PX4)
+    origin_s: float  # EKF origin and home set (ArduPilot sends HOME_POSITION then)
+    armable_s: float  # pre-arm checks pass
+    position_s: float  # position estimate good (ArduPilot: LOCAL_POSITION_NED, arming in position modes)
+
+    @classmethod
+    def fast(cls, ready_s: float) -> BootTimeline:
+        """skybid's default: talking at once, everything else at ``ready_s`` (the pre-arm delay)."""
+        return cls(0.0, ready_s, ready_s, ready_s, ready_s)
+
+
+@dataclass(frozen=True, slots=True)
 class VehicleOptions:
     """Behaviour switches of one simulated vehicle that are not autopilot parameters."""
 
     prearm_delay_s: float = 2.0  # PX4: GPS lock; ArduPilot: the EKF-not-ready period
     max_thrust_n: float = 27.2
     mass_kg: float = 0.65
+    boot: BootTimeline | None = None  # None: BootTimeline.fast(prearm_delay_s)

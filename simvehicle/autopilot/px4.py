@@ -17,7 +17,7 @@ from typing import ClassVar
 
 from simvehicle.autopilot.core import Autopilot
 from simvehicle.autopilot.guidance import SpeedLimits, Target
-from simvehicle.autopilot.interface import MavResult, SensedState, Setpoint, Severity, Vec3
+from simvehicle.autopilot.interface import BootTimeline, MavResult, SensedState, Setpoint, Severity, Vec3
 from skybid import flavors
 from skybid.flavors import Flavor, FlightMode
 
@@ -35,6 +35,9 @@ class Px4Autopilot(Autopilot):
     MISSION_DONE_TEXT = "Mission finished, loitering"
     GCS_LOST_TEXT = "Failsafe: GCS connection lost"
     DEFAULT_PREARM_S = 2.0
+    # PX4 1.17 SIH at 1x, in its own time_boot_ms (tests/fidelity, docs/fidelity.md): streams (and the GPS fix)
+    # from 0.5 s, home at 1.2 s, pre-flight checks pass (STANDBY, armable) at 4.2 s.
+    REAL_BOOT = BootTimeline(link_s=0.5, standby_s=4.2, origin_s=1.2, armable_s=4.2, position_s=0.5)
     BOOT_SYSTEM_STATUS = 0  # UNINIT until the pre-flight checks pass
     UNKNOWN_MESSAGE_RESULT = MavResult.DENIED
     UNKNOWN_INTERVAL_RESULT = MavResult.FAILED
@@ -68,8 +71,10 @@ class Px4Autopilot(Autopilot):
     def position_valid(self, now: float) -> bool:
         return True
 
-    def _arming_blocked_by_mode(self, now: float) -> bool:
-        return self.mode is FlightMode.OFFBOARD and not self._setpoint_fresh(now)
+    def _arming_refused_by_mode(self, now: float) -> MavResult | None:
+        if self.mode is FlightMode.OFFBOARD and not self._setpoint_fresh(now):
+            return MavResult.DENIED
+        return None
 
     def _after_disarm(self) -> None:
         if self.mode in (FlightMode.LAND, FlightMode.RTL, FlightMode.TAKEOFF):

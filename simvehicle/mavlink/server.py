@@ -80,6 +80,8 @@ class VehicleServer(Commands, Setpoints, ParamProtocol, MissionProtocol):
     # -- receiving -----------------------------------------------------------------------------------
     def receive(self, cid: int, data: bytes, now: float, datagram: bool = True) -> None:
         ch = self.channels[cid]
+        if not self.autopilot.link_up(now):
+            return  # still booting (``--boot-timeline real``): nothing listens yet
         msgs = ch.codec.receive_datagram(data) if datagram else ch.codec.receive_data(data)
         self._now = now
         for msg in msgs:
@@ -138,6 +140,8 @@ class VehicleServer(Commands, Setpoints, ParamProtocol, MissionProtocol):
         """Emit due streams and pending events on every channel (call once per world tick)."""
         self._now = now
         ap = self.autopilot
+        if not ap.link_up(now):
+            return  # still booting: silent (events wait in the queue)
         ch_up = self._mission_channel
         if ch_up is not None and ch_up in self.channels.values():
             self._mission_out(ch_up, self.mission.tick(now))
@@ -151,7 +155,7 @@ class VehicleServer(Commands, Setpoints, ParamProtocol, MissionProtocol):
                     self._send(ch, ch.codec.mav.mission_item_reached_encode(ev.seq))
                 elif isinstance(ev, CurrentItemChanged):
                     self._send(ch, self._mission_current_msg(ch))
-        if self.flavor is Flavor.ARDUPILOT and not self._home_announced and ap.prearm_ok(now):
+        if self.flavor is Flavor.ARDUPILOT and not self._home_announced and ap.origin_set(now):
             # The EKF origin is set: ArduPilot sends HOME_POSITION unasked.
             self._home_announced = True
             for ch in self.channels.values():
@@ -184,6 +188,8 @@ class VehicleServer(Commands, Setpoints, ParamProtocol, MissionProtocol):
     def keepalive(self, now: float) -> None:
         """A HEARTBEAT on every channel while the clock is held (lockstep): an autopilot is never silent for
         seconds of wall time, and a companion's link-loss timer counts wall time too."""
+        if not self.autopilot.link_up(now):
+            return
         for ch in self.channels.values():
             self._send(ch, self._heartbeat_msg(ch, now))
 

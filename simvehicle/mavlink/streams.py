@@ -100,8 +100,8 @@ class Streams(ServerBase):
             status = MAV_STATE_EMERGENCY
         elif ap.armed:
             status = MAV_STATE_ACTIVE
-        elif not ap.prearm_ok(now):
-            status = ap.BOOT_SYSTEM_STATUS  # PX4 UNINIT, ArduPilot BOOT until ready
+        elif ap.booting(now):
+            status = ap.BOOT_SYSTEM_STATUS  # PX4 UNINIT, ArduPilot BOOT until its boot timeline's standby
         else:
             status = MAV_STATE_STANDBY
         return ch.codec.mav.heartbeat_encode(MAV_TYPE_QUADROTOR, self.flavor.mav_autopilot,
@@ -178,7 +178,8 @@ class Streams(ServerBase):
 
     def _ekf_status_msg(self, ch: Channel, now: float) -> MAVLinkMessage:
         # EKF_STATUS_REPORT flags: attitude, velocities and positions once the EKF uses GPS.
-        flags = 0x33F if self.autopilot.prearm_ok(now) else 0x401  # else attitude + UNINITIALIZED
+        ap = self.autopilot
+        flags = 0x33F if ap.prearm_ok(now) and ap.position_valid(now) else 0x401  # else attitude + UNINITIALIZED
         return ch.codec.mav.ekf_status_report_encode(flags, 0.1, 0.1, 0.1, 0.1, 0.0)
 
     def _extended_sys_state_msg(self, ch: Channel, now: float) -> MAVLinkMessage:

@@ -59,6 +59,7 @@ class VehicleSpec:
     battery_capacity_ah: float = 2.0
     initial_soc_frac: float = 1.0
     prearm_delay_s: float | None = None
+    real_boot: bool = False  # the real autopilot's boot delays (``--boot-timeline real``) instead of prearm_delay_s
     collision_radius_m: float | None = None
     charge_time_s: float = 0.0
     param_overrides: tuple[tuple[str, float], ...] = ()
@@ -155,8 +156,9 @@ class SimVehicle:
         prearm = spec.prearm_delay_s
         if prearm is None:
             prearm = flavor.DEFAULT_PREARM_S
+        boot = flavor.REAL_BOOT if spec.real_boot else None
         self.autopilot = flavor(self.params, spec.home_enu_m, spec.yaw_rad,
-                                VehicleOptions(prearm, spec.quad.max_thrust_n, spec.quad.mass_kg), origin)
+                                VehicleOptions(prearm, spec.quad.max_thrust_n, spec.quad.mass_kg, boot), origin)
         self.charge_used_ah = (1.0 - spec.initial_soc_frac) * spec.battery_capacity_ah
         self.depleted = False
         self.telemetry: Telemetry | None = None

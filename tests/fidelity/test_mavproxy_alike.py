@@ -1,0 +1,99 @@
+"""Differential suite, MAVProxy side (issue #16): a scripted interactive MAVProxy session prints, step by step,
+the same against skybid's simulated flavour as it did against the real autopilot when its fixture was recorded.
+
+The real side is the fixture (fixtures/*_mavproxy.json, recorded by ``python -m tests.fidelity.record_mavproxy``),
+so the default suite needs no binary; the skybid side is one real ``skybid sim`` per flavour (with the real boot
+timeline, ``--boot-timeline real``, so the steps before readiness meet an unready vehicle as on the real one),
+driven by the real MAVProxy through its stdin. Steps that differ are in ``KNOWN_DIFFERENCES`` with the reason,
+as xfail(strict=True). The opt-in autopilot tier re-records and checks the fixture still describes the real
+autopilot.
+"""
+
+from __future__ import annotations
+
+import asyncio
+import json
+import os
+import tempfile
+from collections.abc import Callable, Iterator
+from pathlib import Path
+from typing import Any
+
+import pytest
+
+from skybid.testing import launch_world
+from tests.fidelity.mavproxy_scenario import run_scenario, scenario
+from tests.fidelity.outcomes import Outcomes, outcomes_by_flavour
+
+pytestmark = [pytest.mark.integration, pytest.mark.timeout(400)]
+
+FIXTURES = Path(__file__).resolve().parent / "fixtures"
+FIXTURE_FILES = {"px4": "px4_mavproxy.json", "ardupilot": "arducopter_mavproxy.json"}
+SPEED = {"px4": 1.0, "ardupilot": 5.0}  # as recorded
+
+# (flavour, step id) -> why skybid's session prints differently from the real autopilot's.
+KNOWN_DIFFERENCES: dict[tuple[str, str], str] = {}
+
+
+def _fixture(flavor: str) -> dict[str, Any]:
+    doc: dict[str, Any] = json.loads((FIXTURES / FIXTURE_FILES[flavor]).read_text())
+    return doc
+
+
+def _cases() -> Iterator[Any]:
+    for flavor in FIXTURE_FILES:
+        for s in _fixture(flavor)["steps"]:
+            sid = s["step"]["id"]
+            reason = KNOWN_DIFFERENCES.get((flavor, sid))
+            marks = [pytest.mark.xfail(reason=reason, strict=True)] if reason else []
+            yield pytest.param(flavor, sid, marks=marks, id=f"{flavor}-{sid}")
+
+
+async def _run_on_skybid(flavor: str) -> list[dict[str, Any]]:
+    async with launch_world(1, flavor, f"{SPEED[flavor]:g}", extra_args=["--boot-timeline", "real"]) as world:
+        ep = world.vehicles[0]
+        with tempfile.TemporaryDirectory(prefix="skybid-mavproxy-") as tmp:
+            return await asyncio.to_thread(run_scenario, ep.pymavlink_url, flavor, ep.sysid, SPEED[flavor],
+                                           Path(tmp))
+
+
+@pytest.fixture(scope="module")
+def skybid_outcomes() -> Callable[[str], Outcomes]:
+    """The session's outcome per step on skybid (one ``skybid sim`` and one MAVProxy per flavour per module)."""
+    return outcomes_by_flavour(_run_on_skybid)
+
+
+@pytest.mark.parametrize("flavor", list(FIXTURE_FILES))
+def test_fixture_is_of_this_scenario(flavor: str) -> None:
+    """A changed session needs new fixtures (python -m tests.fidelity.record_mavproxy)."""
+    assert [s["step"] for s in _fixture(flavor)["steps"]] == [s.as_json() for s in scenario(flavor)]
+
+
+@pytest.mark.parametrize(("flavor", "step_id"), list(_cases()))
+def test_step_alike(flavor: str, step_id: str, skybid_outcomes: Callable[[str], Outcomes]) -> None:
+    real = next(s for s in _fixture(flavor)["steps"] if s["step"]["id"] == step_id)
+    sim = skybid_outcomes(flavor).get(step_id)
+    assert sim is not None, f"{flavor} {step_id}: skybid's session stopped before this step"
+    assert sim["observed"] == real["observed"], (f"{flavor} {step_id}: real {real['observed']} "
+                                                 f"({real['info']}), skybid {sim['observed']} ({sim['info']})")
+
+
+# -- opt-in autopilot tier: the fixture still describes the real autopilot ----------------------------------------
+
+@pytest.mark.autopilot
+@pytest.mark.slow
+@pytest.mark.parametrize(("flavor", "env"), [("ardupilot", "SKYBID_ARDUCOPTER"), ("px4", "SKYBID_PX4")])
+def test_real_autopilot_still_matches_fixture(flavor: str, env: str, var_tmp: Path) -> None:
+    if not os.environ.get(env):
+        pytest.skip(f"{env} is not set (path of the real {flavor} SITL binary)")
+    if os.geteuid() != 0:
+        pytest.skip("the recorder needs root (private namespaces for the autopilot's fixed ports)")
+    from tests.fidelity import record_mavproxy
+
+    which = "arducopter" if flavor == "ardupilot" else "px4"
+    assert record_mavproxy.main(["--autopilot", which, "--workdir", str(var_tmp), "--out", str(var_tmp)]) == 0
+    live = json.loads((var_tmp / FIXTURE_FILES[flavor]).read_text())["steps"]
+    recorded = _fixture(flavor)["steps"]
+    differ = [(a["step"]["id"], a["observed"], b["observed"]) for a, b in zip(recorded, live, strict=True)
+              if a["observed"] != b["observed"]]
+    assert not differ, f"the real {flavor} now prints differently: {differ}"
