@@ -13,6 +13,7 @@
 
 from __future__ import annotations
 
+import dataclasses
 import math
 from typing import ClassVar
 
@@ -21,6 +22,7 @@ from simvehicle.autopilot.guidance import SpeedLimits, Target
 from simvehicle.autopilot.interface import BootTimeline, MavResult, SensedState, Setpoint, Severity, Vec3
 from skybid import flavors
 from skybid.flavors import Flavor, FlightMode
+from skybid.missionproto import MissionItem
 
 
 class ArduPilotAutopilot(Autopilot):
@@ -60,6 +62,15 @@ class ArduPilotAutopilot(Autopilot):
                                   202, 203, 204, 205, 206, 207, 211, 212, 213, 214, 215, 216, 217, 218, 219, 220,
                                   221, 222, 223, 530, 531, 600, 601, 1000, 1001, 2000, 2001, 2500, 2501, 3000,
                                   30001, 30002, 31000, 42600, 42703, 42704})
+
+    @staticmethod
+    def store_mission_item(item: MissionItem) -> MissionItem:
+        # AP_Mission keeps no current flag (a download serves 0), and of NAV_LAND only param1 and the yaw
+        # direction, served as param4 -1 (counter-clockwise) or 1.
+        if item.command == 21:
+            return dataclasses.replace(item, current=0, param2=0.0, param3=0.0,
+                                       param4=-1.0 if item.param4 < 0 else 1.0)
+        return dataclasses.replace(item, current=0) if item.current else item
 
     @classmethod
     def battery_params(cls, capacity_mah: float) -> dict[str, float]:

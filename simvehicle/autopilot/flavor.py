@@ -17,6 +17,7 @@ from typing import ClassVar
 from simvehicle.autopilot.guidance import SpeedLimits, Target
 from simvehicle.autopilot.interface import BootTimeline, MavResult, SensedState, Setpoint, Vec3
 from skybid.flavors import Flavor, FlightMode
+from skybid.missionproto import MissionItem
 
 
 class FlavorRules(ABC):
@@ -45,6 +46,11 @@ class FlavorRules(ABC):
     VALIDATES_LATITUDE: ClassVar[bool]  # a mission item with |lat| > 90 is rejected (INVALID_PARAM5_X)
     HOME_IS_MISSION_ITEM_0: ClassVar[bool]  # an empty mission at boot is served as one item: home
     MISSION_COMMANDS: ClassVar[frozenset[int]]  # MAV_CMDs a mission item may carry (others: UNSUPPORTED)
+
+    @staticmethod
+    @abstractmethod
+    def store_mission_item(item: MissionItem) -> MissionItem:
+        """An uploaded item as the flavour stores it, i.e. as a download serves it back."""
 
     @classmethod
     @abstractmethod

@@ -154,4 +154,6 @@ class ParamTable:
             return float(struct.unpack("<i", struct.pack("<f", wire_value))[0])
         if not math.isfinite(wire_value):
             raise ParamError(f"{name}: value {wire_value!r} is not finite")
-        return float(round(wire_value))
+        # AP_Param::set_float: 0.01 away from zero, then the C cast truncates (1.5 -> 1, 0.999 -> 1, -1.5 -> -1).
+        # (A value off the type's range stays refused by `set`, as skybid did before the MAVProxy suite.)
+        return float(math.trunc(wire_value + (0.01 if wire_value >= 0 else -0.01)))

@@ -20,6 +20,7 @@ from simvehicle.autopilot.guidance import SpeedLimits, Target
 from simvehicle.autopilot.interface import BootTimeline, MavResult, SensedState, Setpoint, Severity, Vec3
 from skybid import flavors
 from skybid.flavors import Flavor, FlightMode
+from skybid.missionproto import MissionItem
 
 
 class Px4Autopilot(Autopilot):
@@ -51,6 +52,10 @@ class Px4Autopilot(Autopilot):
     MISSION_COMMANDS = frozenset({16, 17, 18, 19, 20, 21, 22, 31, 84, 85, 93, 95, 112, 177, 178, 179, 183, 184, 189,
                                   195, 196, 197, 201, 202, 203, 204, 205, 206, 211, 214, 3000, 2000, 2001, 2003,
                                   2004, 2500, 2501, 530, 531, 532, 1000, 1001, 4000, 4001})
+
+    @staticmethod
+    def store_mission_item(item: MissionItem) -> MissionItem:
+        return item
 
     @classmethod
     def battery_params(cls, capacity_mah: float) -> dict[str, float]:

@@ -28,9 +28,11 @@ class MissionProtocol(Streams):
         self._mission_out(ch, self.mission.on_item(src, self._stored(item_from_message(m)), now, legacy=True))
 
     def _stored(self, item: MissionItem) -> MissionItem:
-        """The item as the flavour stores it (ArduPilot keeps no _INT frames)."""
-        frame = self.autopilot.MISSION_FRAMES_STORED.get(item.frame, item.frame)
-        return item if frame == item.frame else dataclasses.replace(item, frame=frame)
+        """The item as the flavour stores it (ArduPilot keeps no _INT frames, nor the current flag)."""
+        ap = self.autopilot
+        frame = ap.MISSION_FRAMES_STORED.get(item.frame, item.frame)
+        stored = item if frame == item.frame else dataclasses.replace(item, frame=frame)
+        return ap.store_mission_item(stored)
 
     def _on_mission_request_list(self, ch: Channel, m: MAVLinkMessage, src: tuple[int, int], now: float) -> None:
         self._mission_out(ch, self.mission.on_request_list(src, m.mission_type))

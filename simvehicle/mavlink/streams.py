@@ -98,8 +98,8 @@ class Streams(ServerBase):
         tel = self._tel()
         if tel.depleted:
             status = MAV_STATE_EMERGENCY
-        elif ap.armed:
-            status = MAV_STATE_ACTIVE
+        elif ap.armed and (ap.in_air or self.flavor is Flavor.PX4):
+            status = MAV_STATE_ACTIVE  # ArduCopter: STANDBY while land_complete, armed or not
         elif ap.booting(now):
             status = ap.BOOT_SYSTEM_STATUS  # PX4 UNINIT, ArduPilot BOOT until its boot timeline's standby
         else:

@@ -61,14 +61,17 @@ def mission_file(path: Path) -> Path:
 def scenario(autopilot: str) -> list[Step]:
     """The session for ``autopilot`` ("px4" or "ardupilot"). Commands differ only where an operator types
     different ones: MAVProxy 1.8.75 cannot set a PX4 mode by name (pymavlink's PX4 mode table gives it a tuple,
-    "required argument is not a float"), so PX4 modes go through ``long DO_SET_MODE``; PX4's NAV_TAKEOFF
-    altitude is AMSL, so ``takeoff 5`` is below home there (kept as a step of its own)."""
+    "required argument is not a float"), so PX4 modes go through ``long DO_SET_MODE`` and its take-off through
+    ``long NAV_TAKEOFF`` (see below)."""
     ap = autopilot == "ardupilot"
     hold_name = "GUIDED" if ap else "LOITER"  # MAVProxy's name for PX4 AUTO.LOITER (Hold)
     hold = "mode GUIDED" if ap else "long DO_SET_MODE 1 4 3"
     land = "mode LAND" if ap else "long NAV_LAND"
     rtl = "mode RTL" if ap else "long NAV_RETURN_TO_LAUNCH"
-    takeoff = "takeoff 5" if ap else f"takeoff {HOME_ALT + 1.4 + 5:g}"  # SIH's home is 489.4 m AMSL
+    # PX4: NAV_TAKEOFF's param7 is AMSL (SIH's home is 489.4 m) and MAVProxy's ``takeoff`` sends param5/6 (lat,
+    # lon) as 0, which PX4 does not fly (kept as a step of its own at the end); so through ``long``, as MAVSDK does.
+    px4_takeoff_alt = f"{HOME_ALT + 1.4 + 5:g}"
+    takeoff = "takeoff 5" if ap else f"long NAV_TAKEOFF 0 0 0 nan nan nan {px4_takeoff_alt}"
     speed_param = "WPNAV_SPEED" if ap else "MPC_XY_VEL_MAX"
     speed_value = "600" if ap else "10.5"
     int_param = "LAND_SPEED" if ap else "COM_ARM_MAG_ANG"
@@ -80,6 +83,8 @@ def scenario(autopilot: str) -> list[Step]:
              note="MAVProxy's first lines about the vehicle, up to the end of its parameter download (ArduPilot "
                   "SITL's console banner on its TCP port before the first HEARTBEAT is info)"),
         Step("mode_list", "mode", 1.0),
+        Step("request_available_modes", "long REQUEST_MESSAGE 435 0", 1.0,
+             note="AVAILABLE_MODES (MAVProxy's dialect has no decoder for it: only the ACK is printed)"),
         Step("arm_not_ready", "arm throttle", 2.0, note="right after boot: pre-arm checks still failing"),
         Step("mode_hold_before_ready", hold, 2.5, until=rf"^Mode {hold_name}", settle_s=0.2),
         Step("arm_in_position_mode_not_ready", "arm throttle", 2.0),
@@ -101,8 +106,6 @@ def scenario(autopilot: str) -> list[Step]:
              note="typed every 2 s until the vehicle arms (in the hold mode entered above)"),
         Step("heartbeat_armed", "status HEARTBEAT", 1.0),
     ]
-    if not ap:
-        steps.append(Step("takeoff_below_home", "takeoff 5", 3.0, note="PX4: param7 is AMSL, 5 m is below home"))
     steps += [
         Step("takeoff", takeoff, 15.0),
         Step("land", land, 3.0, until=r"^Mode LAND", settle_s=0.2),
@@ -115,6 +118,13 @@ def scenario(autopilot: str) -> list[Step]:
         Step("auto_disarm_after_rtl", "", 200.0, until=disarmed, settle_s=2.0),
         Step("link", "link", 1.0),
     ]
+    if not ap:
+        steps += [
+            Step("arm_for_mavproxy_takeoff", "arm throttle", 3.0, until=armed, settle_s=0.2),
+            Step("mavproxy_takeoff_command", f"takeoff {px4_takeoff_alt}", 3.0,
+                 note="MAVProxy's own take-off command: param5/6 = 0"),
+            Step("auto_disarm_after_mavproxy_takeoff", "", 30.0, until=disarmed, settle_s=2.0),
+        ]
     return steps
 
 
@@ -131,8 +141,13 @@ _NOISE_PATTERNS = [re.compile(p) for p in (
     r"^Waypoint \d+$", r"^WP \d+$", r"^Reached waypoint", r"^Requested \d+ param", r"^fence",
     r"^rally", r"^no fence", r"^Fence", r"^Rally",
 )]
-_SUBS = [
+_SUBS: list[tuple[re.Pattern[str], str | Callable[[re.Match[str]], str]]] = [
     (re.compile(r"^Detected vehicle \d+:(\d+) on link \d+"), r"Detected vehicle SYSID:\1 on link 0"),
+    (re.compile(r"^Loaded (\d+) waypoints in [\d.]+s$"), r"Loaded \1 waypoints in Ts"),
+    # a waypoint row of ``wp list``: the altitude to whole metres (the real ArduCopter's home altitude is its
+    # simulated GPS's, 488.1 m for a 488 m home)
+    (re.compile(r"^(\d+ \d+ -?[\d.]+ -?[\d.]+ )(-?[\d.]+)( p1=)"),
+     lambda m: f"{m.group(1)}{round(float(m.group(2)))}{m.group(3)}"),
     (re.compile(r"^\d+: HEARTBEAT "), "HEARTBEAT "),
     (re.compile(r"^link (\d+) OK \(.*\)$"), r"link \1 OK"),
     (re.compile(r"t=\d+ now=\S+"), "t=T now=T"),

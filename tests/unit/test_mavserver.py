@@ -155,7 +155,7 @@ def test_ardupilot_heartbeat_fields() -> None:
     link.ack(400, 1.0, 0, 0, 0, 0, 0, 0)
     hb = link.heartbeat()
     assert hb.custom_mode == 4 and hb.base_mode == 1 | 8 | 16 | 64 | 128  # GUIDED, armed
-    assert hb.system_status == 4
+    assert hb.system_status == 3  # ArduCopter: STANDBY while land_complete, armed or not (ACTIVE in the air)
 
 
 @pytest.mark.parametrize("flavor", [PX4, AP])
