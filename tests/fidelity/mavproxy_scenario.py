@@ -79,15 +79,23 @@ def scenario(autopilot: str) -> list[Step]:
     armed = r"^ARMED$"
     disarmed = r"^DISARMED$"
     steps = [
-        Step("detect", "", 30.0, until=r"^Received \d+ parameters", settle_s=0.5, keep_from=r"^Detected vehicle",
-             note="MAVProxy's first lines about the vehicle, up to the end of its parameter download (ArduPilot "
-                  "SITL's console banner on its TCP port before the first HEARTBEAT is info)"),
+        Step("detect", "", 30.0, until=r"^Detected vehicle", settle_s=0.3, keep_from=r"^Detected vehicle",
+             note="MAVProxy's first lines about the vehicle (ArduPilot SITL's console banner on its TCP port "
+                  "before the first HEARTBEAT is info)"),
+        Step("arm_not_ready", "arm throttle", 0.6, note="right after the first HEARTBEAT: pre-arm checks failing"),
+    ]
+    if ap:  # PX4 boots in Hold, a position mode, and is ready 3 s after its first HEARTBEAT
+        steps += [
+            Step("mode_hold_before_ready", hold, 1.5, until=rf"^Mode {hold_name}", settle_s=0.2),
+            Step("arm_in_position_mode_not_ready", "arm throttle", 1.0,
+                 note="ArduCopter: GUIDED needs a position estimate to arm (about 40 s after boot)"),
+        ]
+    steps += [
+        Step("param_download", "", 30.0, until=r"^Received \d+ parameters", settle_s=0.2,
+             note="MAVProxy fetches the whole table at connection (FTP module not loaded: PARAM_REQUEST_LIST)"),
         Step("mode_list", "mode", 1.0),
         Step("request_available_modes", "long REQUEST_MESSAGE 435 0", 1.0,
              note="AVAILABLE_MODES (MAVProxy's dialect has no decoder for it: only the ACK is printed)"),
-        Step("arm_not_ready", "arm throttle", 2.0, note="right after boot: pre-arm checks still failing"),
-        Step("mode_hold_before_ready", hold, 2.5, until=rf"^Mode {hold_name}", settle_s=0.2),
-        Step("arm_in_position_mode_not_ready", "arm throttle", 2.0),
         Step("param_show", f"param show {speed_param}", 1.0),
         Step("param_set", f"param set {speed_param} {speed_value}", 2.0),
         Step("param_show_after_set", f"param show {speed_param}", 1.0),
