@@ -52,6 +52,8 @@ class ArduPilotAutopilot(Autopilot):
     REPLY_BEFORE_ACK = frozenset({410})  # GET_HOME_POSITION only; REQUEST_MESSAGE and 520 ACK first
     # AP_Mission keeps no _INT frames: they are stored and served as the plain ones.
     MISSION_FRAMES_STORED: ClassVar[dict[int, int]] = {5: 0, 6: 3, 11: 10}
+    ACKED_ON_RECEIPT: ClassVar[frozenset[int]] = frozenset()
+    DOWNLOAD_BUSY_UNTIL_ACK = False
     VALIDATES_LATITUDE = True
     HOME_IS_MISSION_ITEM_0 = True
     # AP_Mission's copter commands: NAV_* (incl. SPLINE_WAYPOINT, GUIDED_ENABLE, DELAY, PAYLOAD_PLACE,

@@ -43,6 +43,8 @@ class FlavorRules(ABC):
     PROTOCOL_VERSION_RESULT: ClassVar[MavResult]  # REQUEST_MESSAGE(PROTOCOL_VERSION); ACCEPTED: it is sent
     REPLY_BEFORE_ACK: ClassVar[frozenset[int]]  # commands whose reply message goes out before the COMMAND_ACK
     MISSION_FRAMES_STORED: ClassVar[dict[int, int]]  # frame an uploaded item is stored (and downloaded) in
+    ACKED_ON_RECEIPT: ClassVar[frozenset[int]]  # commands ACKed ACCEPTED as they arrive, then with their result
+    DOWNLOAD_BUSY_UNTIL_ACK: ClassVar[bool]  # a mission download stays open until the client's MISSION_ACK
     VALIDATES_LATITUDE: ClassVar[bool]  # a mission item with |lat| > 90 is rejected (INVALID_PARAM5_X)
     HOME_IS_MISSION_ITEM_0: ClassVar[bool]  # an empty mission at boot is served as one item: home
     MISSION_COMMANDS: ClassVar[frozenset[int]]  # MAV_CMDs a mission item may carry (others: UNSUPPORTED)

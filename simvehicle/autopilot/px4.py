@@ -44,7 +44,14 @@ class Px4Autopilot(Autopilot):
     UNKNOWN_INTERVAL_RESULT = MavResult.FAILED
     PROTOCOL_VERSION_RESULT = MavResult.ACCEPTED
     REPLY_BEFORE_ACK = frozenset({410, 512, 520})  # GET_HOME_POSITION, REQUEST_MESSAGE, capabilities
-    MISSION_FRAMES_STORED: ClassVar[dict[int, int]] = {}
+    # Downloads (MISSION_REQUEST_INT) serve the _INT frames whatever frame the item was uploaded in.
+    MISSION_FRAMES_STORED: ClassVar[dict[int, int]] = {0: 5, 3: 6, 10: 11}
+    # DO_SET_MODE: PX4's MAVLink receiver ACKs ACCEPTED as it hands the command on, then commander answers with
+    # its result (mavlink_receiver.cpp handle_message_command_both): two COMMAND_ACKs.
+    ACKED_ON_RECEIPT = frozenset({176})
+    # The mission manager stays in SENDLIST after the last item until the client's MISSION_ACK or its 5 s
+    # timeout ("Operation timeout"); meanwhile MISSION_CLEAR_ALL is ignored ("WPM: IGN CLEAR CMD: Busy").
+    DOWNLOAD_BUSY_UNTIL_ACK = True
     VALIDATES_LATITUDE = False  # PX4 1.17 accepts latitude 123 in an upload
     HOME_IS_MISSION_ITEM_0 = False
     # NAV_WAYPOINT..NAV_TAKEOFF, LOITER_TO_ALT, DELAY, VTOL_TAKEOFF/LAND, DO_JUMP..DO_SET_ROI, DO_DIGICAM_*,

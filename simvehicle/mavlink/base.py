@@ -69,6 +69,7 @@ class ServerBase:
         self._statustext_id = 0
         self._home_announced = False
         self._mission_channel: Channel | None = None
+        self._download_heard_s: float | None = None  # PX4: a download is open, last heard from its client then
         #: Called with (vehicle time, frame bytes) for every frame received and every frame sent on the first
         #: channel (a tlog records each message once; other channels carry the same messages).
         self.recorder: Callable[[float, bytes], None] | None = None

@@ -49,12 +49,18 @@ class Commands(Streams):
 
     def _on_command_long(self, ch: Channel, m: MAVLinkMessage, src: tuple[int, int], now: float) -> None:
         cmd = _Command(m.command, (m.param1, m.param2, m.param3, m.param4, m.param5, m.param6, m.param7), src)
+        self._receipt_ack(ch, cmd)
         self._ack(ch, cmd, self._safe_command(ch, cmd, now))
 
     def _on_command_int(self, ch: Channel, m: MAVLinkMessage, src: tuple[int, int], now: float) -> None:
         cmd = _Command(m.command, (m.param1, m.param2, m.param3, m.param4, float(m.x), float(m.y), m.z), src,
                        frame=m.frame, is_int=True)
+        self._receipt_ack(ch, cmd)
         self._ack(ch, cmd, self._safe_command(ch, cmd, now))
+
+    def _receipt_ack(self, ch: Channel, cmd: _Command) -> None:
+        if cmd.command in self.autopilot.ACKED_ON_RECEIPT:
+            self._ack(ch, cmd, MavResult.ACCEPTED)
 
     def _safe_command(self, ch: Channel, cmd: _Command, now: float) -> MavResult | None:
         try:

@@ -7,10 +7,11 @@ from __future__ import annotations
 
 import dataclasses
 
+from simvehicle.autopilot.interface import Severity, StatusText
 from simvehicle.mavlink.base import Channel
 from simvehicle.mavlink.streams import Streams
 from skybid.mavcodec import MAVLinkMessage
-from skybid.missionproto import MissionItem, Replaced, encode_output, item_from_message
+from skybid.missionproto import ABORT_S, Count, MissionItem, Replaced, encode_output, item_from_message
 from skybid.missionproto import Output as MissionOutput
 
 
@@ -35,15 +36,36 @@ class MissionProtocol(Streams):
         return ap.store_mission_item(stored)
 
     def _on_mission_request_list(self, ch: Channel, m: MAVLinkMessage, src: tuple[int, int], now: float) -> None:
-        self._mission_out(ch, self.mission.on_request_list(src, m.mission_type))
+        out = self.mission.on_request_list(src, m.mission_type)
+        if self.autopilot.DOWNLOAD_BUSY_UNTIL_ACK and any(isinstance(o, Count) for o in out):
+            self._download_heard_s = now  # PX4: open until the client's MISSION_ACK (also for a count of 0)
+        self._mission_out(ch, out)
 
     def _on_mission_request_int(self, ch: Channel, m: MAVLinkMessage, src: tuple[int, int], now: float) -> None:
+        self._download_heard(now)
         self._mission_out(ch, self.mission.on_request(src, m.seq, m.mission_type, legacy=False))
 
     def _on_mission_request(self, ch: Channel, m: MAVLinkMessage, src: tuple[int, int], now: float) -> None:
+        self._download_heard(now)
         self._mission_out(ch, self.mission.on_request(src, m.seq, m.mission_type, legacy=True))
 
+    def _on_mission_ack(self, ch: Channel, m: MAVLinkMessage, src: tuple[int, int], now: float) -> None:
+        self._download_heard_s = None  # the client has the whole list
+
+    def _download_heard(self, now: float) -> None:
+        if self._download_heard_s is not None:
+            self._download_heard_s = now
+
+    def _download_tick(self, now: float) -> None:
+        """PX4: a download the client never acknowledged ends ABORT_S after it was last heard."""
+        if self._download_heard_s is not None and now - self._download_heard_s >= ABORT_S:
+            self._download_heard_s = None
+            self.autopilot.events.append(StatusText(Severity.CRITICAL, "Operation timeout"))
+
     def _on_mission_clear_all(self, ch: Channel, m: MAVLinkMessage, src: tuple[int, int], now: float) -> None:
+        if self._download_heard_s is not None:
+            self.autopilot.events.append(StatusText(Severity.CRITICAL, "WPM: IGN CLEAR CMD: Busy"))
+            return
         self._mission_out(ch, self.mission.on_clear(src, m.mission_type))
 
     def _on_mission_set_current(self, ch: Channel, m: MAVLinkMessage, src: tuple[int, int], now: float) -> None:
@@ -68,4 +90,5 @@ HANDLERS = {
     "MISSION_REQUEST": MissionProtocol._on_mission_request,
     "MISSION_CLEAR_ALL": MissionProtocol._on_mission_clear_all,
     "MISSION_SET_CURRENT": MissionProtocol._on_mission_set_current,
+    "MISSION_ACK": MissionProtocol._on_mission_ack,
 }

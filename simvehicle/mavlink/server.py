@@ -145,6 +145,7 @@ class VehicleServer(Commands, Setpoints, ParamProtocol, MissionProtocol):
         ch_up = self._mission_channel
         if ch_up is not None and ch_up in self.channels.values():
             self._mission_out(ch_up, self.mission.tick(now))
+        self._download_tick(now)
         while ap.events:
             ev = ap.events.popleft()
             for ch in self.channels.values():

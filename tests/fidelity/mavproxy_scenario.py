@@ -142,7 +142,7 @@ _PROMPT = re.compile(r"^(?:[A-Za-z0-9_.]+> ?)+")
 # Printed by MAVProxy on its own timers or on telemetry, at times that depend on the machine and the speed-up:
 # never compared (they stay in info).
 _NOISE_PATTERNS = [re.compile(p) for p in (
-    r"^Flight battery \d+ percent", r"^GPS lock at", r"Init Gyro", r"^\*+$", r"^height \d", r"^Got MISSION_ACK",
+    r"^Flight battery \d+ percent", r"^GPS lock at", r"Init Gyro", r"^\*+$", r"^height \d",
     r"^APM: ", r"^Note: ", r"^Connect ", r"^Waiting for heartbeat", r"^Log Directory", r"^Telemetry log",
     r"^no link", r"^link \d+ down", r"^link \d+ OK$", r"^Loaded module", r"^Unknown command", r"^FTP",
     r"^Received \d+ parameters \(ftp\)", r"^Autosaving", r"^Signing", r"^unknown command",
@@ -220,6 +220,7 @@ def run_step(s: MavproxySession, step: Step, speedup: float, mission: Path) -> d
     deadline = t0 + step.window_s / speedup
     next_type = t0
     answers: list[str] = []
+    raw: list[str] = []  # every line as printed (prompts stripped), so a fixture can be normalised again
     texts: list[str] = []
     noise: list[str] = []
     tries = 0
@@ -238,6 +239,7 @@ def run_step(s: MavproxySession, step: Step, speedup: float, mission: Path) -> d
         got = normalise(line)
         if got is None:
             continue
+        raw.append(_PROMPT.sub("", line.rstrip()).strip())
         kind, text = got
         text = text.replace(str(mission), "{mission}")
         if kind == "statustext":
@@ -259,7 +261,7 @@ def run_step(s: MavproxySession, step: Step, speedup: float, mission: Path) -> d
     observed: dict[str, Any] = {"lines": answers}
     if until is not None:
         observed["until_seen"] = matched_at is not None
-    info: dict[str, Any] = {"statustexts": texts, "noise": noise, "banner": banner, "tries": tries,
+    info: dict[str, Any] = {"statustexts": texts, "noise": noise, "banner": banner, "raw": raw, "tries": tries,
                             "wall_s": round(time.monotonic() - t0, 2)}
     return {"step": step.as_json(), "observed": observed, "info": info}
 

@@ -85,9 +85,11 @@ class Link:
                                                      x, y, z))
 
     def ack(self, command: int, *params: float) -> Msg:
+        """The command's result ACK (PX4's DO_SET_MODE is ACKed ACCEPTED on receipt first)."""
         acks = [m for m in self.command(command, *params) if m.get_type() == "COMMAND_ACK"]
-        assert len(acks) == 1, acks
-        return acks[0]
+        receipt = self.ap.FLAVOR is Flavor.PX4 and command == 176
+        assert len(acks) == 1 + receipt and (not receipt or acks[0].result == 0), acks
+        return acks[-1]
 
     def setpoint_local(self, mask: int, frame: int = 1, pos: tuple[float, float, float] = (0, 0, 0),
                        vel: tuple[float, float, float] = (0, 0, 0), acc: tuple[float, float, float] = (0, 0, 0),
@@ -200,10 +202,13 @@ def test_every_command_with_nan_params_gets_exactly_one_ack(flavor: Flavor, comm
     link = Link(flavor, client_ids=(42, 17)).ready()
     replies = link.command(command)  # all seven params NaN
     acks = of(replies, "COMMAND_ACK")
-    assert len(acks) == 1 and acks[0].command == command
-    assert (acks[0].target_system, acks[0].target_component) == (42, 17)
-    (ack,) = of(link.command_int(command, 0), "COMMAND_ACK")
-    assert ack.command == command
+    # PX4's MAVLink receiver ACKs DO_SET_MODE ACCEPTED on receipt, then commander answers: two ACKs.
+    n = 2 if flavor is PX4 and command == 176 else 1
+    assert len(acks) == n and all(a.command == command for a in acks)
+    assert n == 1 or acks[0].result == 0
+    assert all((a.target_system, a.target_component) == (42, 17) for a in acks)
+    acks = of(link.command_int(command, 0), "COMMAND_ACK")
+    assert len(acks) == n and all(a.command == command for a in acks)
     link.step(0.1)  # and the world goes on
 
 
@@ -223,7 +228,7 @@ def test_any_command_is_acked_once_and_never_crashes(flavor: Flavor, command: in
     else:
         replies = link.command(command, *params)
     acks = of(replies, "COMMAND_ACK")
-    assert [a.command for a in acks] == [command]
+    assert [a.command for a in acks] == [command] * (2 if flavor is PX4 and command == 176 else 1)  # see above
     assert (acks[0].target_system, acks[0].target_component) == GCS_ID
     link.step(0.05)
 
@@ -681,10 +686,36 @@ def test_mission_upload_download_clear_through_bytes() -> None:
         (got,) = link.send(link.mav.mission_request_int_encode(1, 1, seq, 0))
         assert got.get_type() == "MISSION_ITEM_INT"
         assert (got.seq, got.command, got.x, got.y, got.z) == (sent.seq, sent.command, sent.x, sent.y, sent.z)
+    assert link.send(link.mav.mission_ack_encode(1, 1, 0, 0)) == []  # the download is complete
     (ack,) = link.send(link.mav.mission_clear_all_encode(1, 1, 0))
     assert (ack.get_type(), ack.type) == ("MISSION_ACK", 0) and link.ap.mission_items == []
     (ack,) = link.send(link.mav.mission_count_encode(1, 1, 0, 0))
     assert ack.type == 0  # count 0: accepted at once
+
+
+def test_px4_ignores_a_clear_while_a_download_waits_for_its_ack() -> None:
+    """PX4's mission manager stays in SENDLIST until the client's MISSION_ACK (MAVProxy's ``wp list`` sends
+    none) or 5 s of silence ("Operation timeout"); a CLEAR_ALL meanwhile gets a STATUSTEXT and no ACK."""
+    link = Link(PX4).ready()
+    _upload(link, [_item_int(link, 0, 16, (0, 0, 5)), _item_int(link, 1, 16, (20, 0, 5))])
+    link.send(link.mav.mission_request_list_encode(1, 1, 0))
+    for seq in (0, 1):
+        link.send(link.mav.mission_request_int_encode(1, 1, seq, 0))
+    assert link.send(link.mav.mission_clear_all_encode(1, 1, 0)) == []
+    link.step(0.02)
+    assert "WPM: IGN CLEAR CMD: Busy" in [m.text for m in of(link.inbox, "STATUSTEXT")]
+    assert len(link.ap.mission_items) == 2
+    link.step(5.1)
+    assert "Operation timeout" in [m.text for m in of(link.inbox, "STATUSTEXT")]
+    (ack,) = link.send(link.mav.mission_clear_all_encode(1, 1, 0))
+    assert ack.type == 0 and link.ap.mission_items == []
+
+
+def test_ardupilot_clears_after_a_download_without_ack() -> None:
+    link = Link(AP).ready()
+    link.send(link.mav.mission_request_list_encode(1, 1, 0))
+    (ack,) = link.send(link.mav.mission_clear_all_encode(1, 1, 0))
+    assert (ack.get_type(), ack.type) == ("MISSION_ACK", 0)
 
 
 @pytest.mark.parametrize("flavor", [PX4, AP])
