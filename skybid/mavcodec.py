@@ -339,3 +339,38 @@ class _ProtocolVersionMessage(mavlink.MAVLink_message):  # type: ignore[misc]
 def protocol_version_message(version: int, min_version: int, max_version: int) -> MAVLinkMessage:
     """A PROTOCOL_VERSION message for `MavCodec.encode` (MAVLink versions as 100 x major + minor)."""
     return _ProtocolVersionMessage(version, min_version, max_version)
+
+
+#: MAV_STANDARD_MODE values of pymavlink 2.4's development dialect (AVAILABLE_MODES.standard_mode).
+STANDARD_MODE_NON_STANDARD, STANDARD_MODE_POSITION_HOLD, STANDARD_MODE_ALTITUDE_HOLD = 0, 1, 4
+STANDARD_MODE_SAFE_RECOVERY, STANDARD_MODE_MISSION, STANDARD_MODE_LAND, STANDARD_MODE_TAKEOFF = 5, 6, 7, 8
+MODE_PROPERTY_ADVANCED = 1
+
+
+class _AvailableModesMessage(mavlink.MAVLink_message):  # type: ignore[misc]
+    """AVAILABLE_MODES (435), in pymavlink's development dialect only (CRC extra 134, from that dialect); only
+    sent, never decoded, so the codec's ardupilotmega dialect stays as it is for everything else."""
+
+    id = 435
+    msgname = "AVAILABLE_MODES"
+    fieldnames: ClassVar[list[str]] = ["number_modes", "mode_index", "standard_mode", "custom_mode", "properties",
+                                       "mode_name"]
+
+    def __init__(self, number_modes: int, mode_index: int, standard_mode: int, custom_mode: int, properties: int,
+                 mode_name: str) -> None:
+        super().__init__(435, "AVAILABLE_MODES")
+        self._fieldnames = self.fieldnames
+        self.number_modes, self.mode_index, self.standard_mode = number_modes, mode_index, standard_mode
+        self.custom_mode, self.properties, self.mode_name = custom_mode, properties, mode_name
+
+    def pack(self, mav: Any, force_mavlink1: bool = False) -> bytes:
+        payload = struct.pack("<IIBBB35s", self.custom_mode, self.properties, self.number_modes, self.mode_index,
+                              self.standard_mode, self.mode_name.encode()[:35])
+        packed: bytes = self._pack(mav, 134, payload, force_mavlink1=force_mavlink1)
+        return packed
+
+
+def available_modes_message(number_modes: int, mode_index: int, standard_mode: int, custom_mode: int,
+                            properties: int, mode_name: str) -> MAVLinkMessage:
+    """One AVAILABLE_MODES message (mode_index counts from 1) for `MavCodec.encode`."""
+    return _AvailableModesMessage(number_modes, mode_index, standard_mode, custom_mode, properties, mode_name)

@@ -22,6 +22,14 @@ from simvehicle.autopilot.guidance import SpeedLimits, Target
 from simvehicle.autopilot.interface import BootTimeline, MavResult, SensedState, Setpoint, Severity, Vec3
 from skybid import flavors
 from skybid.flavors import Flavor, FlightMode
+from skybid.mavcodec import (
+    STANDARD_MODE_ALTITUDE_HOLD,
+    STANDARD_MODE_LAND,
+    STANDARD_MODE_MISSION,
+    STANDARD_MODE_NON_STANDARD,
+    STANDARD_MODE_POSITION_HOLD,
+    STANDARD_MODE_SAFE_RECOVERY,
+)
 from skybid.missionproto import MissionItem
 
 
@@ -54,6 +62,15 @@ class ArduPilotAutopilot(Autopilot):
     MISSION_FRAMES_STORED: ClassVar[dict[int, int]] = {5: 0, 6: 3, 11: 10}
     ACKED_ON_RECEIPT: ClassVar[frozenset[int]] = frozenset()
     DOWNLOAD_BUSY_UNTIL_ACK = False
+    # In mode-number order, each with its name; the standard modes are skybid's reading of the names. The real
+    # one lists 24; these are the ones skybid flies.
+    AVAILABLE_MODES = tuple(
+        (mode, std, flavors.mode_name(Flavor.ARDUPILOT, mode), 0) for mode, std in (
+            (FlightMode.STABILIZED, STANDARD_MODE_NON_STANDARD), (FlightMode.MANUAL, STANDARD_MODE_NON_STANDARD),
+            (FlightMode.ALTCTL, STANDARD_MODE_ALTITUDE_HOLD), (FlightMode.MISSION, STANDARD_MODE_MISSION),
+            (FlightMode.OFFBOARD, STANDARD_MODE_NON_STANDARD), (FlightMode.HOLD, STANDARD_MODE_POSITION_HOLD),
+            (FlightMode.RTL, STANDARD_MODE_SAFE_RECOVERY), (FlightMode.LAND, STANDARD_MODE_LAND),
+            (FlightMode.POSCTL, STANDARD_MODE_NON_STANDARD), (FlightMode.BRAKE, STANDARD_MODE_NON_STANDARD)))
     VALIDATES_LATITUDE = True
     HOME_IS_MISSION_ITEM_0 = True
     # AP_Mission's copter commands: NAV_* (incl. SPLINE_WAYPOINT, GUIDED_ENABLE, DELAY, PAYLOAD_PLACE,

@@ -45,6 +45,8 @@ class FlavorRules(ABC):
     MISSION_FRAMES_STORED: ClassVar[dict[int, int]]  # frame an uploaded item is stored (and downloaded) in
     ACKED_ON_RECEIPT: ClassVar[frozenset[int]]  # commands ACKed ACCEPTED as they arrive, then with their result
     DOWNLOAD_BUSY_UNTIL_ACK: ClassVar[bool]  # a mission download stays open until the client's MISSION_ACK
+    # AVAILABLE_MODES: the modes skybid flies, in the real one's order: (mode, MAV_STANDARD_MODE, name, properties)
+    AVAILABLE_MODES: ClassVar[tuple[tuple[FlightMode, int, str, int], ...]]
     VALIDATES_LATITUDE: ClassVar[bool]  # a mission item with |lat| > 90 is rejected (INVALID_PARAM5_X)
     HOME_IS_MISSION_ITEM_0: ClassVar[bool]  # an empty mission at boot is served as one item: home
     MISSION_COMMANDS: ClassVar[frozenset[int]]  # MAV_CMDs a mission item may carry (others: UNSUPPORTED)

@@ -20,6 +20,16 @@ from simvehicle.autopilot.guidance import SpeedLimits, Target
 from simvehicle.autopilot.interface import BootTimeline, MavResult, SensedState, Setpoint, Severity, Vec3
 from skybid import flavors
 from skybid.flavors import Flavor, FlightMode
+from skybid.mavcodec import (
+    MODE_PROPERTY_ADVANCED,
+    STANDARD_MODE_ALTITUDE_HOLD,
+    STANDARD_MODE_LAND,
+    STANDARD_MODE_MISSION,
+    STANDARD_MODE_NON_STANDARD,
+    STANDARD_MODE_POSITION_HOLD,
+    STANDARD_MODE_SAFE_RECOVERY,
+    STANDARD_MODE_TAKEOFF,
+)
 from skybid.missionproto import MissionItem
 
 
@@ -52,6 +62,20 @@ class Px4Autopilot(Autopilot):
     # The mission manager stays in SENDLIST after the last item until the client's MISSION_ACK or its 5 s
     # timeout ("Operation timeout"); meanwhile MISSION_CLEAR_ALL is ignored ("WPM: IGN CLEAR CMD: Busy").
     DOWNLOAD_BUSY_UNTIL_ACK = True
+    # In nav-state order; a standard mode goes without a name, every mode but Altitude and Position is
+    # "advanced" (PX4 AVAILABLE_MODES.hpp, lib/modes/ui.hpp). The real one lists 26; these are the ones skybid flies.
+    AVAILABLE_MODES = (
+        (FlightMode.MANUAL, STANDARD_MODE_NON_STANDARD, "Manual", MODE_PROPERTY_ADVANCED),
+        (FlightMode.ALTCTL, STANDARD_MODE_ALTITUDE_HOLD, "", 0),
+        (FlightMode.POSCTL, STANDARD_MODE_POSITION_HOLD, "", 0),
+        (FlightMode.MISSION, STANDARD_MODE_MISSION, "", MODE_PROPERTY_ADVANCED),
+        (FlightMode.HOLD, STANDARD_MODE_NON_STANDARD, "Hold", MODE_PROPERTY_ADVANCED),
+        (FlightMode.RTL, STANDARD_MODE_SAFE_RECOVERY, "", MODE_PROPERTY_ADVANCED),
+        (FlightMode.OFFBOARD, STANDARD_MODE_NON_STANDARD, "Offboard", MODE_PROPERTY_ADVANCED),
+        (FlightMode.STABILIZED, STANDARD_MODE_NON_STANDARD, "Stabilized", MODE_PROPERTY_ADVANCED),
+        (FlightMode.TAKEOFF, STANDARD_MODE_TAKEOFF, "", MODE_PROPERTY_ADVANCED),
+        (FlightMode.LAND, STANDARD_MODE_LAND, "", MODE_PROPERTY_ADVANCED),
+    )
     VALIDATES_LATITUDE = False  # PX4 1.17 accepts latitude 123 in an upload
     HOME_IS_MISSION_ITEM_0 = False
     # NAV_WAYPOINT..NAV_TAKEOFF, LOITER_TO_ALT, DELAY, VTOL_TAKEOFF/LAND, DO_JUMP..DO_SET_ROI, DO_DIGICAM_*,

@@ -12,6 +12,7 @@ from simvehicle.autopilot.interface import MavResult, Severity, StatusText
 from simvehicle.autopilot.parameters import ParamError
 from simvehicle.mavlink.base import (
     AUTOPILOT_VERSION,
+    AVAILABLE_MODES,
     EKF_STATUS_REPORT,
     HOME_POSITION,
     LOCAL_POSITION_NED,
@@ -21,7 +22,7 @@ from simvehicle.mavlink.base import (
 from simvehicle.mavlink.streams import BUILDERS, Streams
 from skybid import flavors
 from skybid.flavors import Flavor
-from skybid.mavcodec import MAVLinkMessage, protocol_version_message
+from skybid.mavcodec import MAVLinkMessage, available_modes_message, protocol_version_message
 
 # COMMAND ids.
 CMD_NAV_WAYPOINT, CMD_NAV_RTL, CMD_NAV_LAND, CMD_NAV_TAKEOFF = 16, 20, 21, 22
@@ -186,6 +187,8 @@ class Commands(Streams):
             msg = self._autopilot_version_msg(ch)
         elif mid == HOME_POSITION:
             msg = self._home_msg(ch, now)
+        elif mid == AVAILABLE_MODES:
+            return self._available_modes(ch, cmd)
         elif mid == PROTOCOL_VERSION:
             if ap.PROTOCOL_VERSION_RESULT is not MavResult.ACCEPTED:
                 return ap.PROTOCOL_VERSION_RESULT
@@ -197,6 +200,25 @@ class Commands(Streams):
         else:
             return ap.UNKNOWN_MESSAGE_RESULT
         self._reply_and_ack(ch, cmd, msg)
+        return None
+
+    def _available_modes(self, ch: Channel, cmd: _Command) -> MavResult | None:
+        """REQUEST_MESSAGE(AVAILABLE_MODES): param2 0 lists every mode, 1..N mode N, anything else is DENIED."""
+        modes = self.autopilot.AVAILABLE_MODES
+        index = _int(cmd.params[1])
+        if not 0 <= index <= len(modes):
+            return MavResult.DENIED
+        chosen = range(len(modes)) if index == 0 else [index - 1]
+        msgs = [available_modes_message(len(modes), i + 1, modes[i][1], flavors.encode_mode(self.flavor, modes[i][0]),
+                                        modes[i][3], modes[i][2]) for i in chosen]
+        if cmd.command in self.autopilot.REPLY_BEFORE_ACK:
+            for msg in msgs:
+                self._send(ch, msg)
+            self._ack(ch, cmd, MavResult.ACCEPTED)
+        else:
+            self._ack(ch, cmd, MavResult.ACCEPTED)
+            for msg in msgs:
+                self._send(ch, msg)
         return None
 
     # modes (legacy) ---------------------------------------------------------------------------------

@@ -34,8 +34,12 @@ _PX4_CAPS = ("kept on purpose: real PX4 1.17 claims MAVLink FTP (0xe8ff), which 
              "0xe8df (otherwise alike: version 1.17, reply before the ACK)")
 _AP_CAPS = ("kept on purpose: real ArduCopter 4.7 claims FTP, TERRAIN and COMPASS_CALIBRATION (0xfbef), which skybid "
             "does not serve, so it claims 0xe9cf (otherwise alike: version 4.7, ACK first, no C_CAST bit)")
-_MODES = ("kept on purpose: AVAILABLE_MODES is in pymavlink's development dialect only and skybid flies fewer modes "
-          "than the real {n}; skybid answers UNSUPPORTED rather than list modes it does not fly")
+# Compared without these keys, each a difference kept on purpose (docs/fidelity.md); what skybid answers there
+# instead is checked by test_kept_count_is_the_modes_skybid_flies.
+NOT_COMPARED: dict[str, tuple[str, str]] = {
+    "available_modes": ("number_modes", "skybid lists only the modes it flies (PX4 10 of the real 26, ArduPilot 10 "
+                                        "of the real 24), rather than modes it would refuse or fly as something else"),
+}
 
 # (flavour, step id) -> why skybid's answer differs from the real autopilot's (recorded 2026-12-22). Every entry
 # is kept on purpose; docs/fidelity.md has the table.
@@ -43,14 +47,12 @@ KNOWN_DIFFERENCES: dict[tuple[str, str], str] = {
     ("px4", "autopilot_version"): _PX4_CAPS,
     ("px4", "request_autopilot_capabilities"): _PX4_CAPS,
     ("px4", "target_component_0"): _PX4_CAPS,
-    ("px4", "available_modes"): _MODES.format(n=26),
     ("px4", "set_interval_attitude_default"): "kept on purpose: interval 0 restores PX4's default ATTITUDE rate on "
                                               "the onboard link (about 100 Hz); skybid's default is 10 Hz, which keeps "
                                               "many simulated vehicles cheap",
     ("ardupilot", "autopilot_version"): _AP_CAPS,
     ("ardupilot", "request_autopilot_capabilities"): _AP_CAPS,
     ("ardupilot", "target_component_0"): _AP_CAPS,
-    ("ardupilot", "available_modes"): _MODES.format(n=24),
 }
 
 
@@ -107,10 +109,24 @@ def test_fixture_is_of_this_scenario(flavor: str) -> None:
 def test_step_alike(flavor: str, step_id: str, skybid_outcomes: Callable[[str], dict[str, dict[str, Any]]]) -> None:
     real = next(s for s in _fixture(flavor)["steps"] if s["step"]["id"] == step_id)
     sim = skybid_outcomes(flavor)[step_id]
+    skip = NOT_COMPARED.get(step_id, ("",))[0]
     differ = {k: {"real": real["observed"].get(k), "skybid": sim["observed"].get(k)}
               for k in sorted(set(real["observed"]) | set(sim["observed"]))
-              if real["observed"].get(k) != sim["observed"].get(k)}
+              if k != skip and real["observed"].get(k) != sim["observed"].get(k)}
     assert not differ, f"{flavor} {step_id}: {differ} (real info {real['info']}, skybid info {sim['info']})"
+
+
+@pytest.mark.parametrize("flavor", list(FIXTURE_FILES))
+def test_kept_count_is_the_modes_skybid_flies(flavor: str,
+                                              skybid_outcomes: Callable[[str], dict[str, dict[str, Any]]]) -> None:
+    """The key left out of ``available_modes``: skybid's AVAILABLE_MODES count is the modes its flavour flies."""
+    from simvehicle.autopilot.factory import autopilot_class
+    from skybid.flavors import Flavor
+
+    observed = skybid_outcomes(flavor)["available_modes"]["observed"]
+    assert observed["number_modes"] == len(autopilot_class(Flavor(flavor)).AVAILABLE_MODES)
+    real = next(s for s in _fixture(flavor)["steps"] if s["step"]["id"] == "available_modes")["observed"]
+    assert real["number_modes"] > observed["number_modes"]
 
 
 # -- opt-in autopilot tier: the fixture still describes the real autopilot ----------------------------------------
