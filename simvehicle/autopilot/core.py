@@ -80,6 +80,7 @@ class _Mission:
     takeoff_done: bool = False
     landing: bool = False
     finished: bool = False
+    started: bool = False  # flown or set current since the upload (ArduPilot reports item 0 until then)
 
 
 class Autopilot(FlavorRules):
@@ -263,7 +264,8 @@ class Autopilot(FlavorRules):
             return self.NO_MISSION_RESULT
         if mode is FlightMode.MISSION and self.mode is not FlightMode.MISSION:
             restart = self._first_flown_seq()  # a finished mission starts over (ArduPilot: at item 1)
-            self._mission = _Mission(current=self._mission.current if not self._mission.finished else restart)
+            self._mission = _Mission(current=self._mission.current if not self._mission.finished else restart,
+                                     started=True)
         self._set_mode(mode, now)
         return MavResult.ACCEPTED
 
@@ -278,7 +280,7 @@ class Autopilot(FlavorRules):
     def mission_start(self, now: float, first: int = 0) -> MavResult:
         if not self._flyable_items():
             return MavResult.DENIED
-        self._mission = _Mission(current=max(first, self._first_flown_seq()))
+        self._mission = _Mission(current=max(first, self._first_flown_seq()), started=True)
         self.events.append(CurrentItemChanged(self._mission.current))
         self._set_mode(FlightMode.MISSION, now)
         self.mode = FlightMode.MISSION
@@ -287,7 +289,7 @@ class Autopilot(FlavorRules):
     def set_current_item(self, seq: int) -> bool:
         if not 0 <= seq < len(self.mission_items):
             return False
-        self._mission = _Mission(current=seq)
+        self._mission = _Mission(current=seq, started=True)
         self.events.append(CurrentItemChanged(seq))
         return True
 
@@ -559,6 +561,12 @@ class Autopilot(FlavorRules):
     @property
     def mission_current(self) -> int:
         return self._mission.current
+
+    @property
+    def mission_current_reported(self) -> int:
+        """MISSION_CURRENT's seq: ArduPilot has no current nav command (reports 0) until the mission is flown or
+        an item is set current; PX4 reports the item it would fly."""
+        return self._mission.current if self._mission.started or self.FIRST_MISSION_SEQ == 0 else 0
 
     # -- failsafes ----------------------------------------------------------------------------------
     def _failsafes(self, now: float, s: SensedState) -> None:

@@ -200,7 +200,7 @@ class Streams(ServerBase):
     def _mission_current_msg(self, ch: Channel, now: float = 0.0) -> MAVLinkMessage:
         ap = self.autopilot
         total = len(ap.mission_items)
-        return ch.codec.mav.mission_current_encode(min(ap.mission_current, max(total - 1, 0)), total)
+        return ch.codec.mav.mission_current_encode(min(ap.mission_current_reported, max(total - 1, 0)), total)
 
     def _position_target_msg(self, ch: Channel, now: float) -> MAVLinkMessage:
         ap = self.autopilot

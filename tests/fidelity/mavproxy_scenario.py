@@ -31,6 +31,9 @@ from pathlib import Path
 from typing import Any
 
 HOME_LAT, HOME_LON, HOME_ALT = 47.397742, 8.545594, 488.0
+# Floors in wall seconds under a step's window and settle time (vehicle seconds / speed-up): MAVProxy prints
+# from its own thread, and on a loaded machine an answer can take a few hundred milliseconds to show.
+MIN_WINDOW_WALL_S, MIN_SETTLE_WALL_S = 0.5, 0.3
 
 
 @dataclass(frozen=True)
@@ -78,24 +81,28 @@ def scenario(autopilot: str) -> list[Step]:
     family = "WPNAV_*" if ap else "MPC_XY_*"
     armed = r"^ARMED$"
     disarmed = r"^DISARMED$"
+    # Windows are vehicle seconds divided by the speed-up the autopilot is asked for; a loaded ArduCopter SITL
+    # falls behind its --speedup, so its steps that end on a line get room to spare.
+    landing_s, rtl_s = (600.0, 900.0) if ap else (150.0, 200.0)
     steps = [
         Step("detect", "", 30.0, until=r"^Detected vehicle", settle_s=0.3, keep_from=r"^Detected vehicle",
              note="MAVProxy's first lines about the vehicle (ArduPilot SITL's console banner on its TCP port "
                   "before the first HEARTBEAT is info)"),
         Step("arm_not_ready", "arm throttle", 0.6, note="right after the first HEARTBEAT: pre-arm checks failing"),
-    ]
-    if ap:  # PX4 boots in Hold, a position mode, and is ready 3 s after its first HEARTBEAT
-        steps += [
-            Step("mode_hold_before_ready", hold, 1.5, until=rf"^Mode {hold_name}", settle_s=0.2),
-            Step("arm_in_position_mode_not_ready", "arm throttle", 1.0,
-                 note="ArduCopter: GUIDED needs a position estimate to arm (about 40 s after boot)"),
-        ]
-    steps += [
         Step("param_download", "", 30.0, until=r"^Received \d+ parameters", settle_s=0.2,
              note="MAVProxy fetches the whole table at connection (FTP module not loaded: PARAM_REQUEST_LIST)"),
         Step("mode_list", "mode", 1.0),
         Step("request_available_modes", "long REQUEST_MESSAGE 435 0", 1.0,
              note="AVAILABLE_MODES (MAVProxy's dialect has no decoder for it: only the ACK is printed)"),
+    ]
+    if ap:  # PX4 boots in Hold, a position mode, and is ready 3 s after its first HEARTBEAT
+        steps += [
+            Step("mode_hold_before_ready", hold, 3.0, until=rf"^Mode {hold_name}", settle_s=0.2,
+                 note="after the parameters: while it initialises (~3 s) ArduCopter leaves DO_SET_MODE unanswered"),
+            Step("arm_in_position_mode_not_ready", "arm throttle", 1.0,
+                 note="ArduCopter: GUIDED needs a position estimate to arm (about 40 s after boot)"),
+        ]
+    steps += [
         Step("param_show", f"param show {speed_param}", 1.0),
         Step("param_set", f"param set {speed_param} {speed_value}", 2.0),
         Step("param_show_after_set", f"param show {speed_param}", 1.0),
@@ -117,13 +124,13 @@ def scenario(autopilot: str) -> list[Step]:
     steps += [
         Step("takeoff", takeoff, 15.0),
         Step("land", land, 3.0, until=r"^Mode LAND", settle_s=0.2),
-        Step("auto_disarm_after_land", "", 150.0, until=disarmed, settle_s=2.0),
+        Step("auto_disarm_after_land", "", landing_s, until=disarmed, settle_s=2.0),
         Step("mode_after_land", "status HEARTBEAT", 1.0),
         Step("mode_back", hold, 2.5, until=rf"^Mode {hold_name}", settle_s=0.2),
         Step("arm_again", "arm throttle", 3.0, until=armed, settle_s=0.2),
         Step("takeoff_again", takeoff, 15.0),
         Step("rtl", rtl, 3.0, until=r"^Mode RTL", settle_s=0.2),
-        Step("auto_disarm_after_rtl", "", 200.0, until=disarmed, settle_s=2.0),
+        Step("auto_disarm_after_rtl", "", rtl_s, until=disarmed, settle_s=2.0),
         Step("link", "link", 1.0),
     ]
     if not ap:
@@ -217,7 +224,7 @@ def run_step(s: MavproxySession, step: Step, speedup: float, mission: Path) -> d
     until = re.compile(step.until) if step.until else None
     command = step.command.replace("{mission}", str(mission))
     t0 = time.monotonic()
-    deadline = t0 + step.window_s / speedup
+    deadline = t0 + max(step.window_s / speedup, MIN_WINDOW_WALL_S)
     next_type = t0
     answers: list[str] = []
     raw: list[str] = []  # every line as printed (prompts stripped), so a fixture can be normalised again
@@ -253,7 +260,7 @@ def run_step(s: MavproxySession, step: Step, speedup: float, mission: Path) -> d
                 answers.append(text)
         if until is not None and matched_at is None and until.search(text):
             matched_at = time.monotonic()
-            deadline = min(deadline, matched_at + step.settle_s / speedup)
+            deadline = min(deadline, matched_at + max(step.settle_s / speedup, MIN_SETTLE_WALL_S))
     banner: list[str] = []
     if step.keep_from is not None:
         first = next((i for i, a in enumerate(answers) if re.search(step.keep_from, a)), len(answers))

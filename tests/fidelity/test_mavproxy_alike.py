@@ -31,8 +31,14 @@ FIXTURES = Path(__file__).resolve().parent / "fixtures"
 FIXTURE_FILES = {"px4": "px4_mavproxy.json", "ardupilot": "arducopter_mavproxy.json"}
 SPEED = {"px4": 1.0, "ardupilot": 5.0}  # as recorded
 
-# (flavour, step id) -> why skybid's session prints differently from the real autopilot's.
-KNOWN_DIFFERENCES: dict[tuple[str, str], str] = {}
+# (flavour, step id) -> why skybid's session prints differently from the real autopilot's (recorded 2026-12-22;
+# docs/fidelity.md has the table).
+KNOWN_DIFFERENCES: dict[tuple[str, str], str] = {
+    ("px4", "auto_disarm_after_mavproxy_takeoff"):
+        "kept: MAVProxy's own takeoff sends NAV_TAKEOFF with param5/6 = 0 (a target at 0N 0E); real PX4 1.17 enters "
+        "TAKEOFF but never lifts off and disarms after COM_DISARM_PRFLT, for a reason not traced in its source; "
+        "skybid ignores param5/6 and climbs (`long NAV_TAKEOFF ... nan nan ALT` is alike)",
+}
 
 
 def _fixture(flavor: str) -> dict[str, Any]:
