@@ -218,6 +218,9 @@ class MavproxySession:
         self.proc.kill()
         self.proc.wait()
         self._reader.join(5)
+        for pipe in (self.proc.stdin, self.proc.stdout):
+            if pipe is not None:
+                pipe.close()
 
 
 def run_step(s: MavproxySession, step: Step, speedup: float, mission: Path) -> dict[str, Any]:
