@@ -6,8 +6,8 @@ from the reference's point at t = 0 (straight above the base: take-offs go strai
 sphere of radius 0.3–0.6 m centred on the circle at any phase, with a margin δ of 0.2–0.3 m. The sphere
 is placed where the reference reaches it 10 s after the start or later (within one lap), so tracking is
 established first, as the avoidance metric needs (bridge/metrics.py). :func:`scenario_toml` writes it
-as a scenario file for ``skybid run`` (docs/scenarios.md); :func:`targets` checks the issue's S1/S2
-targets on a run's result and the certificate log's error series.
+as a scenario file for ``skybid run`` (docs/scenarios.md); :func:`misses` checks the issue's S1/S2
+targets (or an autopilot's, bridge/control_targets.py) on a run's result and the certificate log's series.
 """
 
 from __future__ import annotations
@@ -16,6 +16,9 @@ import math
 import random
 from collections.abc import Mapping, Sequence
 from dataclasses import dataclass
+
+from bridge.control_targets import Targets, window_figures
+from bridge.metrics import avoidance
 
 __all__ = ["S1_CONVERGE_S", "CircleVariant", "misses", "s1_figures", "scenario_toml", "variant"]
 
@@ -115,38 +118,45 @@ def scenario_toml(v: CircleVariant) -> str:
     return "\n".join(lines)
 
 
-def s1_figures(times: Sequence[float], errors: Sequence[float], until_s: float | None = None
-               ) -> tuple[float | None, float, float]:
-    """(first time below 2 cm, max error after S1_CONVERGE_S, RMS after S1_CONVERGE_S), up to ``until_s``."""
-    first = next((t for t, e in zip(times, errors, strict=True) if e < 0.02), None)
-    tail = [e for t, e in zip(times, errors, strict=True)
-            if t >= S1_CONVERGE_S and (until_s is None or t <= until_s)]
-    if not tail:
-        return first, math.inf, math.inf
-    return first, max(tail), math.sqrt(sum(e * e for e in tail) / len(tail))
+def s1_figures(times: Sequence[float], errors: Sequence[float], until_s: float | None = None,
+               below_m: float = 0.02) -> tuple[float | None, float, float]:
+    """(first time below ``below_m``, max error after S1_CONVERGE_S, RMS after S1_CONVERGE_S), up to ``until_s``."""
+    first = next((t for t, e in zip(times, errors, strict=True) if e < below_m), None)
+    rms, peak = window_figures(times, errors, S1_CONVERGE_S, until_s)
+    return first, peak, rms
 
 
-def misses(v: CircleVariant, result: Mapping[str, object], times: Sequence[float], errors: Sequence[float]
-           ) -> list[str]:
-    """The issue's targets this run misses (empty: all met). For S2 variants only S1's first time below
-    2 cm is checked: the bypass starts bending the reference seconds before the sphere."""
+def misses(v: CircleVariant, result: Mapping[str, object], times: Sequence[float], errors: Sequence[float],
+           targets: Targets = Targets(), refs: Sequence[Vec3] | None = None) -> list[str]:
+    """The targets this run misses (empty: all met). For S2 variants only S1's first time below the S1
+    threshold is checked: the bypass starts bending the reference seconds before the sphere. With targets
+    other than the issue's (an autopilot's noise floor, bridge/control_targets.py) the back-on-track time is
+    measured here from ``refs`` with their thresholds instead of taken from the result."""
+    t = targets
     out: list[str] = []
     if not result.get("completed"):
         out.append("run not completed")
-    first, peak, rms = s1_figures(times, errors)
-    if first is None or first > S1_CONVERGE_S:
-        out.append(f"S1 first below 2 cm at {first} s > {S1_CONVERGE_S} s")
-    if v.obstacle_center_enu_m is None and peak >= 0.02:
-        out.append(f"S1 max error after {S1_CONVERGE_S} s {peak:.4f} m >= 0.02 m")
-    if v.obstacle_center_enu_m is None and rms > S1_RMS_M:
-        out.append(f"S1 RMS after {S1_CONVERGE_S} s {rms:.4f} m > {S1_RMS_M} m")
+    first, peak, rms = s1_figures(times, errors, below_m=t.s1_below_m)
+    if first is None or first > t.s1_by_s:
+        out.append(f"S1 first below {t.s1_below_m:.3f} m at {first} s > {t.s1_by_s} s")
+    if v.obstacle_center_enu_m is None and peak >= t.s1_below_m:
+        out.append(f"S1 max error after {S1_CONVERGE_S} s {peak:.4f} m >= {t.s1_below_m:.3f} m")
+    if v.obstacle_center_enu_m is None and rms > t.s1_rms_m:
+        out.append(f"S1 RMS after {S1_CONVERGE_S} s {rms:.4f} m > {t.s1_rms_m:.4f} m")
     if v.obstacle_center_enu_m is not None:
         clr = result.get("min_obstacle_clearance_m")
-        if not isinstance(clr, float | int) or clr < S2_CLEARANCE_M:
-            out.append(f"S2 clearance {clr} m < {S2_CLEARANCE_M} m")
+        if not isinstance(clr, float | int) or clr < t.s2_clearance_m:
+            out.append(f"S2 clearance {clr} m < {t.s2_clearance_m} m")
         back = result.get("avoidance_duration_s")
-        if not isinstance(back, float | int) or back > S2_BACK_S:
-            out.append(f"S2 back below 5 cm after {back} s > {S2_BACK_S} s")
+        if not t.is_default:
+            if refs is None:
+                raise ValueError("targets other than the issue's need the reference series")
+            obstacles = [(v.obstacle_center_enu_m, v.obstacle_radius_m)]
+            start, back = avoidance(times, errors, refs, obstacles, t.s2_deviation_m, t.s2_recovered_m)
+            if start is None and any(e < t.s2_recovered_m for e in errors):
+                back = 0.0  # tracking held within the autopilot's own noise band past the obstacle
+        if not isinstance(back, float | int) or back > t.s2_back_s:
+            out.append(f"S2 back below {t.s2_recovered_m:.3f} m after {back} s > {t.s2_back_s} s")
         if result.get("collisions"):
             out.append(f"S2 collisions {result.get('collisions')}")
     return out

@@ -72,6 +72,9 @@ def _add_run_arguments(p: argparse.ArgumentParser) -> None:
     p.add_argument("--vehicle", type=_vehicle, action="append", default=[], metavar="ID=URL",
                    help="fly drone ID on an external autopilot instead of the simulator (repeatable)")
     p.add_argument("--no-bypass", action="store_true", help="CLBF without bending the reference around conflicts")
+    p.add_argument("--own-control", choices=["hold", "track"], default=None,
+                   help="circle missions, a measurement: the autopilot's own position controller flies instead "
+                        "(hold: the start point, its noise floor; track: the circle with feed-forward)")
     p.add_argument("--quiet", action="store_true", help="do not echo the drones' event lines")
     p.add_argument("--no-rebid", action="store_true",
                    help="a drone returning for charge keeps its tasks (the paper's comparison)")
@@ -80,6 +83,13 @@ def _add_run_arguments(p: argparse.ArgumentParser) -> None:
     p.add_argument("--no-signing", action="store_true",
                    help="no MAVLink 2 signing between onboard and simulated vehicles (default: a fresh key per "
                         "vehicle and run, unsigned frames rejected)")
+    p.add_argument("--autopilot", choices=["px4", "arducopter"], default=None,
+                   help="fly every drone on a real autopilot: one SITL process per drone (docs/autopilots.md)")
+    p.add_argument("--autopilot-bin", metavar="PATH", default=None,
+                   help="the autopilot's SITL binary (default: $SKYBID_PX4 / $SKYBID_ARDUCOPTER, else "
+                        "../shared/sitl)")
+    p.add_argument("--speedup", type=_positive_float, default=None, metavar="K",
+                   help="the autopilots' speed-up (default: chosen for the machine's cores and the fleet)")
     if p.prog.endswith("run"):
         p.add_argument("--secure", action="store_true",
                        help="field security: provision a fleet keystore in OUT/fleet and run every drone and the "
@@ -97,13 +107,6 @@ def _add_run_arguments(p: argparse.ArgumentParser) -> None:
                        help="drones that have visited every waypoint stay landed and take new tasks (a mission "
                             "uploaded through the bridge) until S wall seconds pass without any (default with "
                             "--bridge: until you stop the run with Ctrl-C; without: the run ends at once)")
-        p.add_argument("--autopilot", choices=["px4", "arducopter"], default=None,
-                       help="fly every drone on a real autopilot: one SITL process per drone (docs/autopilots.md)")
-        p.add_argument("--autopilot-bin", metavar="PATH", default=None,
-                       help="the autopilot's SITL binary (default: $SKYBID_PX4 / $SKYBID_ARDUCOPTER, else "
-                            "../shared/sitl)")
-        p.add_argument("--speedup", type=_positive_float, default=None, metavar="K",
-                       help="the autopilots' speed-up (default: chosen for the machine's cores and the fleet)")
     else:
         p.add_argument("--controllers", action="store_true",
                        help="compare the control laws even for a scenario with charging pads")
@@ -118,7 +121,8 @@ def _cmd_run(args: argparse.Namespace) -> int:
                      rebid=not args.no_rebid, signing=not args.no_signing, bridge=args.bridge,
                      bridge_args=tuple(args.bridge_arg), idle_timeout_s=args.idle_timeout_s,
                      secure=args.secure, fleet_dir=args.fleet,
-                     autopilot=args.autopilot, autopilot_bin=args.autopilot_bin, speedup=args.speedup)
+                     autopilot=args.autopilot, autopilot_bin=args.autopilot_bin, speedup=args.speedup,
+                     own_control=args.own_control)
     from bridge.autopilots.sitl import AutopilotError
 
     try:
@@ -169,21 +173,29 @@ def _cmd_compare(args: argparse.Namespace) -> int:
     # compares the control laws (the paper's Table 3 and Figs. 8-9).
     by_rebid = any(d.charge_time_s > 0 for d in scenario.drones) and not args.controllers
     variants: list[tuple[str, RunRequest]] = []
+    autopilot: dict[str, Any] = {"autopilot": args.autopilot, "autopilot_bin": args.autopilot_bin,
+                                 "speedup": args.speedup}
     if by_rebid:
         for rebid in (True, False):
             name = "rebid" if rebid else "no-rebid"
             variants.append((name, RunRequest(args.scenario, None, args.speed, out / name, dict(args.vehicle),
                                               bypass=not args.no_bypass, quiet=True, flavor=args.flavor,
-                                              rebid=rebid, signing=not args.no_signing)))
+                                              rebid=rebid, signing=not args.no_signing, **autopilot)))
     else:
         for kind in ControllerKind:
             variants.append((kind.value, RunRequest(args.scenario, kind, args.speed, out / kind.value,
                                                     dict(args.vehicle), bypass=not args.no_bypass, quiet=True,
-                                                    flavor=args.flavor, signing=not args.no_signing)))
+                                                    flavor=args.flavor, signing=not args.no_signing, **autopilot)))
+    from bridge.autopilots.sitl import AutopilotError
+
     rows = []
     for name, req in variants:
         print(f"running {scenario.name} ({name}) ...", flush=True)
-        result = asyncio.run(run(req))
+        try:
+            result = asyncio.run(run(req))
+        except AutopilotError as err:
+            print(f"skybid compare: error: {err}", file=sys.stderr)
+            return 2
         result["variant"] = name
         rows.append(result)
     candidates = ("convergence_time_s", "tracking_rmse_m", "min_obstacle_clearance_m", "avoidance_duration_s",

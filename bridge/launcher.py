@@ -61,6 +61,7 @@ class RunRequest:
     autopilot_bin: str | None = None  # default: $SKYBID_PX4 / $SKYBID_ARDUCOPTER, else ../shared/sitl
     speedup: float | None = None  # the autopilots' speed-up (default: chosen for the machine)
     idle_timeout_s: float | None = None  # finished drones wait this long for new tasks (default: see stay_s)
+    own_control: str | None = None  # circle missions: hold | track, the autopilot's own controller flies (noise floor)
 
     @property
     def stay_s(self) -> float | None:
@@ -230,6 +231,8 @@ async def run(req: RunRequest) -> dict[str, Any]:
                 args += ["--fleet-timeout-s", str(LOCKSTEP_FLEET_TIMEOUT_S)]
             if not req.bypass:
                 args.append("--no-bypass")
+            if req.own_control is not None:
+                args += ["--own-control", req.own_control]
             if not req.rebid:
                 args.append("--no-rebid")
             if req.stay_s is not None:

@@ -57,18 +57,20 @@ def clearance(positions: Sequence[Vec3], obstacles: Sequence[tuple[Vec3, float]]
 
 
 def avoidance(times: Sequence[float], errors: Sequence[float], references: Sequence[Vec3],
-              obstacles: Sequence[tuple[Vec3, float]]) -> tuple[float | None, float | None]:
-    """(start, duration) of the first deviation above 10 cm near an obstacle after the error was below 5 cm."""
+              obstacles: Sequence[tuple[Vec3, float]], deviation_m: float = DEVIATION_M,
+              recovered_m: float = RECOVERED_M) -> tuple[float | None, float | None]:
+    """(start, duration) of the first deviation above 10 cm near an obstacle after the error was below 5 cm
+    (other thresholds for an autopilot with a noise floor above them: bridge/control_targets.py)."""
     tracking = False
     start: float | None = None
     for t, e, r in zip(times, errors, references, strict=True):
         if start is None:
-            if e < RECOVERED_M:
+            if e < recovered_m:
                 tracking = True
-            elif tracking and e > DEVIATION_M and clearance([r], obstacles) is not None and \
+            elif tracking and e > deviation_m and clearance([r], obstacles) is not None and \
                     min(math.dist(r, c) - rad for c, rad in obstacles) < NEAR_OBSTACLE_M:
                 start = t
-        elif e < RECOVERED_M:
+        elif e < recovered_m:
             return start, t - start
     return start, None
 

@@ -21,7 +21,7 @@ from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any
 
-from onboard.mission.circle import RunOptions, run_circle, write_json
+from onboard.mission.circle import OwnControl, RunOptions, run_circle, write_json
 from onboard.mission.events import EventLog
 from onboard.mission.faults import log_link_events
 from onboard.mission.options import ExitAction, FleetOptions, FleetUnreachableError, frame_offset, route_fence
@@ -53,6 +53,9 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
     p.add_argument("--controller", choices=[c.value for c in ControllerKind], default=None,
                    help="control law (default: the scenario's)")
     p.add_argument("--no-bypass", action="store_true", help="CLBF without bending the reference around conflicts")
+    p.add_argument("--own-control", choices=[c.value for c in OwnControl], default=None,
+                   help="circle missions, a measurement: the autopilot's own position controller flies "
+                        "(hold: the start point; track: the circle as position + velocity + acceleration)")
     p.add_argument("--no-rebid", action="store_true",
                    help="a drone returning for charge keeps its tasks and finishes them after recharging")
     p.add_argument("--flavor", choices=[f.value for f in Flavor], default=None,
@@ -347,7 +350,8 @@ async def _main(args: argparse.Namespace, shutdown: Shutdown) -> int:
         args.out.mkdir(parents=True, exist_ok=True)
     log = EventLog(args.drone_id, args.out / "events.jsonl" if args.out else None)
     controller = ControllerKind(args.controller) if args.controller else scenario.mission.controller
-    options = RunOptions(controller, args.out, bypass=not args.no_bypass)
+    options = RunOptions(controller, args.out, bypass=not args.no_bypass,
+                         own_control=OwnControl(args.own_control) if args.own_control else None)
     signing = signing_from_key_file(args.signing_key) if args.signing_key else None
     config = LinkConfig(vehicle_sysid=args.drone_id, flavor=Flavor(args.flavor) if args.flavor else None,
                         signing=signing)

@@ -9,6 +9,7 @@ exactly with the controller.
 from __future__ import annotations
 
 import contextlib
+import enum
 import json
 import math
 from dataclasses import dataclass
@@ -16,13 +17,16 @@ from pathlib import Path
 
 from onboard.control.baselines import make_controller
 from onboard.control.clbf import Controller
+from onboard.control.estimate import ConsistentVelocity
+from onboard.control.execution import ExecutionObserver, ObserverParams
 from onboard.control.gains import ClbfGains, VehicleState
 from onboard.control.geometry import Sphere
-from onboard.control.reference import CircleReference, Mission, RouteParams, WaypointRoute
+from onboard.control.reference import CircleReference, HoldReference, Mission, RouteParams, WaypointRoute
 from onboard.mission.certlog import CertificateLog
 from onboard.mission.events import EventLog
 from onboard.vehicle.link import VehicleLink
 from onboard.vehicle.telemetry import Sample
+from skybid.flavors import Flavor
 from skybid.scenario import CircleSpec, ControllerKind, DroneSpec, MissionKind, Scenario
 
 SETTLE_SPEED_M_S = 0.05
@@ -31,11 +35,20 @@ SETTLE_TIMEOUT_S = 30.0
 MAX_THRUST_N = 27.2  # the airframe of control.md §1.3 (4 b Ω_max²)
 
 
+class OwnControl(enum.Enum):
+    """The autopilot's own position controller as the yardstick for ours (docs/results.md, noise floors)."""
+
+    HOLD = "hold"  # a position setpoint at the circle's start for the whole mission: its noise floor
+    TRACK = "track"  # the circle as position + velocity + acceleration feed-forward: its own tracking
+
+
 @dataclass(frozen=True, slots=True)
 class RunOptions:
     controller: ControllerKind
     out_dir: Path | None = None
     bypass: bool = True  # the CLBF's reference bending around predicted conflicts
+    #: Circle missions only, a measurement: let the autopilot's own position controller fly instead of ours.
+    own_control: OwnControl | None = None
 
 
 def gains_for(scenario: Scenario, drone: DroneSpec, options: RunOptions) -> ClbfGains:
@@ -61,9 +74,26 @@ def circle_mission(circle: CircleSpec, kind: ControllerKind, obstacles: list[Sph
     return WaypointRoute(pts, RouteParams(cruise_m_s=2 * math.pi * circle.radius_m / abs(circle.period_s)))
 
 
-def state_of(sample: Sample) -> VehicleState:
+def execution_observer(flavor: Flavor | None) -> ExecutionObserver:
+    """What stands between the certified acceleration and the autopilot (onboard.control.execution).
+
+    PX4 executes an acceleration-only OFFBOARD setpoint open-loop (its position controller adds no feedback
+    for a NaN position and velocity), so what it does not execute (SIH's drag, the hover-thrust model) is
+    observed and cancelled: S1 RMS 28 → 19 cm on PX4 SIH. ArduPilot integrates an acceleration-only GUIDED
+    setpoint into position and velocity targets of its own and stabilises on them, which already cancels
+    its airframe's share; an observer there fights that loop (measured: the circle diverged to 3.6 m RMS,
+    the S2 run hit the sphere), so it is off. docs/results.md has the runs."""
+    return ExecutionObserver(ObserverParams(enabled=flavor is Flavor.PX4))
+
+
+def state_of(sample: Sample, velocity: ConsistentVelocity | None = None) -> VehicleState:
+    """The controller's state from a sample; with ``velocity``, the velocity made consistent with the
+    position (onboard.control.estimate: the real autopilots' are not)."""
     yaw = sample.yaw_rad if math.isfinite(sample.yaw_rad) else 0.0
-    return VehicleState(sample.pos_enu_m, sample.vel_enu_m_s, yaw)
+    vel = sample.vel_enu_m_s
+    if velocity is not None:
+        vel = velocity.velocity(sample.time_boot_ms / 1000.0, sample.pos_enu_m, vel)
+    return VehicleState(sample.pos_enu_m, vel, yaw)
 
 
 async def settle_at(link: VehicleLink, point: tuple[float, float, float], log: EventLog) -> Sample:
@@ -109,18 +139,29 @@ async def run_circle(link: VehicleLink, scenario: Scenario, drone: DroneSpec, op
     log("mission_start", t0, controller=options.controller.value)
     certs = CertificateLog(options.out_dir / "certificates.csv", len(obstacles)) if options.out_dir else None
     steps = 0
+    observer = execution_observer(link.flavor)
+    velocity = ConsistentVelocity()
     try:
         async with contextlib.aclosing(link.samples()) as samples:
             async for sample in samples:
                 t = sample.time_boot_ms / 1000.0 - t0
-                state = state_of(sample)
+                state = state_of(sample, velocity)
                 if steps == 0:
                     controller.set_mission(0.0, state, circle_mission(circle, options.controller, obstacles, gains),
                                            obstacles)
                 out = controller.step(t, state, obstacles)
-                link.send_acceleration(sample, out.acc_enu_m_s2, out.yaw_rad)
+                logged = reference.at(t)
+                if options.own_control is OwnControl.HOLD:
+                    logged = HoldReference(circle.start_enu_m).at(t)
+                    link.send_position(sample, circle.start_enu_m, 0.0)
+                elif options.own_control is OwnControl.TRACK:
+                    link.send_trajectory(sample, logged.pos_enu_m, logged.vel_enu_m_s, logged.acc_enu_m_s2,
+                                         logged.yaw_rad)
+                else:
+                    link.send_acceleration(sample, observer.command(t, state.vel_enu_m_s, out.acc_enu_m_s2),
+                                           out.yaw_rad)
                 if certs is not None:
-                    certs.write(t, sample.time_boot_ms, state, reference.at(t), out)
+                    certs.write(t, sample.time_boot_ms, state, logged, out)
                 steps += 1
                 if t >= circle.duration_s:
                     break

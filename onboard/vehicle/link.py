@@ -53,6 +53,7 @@ from onboard.vehicle.telemetry import (
     PositionSetpoint,
     Sample,
     Setpoint,
+    TrajectorySetpoint,
     Vec3,
     VehicleState,
     VelocitySetpoint,
@@ -205,6 +206,11 @@ class VehicleLink:
 
     def send_position(self, sample: Sample, pos_enu_m: Vec3, yaw_rad: float | None = None) -> None:
         self.answer(sample, PositionSetpoint(pos_enu_m, yaw_rad))
+
+    def send_trajectory(self, sample: Sample, pos_enu_m: Vec3, vel_enu_m_s: Vec3, acc_enu_m_s2: Vec3,
+                        yaw_rad: float | None = None) -> None:
+        """Position + velocity + acceleration feed-forward for the autopilot's own position controller."""
+        self.answer(sample, TrajectorySetpoint(pos_enu_m, vel_enu_m_s, acc_enu_m_s2, yaw_rad))
 
     # -- events --------------------------------------------------------------------------------------------
     async def events(self) -> AsyncGenerator[LinkEvent, None]:

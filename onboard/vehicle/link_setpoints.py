@@ -17,7 +17,14 @@ import math
 
 from onboard.vehicle.link_commands import LinkCommands
 from onboard.vehicle.link_config import MAV_COMP_ID_AUTOPILOT1, MAV_FRAME_LOCAL_NED, LinkConfig, LocalProtocolError
-from onboard.vehicle.telemetry import AccelerationSetpoint, PositionSetpoint, Sample, Setpoint, VelocitySetpoint
+from onboard.vehicle.telemetry import (
+    AccelerationSetpoint,
+    PositionSetpoint,
+    Sample,
+    Setpoint,
+    TrajectorySetpoint,
+    VelocitySetpoint,
+)
 from skybid import frames
 
 # SET_POSITION_TARGET_*.type_mask bits (1 = ignore): 0-2 position, 3-5 velocity, 6-8 acceleration,
@@ -30,6 +37,8 @@ MASK_ACCELERATION_YAW = _IGNORE_POS | _IGNORE_VEL | _IGNORE_YAW_RATE
 MASK_VELOCITY_YAW = _IGNORE_POS | _IGNORE_ACC | _IGNORE_YAW_RATE
 #: Position + yaw = 0x09F8; without yaw 0x0DF8.
 MASK_POSITION_YAW = _IGNORE_VEL | _IGNORE_ACC | _IGNORE_YAW_RATE
+#: Position, velocity, acceleration + yaw = 0x0800; without yaw 0x0C00.
+MASK_TRAJECTORY_YAW = _IGNORE_YAW_RATE
 
 
 class LinkSetpoints(LinkCommands):
@@ -120,6 +129,10 @@ class LinkSetpoints(LinkCommands):
             acc, mask = frames.enu_to_ned(sp.acc_enu_m_s2), MASK_ACCELERATION_YAW
         elif isinstance(sp, VelocitySetpoint):
             vel, mask = frames.enu_to_ned(sp.vel_enu_m_s), MASK_VELOCITY_YAW
+        elif isinstance(sp, TrajectorySetpoint):
+            pos, vel, acc = (frames.enu_to_ned(sp.pos_enu_m), frames.enu_to_ned(sp.vel_enu_m_s),
+                             frames.enu_to_ned(sp.acc_enu_m_s2))
+            mask = MASK_TRAJECTORY_YAW
         else:
             pos, mask = frames.enu_to_ned(sp.pos_enu_m), MASK_POSITION_YAW
         yaw_ned = 0.0
@@ -149,4 +162,6 @@ def _setpoint_values(sp: Setpoint) -> tuple[float, ...]:
         return sp.acc_enu_m_s2
     if isinstance(sp, VelocitySetpoint):
         return sp.vel_enu_m_s
+    if isinstance(sp, TrajectorySetpoint):
+        return (*sp.pos_enu_m, *sp.vel_enu_m_s, *sp.acc_enu_m_s2)
     return sp.pos_enu_m

@@ -124,4 +124,15 @@ class PositionSetpoint:
     yaw_rad: float | None = None
 
 
-Setpoint = AccelerationSetpoint | VelocitySetpoint | PositionSetpoint
+@dataclass(frozen=True, slots=True)
+class TrajectorySetpoint:
+    """Position, velocity and acceleration together (the autopilot's own position controller tracks the
+    position and velocity with the acceleration as feed-forward), ENU."""
+
+    pos_enu_m: Vec3
+    vel_enu_m_s: Vec3
+    acc_enu_m_s2: Vec3
+    yaw_rad: float | None = None
+
+
+Setpoint = AccelerationSetpoint | VelocitySetpoint | PositionSetpoint | TrajectorySetpoint

@@ -32,13 +32,19 @@ from onboard.vehicle.link_events import (
     StreamUnavailable,
     VehicleFound,
 )
-from onboard.vehicle.link_setpoints import MASK_ACCELERATION_YAW, MASK_POSITION_YAW, MASK_VELOCITY_YAW
+from onboard.vehicle.link_setpoints import (
+    MASK_ACCELERATION_YAW,
+    MASK_POSITION_YAW,
+    MASK_TRAJECTORY_YAW,
+    MASK_VELOCITY_YAW,
+)
 from onboard.vehicle.telemetry import (
     AccelerationSetpoint,
     LandedState,
     PositionSetpoint,
     Sample,
     Setpoint,
+    TrajectorySetpoint,
     VelocitySetpoint,
 )
 from simvehicle.mavlink.server import VehicleServer
@@ -619,12 +625,15 @@ def test_setpoint_encoding_masks_frames_and_stamps() -> None:
     core.answer(sample, VelocitySetpoint((1.0, 2.0, 3.0), yaw_rad=math.pi / 2))
     core.answer(sample, PositionSetpoint((1.0, 2.0, 3.0)))
     core.answer(sample, AccelerationSetpoint((0.0, 0.0, 0.5)))
+    core.answer(sample, TrajectorySetpoint((1.0, 2.0, 3.0), (4.0, 5.0, 6.0), (7.0, 8.0, 9.0), yaw_rad=0.0))
     sniffer = MavCodec(255, 0)
     msgs = [m for f in core.take_frames() for m in sniffer.receive_datagram(f)
             if m.get_type() == "SET_POSITION_TARGET_LOCAL_NED"]
     assert [m.type_mask for m in msgs] == [MASK_ACCELERATION_YAW, MASK_VELOCITY_YAW, MASK_POSITION_YAW | 0x400,
-                                           MASK_ACCELERATION_YAW | 0x400]
+                                           MASK_ACCELERATION_YAW | 0x400, MASK_TRAJECTORY_YAW]
     assert (MASK_ACCELERATION_YAW, MASK_VELOCITY_YAW, MASK_POSITION_YAW) == (0x083F, 0x09C7, 0x09F8)
+    assert MASK_TRAJECTORY_YAW == 0x0800  # position, velocity, acceleration and yaw all used
+    assert (msgs[4].x, msgs[4].vx, msgs[4].afx, msgs[4].afz) == pytest.approx((2.0, 5.0, 8.0, -9.0))
     assert all(m.time_boot_ms == 1234 and m.coordinate_frame == 1 for m in msgs)
     assert (msgs[0].afx, msgs[0].afy, msgs[0].afz) == pytest.approx((2.0, 1.0, -3.0))  # ENU -> NED
     assert msgs[0].yaw == pytest.approx(math.pi / 2)  # east in ENU = 90 deg from north
@@ -632,6 +641,8 @@ def test_setpoint_encoding_masks_frames_and_stamps() -> None:
     assert (msgs[2].x, msgs[2].y, msgs[2].z) == pytest.approx((2.0, 1.0, -3.0))
     with pytest.raises(ValueError, match="non-finite"):
         core.answer(sample, AccelerationSetpoint((math.nan, 0.0, 0.0)))
+    with pytest.raises(ValueError, match="non-finite"):
+        core.answer(sample, TrajectorySetpoint((0.0, 0.0, 0.0), (0.0, math.inf, 0.0), (0.0, 0.0, 0.0)))
     with pytest.raises(LocalProtocolError):
         LinkCore().answer(sample, PositionSetpoint((0.0, 0.0, 0.0)))
 

@@ -1,0 +1,71 @@
+"""Issue 17 on the real autopilots: generated S1/S2 variants (bridge/circle_variants.py) flown by the same
+onboard code, each checked against the issue's targets, or, where the autopilot's own estimate is noisier
+than them, against 1.5x its own position hold measured the same way (bridge/control_targets.py), and the
+CLBF compared with the autopilot's own feed-forward tracking of the same circle."""
+
+from __future__ import annotations
+
+import asyncio
+from pathlib import Path
+from typing import Any
+
+import pytest
+
+from bridge.autopilots.sitl import AutopilotKind
+from bridge.circle_variants import CircleVariant, misses, scenario_toml, variant
+from bridge.control_targets import CertSeries, NoiseFloor, noise_floor, read_certificates, targets_for, window_figures
+from bridge.launcher import RunRequest, run
+from skybid.scenario import ControllerKind
+
+pytestmark = [pytest.mark.autopilot, pytest.mark.timeout(1800)]
+
+#: One drone: fast enough to answer nearly every sample (ArduCopter streams 100 Hz, PX4 125 Hz), measured here.
+SPEEDUP = {AutopilotKind.ARDUCOPTER: 2.0, AutopilotKind.PX4: 1.0}
+S1_SEED, S2_SEED = 2, 0
+#: "Well below the autopilot's own feed-forward tracking": at most half its RMS.
+BELOW_OWN_TRACKING = 0.5
+
+_floors: dict[AutopilotKind, NoiseFloor] = {}
+
+
+def _fly(tmp: Path, kind: AutopilotKind, v: CircleVariant, own: str | None = None
+         ) -> tuple[dict[str, Any], CertSeries]:
+    path = tmp / f"{v.name}.toml"
+    path.write_text(scenario_toml(v))
+    out = tmp / f"{v.name}-{own or 'clbf'}"
+    result = asyncio.run(run(RunRequest(str(path), ControllerKind.CLBF, out_dir=out, quiet=True, autopilot=kind.value,
+                                        speedup=SPEEDUP[kind], own_control=own)))
+    return result, read_certificates(out / "drone1" / "certificates.csv")
+
+
+def _floor(tmp: Path, kind: AutopilotKind) -> NoiseFloor:
+    """The autopilot's own hold at the S1 variant's start (cached per autopilot for the module)."""
+    if kind not in _floors:
+        result, hold = _fly(tmp, kind, variant(S1_SEED, False), own="hold")
+        assert result["completed"], result
+        _floors[kind] = noise_floor(hold)
+    return _floors[kind]
+
+
+def test_s1_variant_meets_its_targets_and_beats_the_autopilots_own_tracking(
+        tmp_path: Path, autopilot: tuple[AutopilotKind, Path]) -> None:
+    kind, _ = autopilot
+    v = variant(S1_SEED, False)
+    floor = _floor(tmp_path, kind)
+    result, clbf = _fly(tmp_path, kind, v)
+    targets = targets_for(floor)
+    assert misses(v, result, clbf.times_s, clbf.errors_m, targets, clbf.refs_enu_m) == [], (floor, targets)
+    _, own = _fly(tmp_path, kind, v, own="track")
+    clbf_rms, _ = window_figures(clbf.times_s, clbf.errors_m)
+    own_rms, _ = window_figures(own.times_s, own.errors_m)
+    assert clbf_rms <= BELOW_OWN_TRACKING * own_rms, (clbf_rms, own_rms)
+
+
+def test_s2_variant_clears_the_obstacle_and_gets_back_on_track(
+        tmp_path: Path, autopilot: tuple[AutopilotKind, Path]) -> None:
+    kind, _ = autopilot
+    v = variant(S2_SEED, True)
+    targets = targets_for(_floor(tmp_path, kind))
+    result, clbf = _fly(tmp_path, kind, v)
+    assert result["collisions"] == 0
+    assert misses(v, result, clbf.times_s, clbf.errors_m, targets, clbf.refs_enu_m) == [], targets
