@@ -39,6 +39,9 @@ if TYPE_CHECKING:
 FLEET_SYSID = 251  # the bridge's fleet system (skybid bridge --sysid default)
 
 STARTUP_TIMEOUT_S = 60.0
+#: skybid's simulated vehicles' acceleration response lag (attitude loop and rotors), measured from the executed
+#: against the commanded acceleration over S1: 40 ms (the real autopilots' is the onboard module's default).
+SIM_RESPONSE_LAG_S = 0.04
 
 
 @dataclass(frozen=True, slots=True)
@@ -225,7 +228,9 @@ async def run(req: RunRequest) -> dict[str, Any]:
                 from bridge.autopilots.launch import onboard_args
 
                 args += onboard_args(autopilot)
-            elif req.speed == "max":
+            if d.drone_id in simulated:
+                args += ["--response-lag-s", str(SIM_RESPONSE_LAG_S)]
+            if autopilot is None and req.speed == "max":
                 # Lockstep holds the vehicles' clock while the fleet agrees, so waiting costs no mission time;
                 # a 20-drone epoch 0 takes minutes of wall time on 2 cores (docs/benchmarks.md, "Scale").
                 args += ["--fleet-timeout-s", str(LOCKSTEP_FLEET_TIMEOUT_S)]

@@ -93,12 +93,21 @@ def airframe_params(kind: AutopilotKind, drone: DroneSpec) -> dict[str, float]:
     return {}
 
 
+#: What the onboard module's controller expects of ArduCopter (docs/autopilots.md, "Parameters"): the jerk limit
+#: of its horizontal input shaping, which in acceleration-only GUIDED limits how fast the setpoint may change,
+#: at its maximum (20 m/s³; default 5). The CLBF commands up to 11–25 m/s³ (95th percentile) around S2's
+#: sphere: at 5 the vehicle swung 3.6 m wide and took 5 s back to the circle, at 20 1.0 m and 2.0 s (measured).
+ARDUCOPTER_CONTROL_PARAMS = {"PSC_JERK_XY": 20.0}
+
+
 def vehicle_plans(kind: AutopilotKind, scenario: Scenario, speedup: float, isolated: bool) -> list[VehiclePlan]:
     """One plan per drone: home at its base in the scenario's frame, system id = drone id."""
     plans = []
     for k, d in enumerate(scenario.drones):
         lat, lon, alt = scenario.origin.to_geodetic(d.base_enu_m)
         params = {**battery_params(kind, scenario, d), **airframe_params(kind, d)}
+        if kind is AutopilotKind.ARDUCOPTER:
+            params |= ARDUCOPTER_CONTROL_PARAMS
         if kind is AutopilotKind.PX4:
             params |= {"MAV_SYS_ID": d.drone_id, "SIH_LOC_LAT0": lat, "SIH_LOC_LON0": lon, "SIH_LOC_H0": alt,
                        **PX4_REARM_PARAMS}

@@ -53,6 +53,9 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
     p.add_argument("--controller", choices=[c.value for c in ControllerKind], default=None,
                    help="control law (default: the scenario's)")
     p.add_argument("--no-bypass", action="store_true", help="CLBF without bending the reference around conflicts")
+    p.add_argument("--response-lag-s", type=float, default=None, metavar="S",
+                   help="the vehicle's acceleration response lag, which the controller predicts over (default: "
+                        "the autopilot flavour's measured one, 0.1 s)")
     p.add_argument("--own-control", choices=[c.value for c in OwnControl], default=None,
                    help="circle missions, a measurement: the autopilot's own position controller flies "
                         "(hold: the start point; track: the circle as position + velocity + acceleration)")
@@ -288,7 +291,7 @@ async def _main_roster(args: argparse.Namespace, shutdown: Shutdown) -> int:
         args.out.mkdir(parents=True, exist_ok=True)
     log = EventLog(args.drone_id, args.out / "events.jsonl" if args.out else None)
     controller = ControllerKind(args.controller) if args.controller else ControllerKind.CLBF
-    options = RunOptions(controller, args.out, bypass=not args.no_bypass)
+    options = RunOptions(controller, args.out, bypass=not args.no_bypass, response_lag_s=args.response_lag_s)
     signing = signing_from_key_file(args.signing_key) if args.signing_key else None
     config = LinkConfig(vehicle_sysid=args.drone_id, flavor=Flavor(args.flavor) if args.flavor else None,
                         signing=signing)
@@ -351,7 +354,8 @@ async def _main(args: argparse.Namespace, shutdown: Shutdown) -> int:
     log = EventLog(args.drone_id, args.out / "events.jsonl" if args.out else None)
     controller = ControllerKind(args.controller) if args.controller else scenario.mission.controller
     options = RunOptions(controller, args.out, bypass=not args.no_bypass,
-                         own_control=OwnControl(args.own_control) if args.own_control else None)
+                         own_control=OwnControl(args.own_control) if args.own_control else None,
+                         response_lag_s=args.response_lag_s)
     signing = signing_from_key_file(args.signing_key) if args.signing_key else None
     config = LinkConfig(vehicle_sysid=args.drone_id, flavor=Flavor(args.flavor) if args.flavor else None,
                         signing=signing)

@@ -30,7 +30,7 @@ from dataclasses import dataclass
 
 from onboard.control.geometry import Vec3
 
-__all__ = ["ConsistentVelocity", "VelocityFilterParams"]
+__all__ = ["ConsistentVelocity", "VelocityFilterParams", "predict"]
 
 
 @dataclass(frozen=True, slots=True)
@@ -97,3 +97,21 @@ class ConsistentVelocity:
 
 def _sub(a: Vec3, b: Vec3) -> Vec3:
     return (a[0] - b[0], a[1] - b[1], a[2] - b[2])
+
+
+def predict(pos_enu_m: Vec3, vel_enu_m_s: Vec3, acc_enu_m_s2: Vec3, horizon_s: float) -> tuple[Vec3, Vec3]:
+    """Position and velocity ``horizon_s`` ahead under a constant acceleration (ENU).
+
+    Why: an acceleration setpoint takes effect only after the autopilot's response lag (its attitude loop
+    and input shaping: about 0.1 s on ArduCopter, 40 ms on skybid's vehicles, measured; docs/results.md).
+    The controller acts on where the vehicle will be when its command takes effect, with the acceleration
+    already commanded until then, so the lag does not make the loop overshoot: on ArduCopter, S2's return
+    to the circle after the sphere took 5.1 s without the prediction and 2.0 s with it.
+    """
+    h = horizon_s
+    p = (pos_enu_m[0] + h * (vel_enu_m_s[0] + 0.5 * h * acc_enu_m_s2[0]),
+         pos_enu_m[1] + h * (vel_enu_m_s[1] + 0.5 * h * acc_enu_m_s2[1]),
+         pos_enu_m[2] + h * (vel_enu_m_s[2] + 0.5 * h * acc_enu_m_s2[2]))
+    v = (vel_enu_m_s[0] + h * acc_enu_m_s2[0], vel_enu_m_s[1] + h * acc_enu_m_s2[1],
+         vel_enu_m_s[2] + h * acc_enu_m_s2[2])
+    return p, v

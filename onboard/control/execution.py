@@ -1,6 +1,8 @@
-"""What the autopilot actually executes: a disturbance observer between the certified and the sent acceleration.
+"""Where the controller meets the autopilot: the state it controls and the acceleration it sends.
 
-Pure control core (no I/O, no clock): times and velocities come in as arguments.
+Pure control core (no I/O, no clock): times and velocities come in as arguments. :class:`Execution` is one
+sortie's stage: the velocity made consistent with the position (``onboard.control.estimate``), the state
+predicted over the autopilot's response lag, and the disturbance observer below.
 
 Why
 ---
@@ -29,11 +31,12 @@ little (S1 RMS 1.7 → 4.5 mm).
 from __future__ import annotations
 
 import math
-from dataclasses import dataclass
+from dataclasses import dataclass, field
 
+from onboard.control.estimate import ConsistentVelocity, VelocityFilterParams, predict
 from onboard.control.geometry import Vec3
 
-__all__ = ["ExecutionObserver", "ObserverParams"]
+__all__ = ["Execution", "ExecutionObserver", "ExecutionParams", "ObserverParams"]
 
 
 @dataclass(frozen=True, slots=True)
@@ -56,7 +59,7 @@ class ObserverParams:
     """
 
     time_constant_s: float = 0.5
-    lag_s: float = 0.1
+    lag_s: float = 0.05
     max_m_s2: float = 1.0
     max_gap_s: float = 0.5
     enabled: bool = True
@@ -124,3 +127,60 @@ class ExecutionObserver:
         sent = (ax - self._d[0], ay - self._d[1])
         self._sent = sent
         return (sent[0], sent[1], az)
+
+
+@dataclass(frozen=True, slots=True)
+class ExecutionParams:
+    """How the controller meets an autopilot (:class:`Execution`).
+
+    Parameters
+    ----------
+    response_lag_s
+        The autopilot's acceleration response lag, s: the controller acts on the state predicted this far
+        ahead (``onboard.control.estimate.predict``). 0 acts on the sample as it is.
+    observer
+        The disturbance observer (disabled for an autopilot that closes its own loop on the setpoint).
+    velocity
+        The velocity consistency filter.
+    """
+
+    response_lag_s: float = 0.0
+    observer: ObserverParams = field(default_factory=lambda: ObserverParams(enabled=False))
+    velocity: VelocityFilterParams = field(default_factory=VelocityFilterParams)
+
+    def __post_init__(self) -> None:
+        if not 0.0 <= self.response_lag_s <= 0.5:
+            raise ValueError(f"response_lag_s must be in [0, 0.5] s, got {self.response_lag_s}")
+
+
+class Execution:
+    """Between the samples and the controller, and the controller and the setpoint (one per sortie).
+
+    Per sample, in time order: :meth:`state` gives the state to log (the sample with a consistent velocity)
+    and the state and time to control at (predicted by the response lag, with the acceleration already
+    commanded); :meth:`command` turns the certified acceleration into the one to send.
+    """
+
+    def __init__(self, params: ExecutionParams | None = None) -> None:
+        self.params = params if params is not None else ExecutionParams()
+        self._velocity = ConsistentVelocity(self.params.velocity)
+        self._observer = ExecutionObserver(self.params.observer)
+        self._acc: Vec3 | None = None  # the last certified acceleration (what the vehicle is executing)
+
+    @property
+    def observer(self) -> ExecutionObserver:
+        return self._observer
+
+    def state(self, t_s: float, pos_enu_m: Vec3, vel_enu_m_s: Vec3) -> tuple[Vec3, Vec3, Vec3, Vec3, float]:
+        """(measured position, velocity; control position, velocity; control time) for one sample."""
+        vel = self._velocity.velocity(t_s, pos_enu_m, vel_enu_m_s)
+        lag = self.params.response_lag_s
+        if self._acc is None or lag == 0.0:
+            return pos_enu_m, vel, pos_enu_m, vel, t_s
+        p, v = predict(pos_enu_m, vel, self._acc, lag)
+        return pos_enu_m, vel, p, v, t_s + lag
+
+    def command(self, t_s: float, measured_vel_enu_m_s: Vec3, acc_cert_enu_m_s2: Vec3) -> Vec3:
+        """The acceleration to send for the certified one (``t_s`` and velocity of the sample)."""
+        self._acc = acc_cert_enu_m_s2
+        return self._observer.command(t_s, measured_vel_enu_m_s, acc_cert_enu_m_s2)

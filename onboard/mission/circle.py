@@ -17,8 +17,7 @@ from pathlib import Path
 
 from onboard.control.baselines import make_controller
 from onboard.control.clbf import Controller
-from onboard.control.estimate import ConsistentVelocity
-from onboard.control.execution import ExecutionObserver, ObserverParams
+from onboard.control.execution import Execution, ExecutionParams, ObserverParams
 from onboard.control.gains import ClbfGains, VehicleState
 from onboard.control.geometry import Sphere
 from onboard.control.reference import CircleReference, HoldReference, Mission, RouteParams, WaypointRoute
@@ -49,6 +48,8 @@ class RunOptions:
     bypass: bool = True  # the CLBF's reference bending around predicted conflicts
     #: Circle missions only, a measurement: let the autopilot's own position controller fly instead of ours.
     own_control: OwnControl | None = None
+    #: The vehicle's acceleration response lag, s (None: the flavour's, RESPONSE_LAG_S).
+    response_lag_s: float | None = None
 
 
 def gains_for(scenario: Scenario, drone: DroneSpec, options: RunOptions) -> ClbfGains:
@@ -74,26 +75,31 @@ def circle_mission(circle: CircleSpec, kind: ControllerKind, obstacles: list[Sph
     return WaypointRoute(pts, RouteParams(cruise_m_s=2 * math.pi * circle.radius_m / abs(circle.period_s)))
 
 
-def execution_observer(flavor: Flavor | None) -> ExecutionObserver:
-    """What stands between the certified acceleration and the autopilot (onboard.control.execution).
-
-    PX4 executes an acceleration-only OFFBOARD setpoint open-loop (its position controller adds no feedback
-    for a NaN position and velocity), so what it does not execute (SIH's drag, the hover-thrust model) is
-    observed and cancelled: S1 RMS 28 → 19 cm on PX4 SIH. ArduPilot integrates an acceleration-only GUIDED
-    setpoint into position and velocity targets of its own and stabilises on them, which already cancels
-    its airframe's share; an observer there fights that loop (measured: the circle diverged to 3.6 m RMS,
-    the S2 run hit the sphere), so it is off. docs/results.md has the runs."""
-    return ExecutionObserver(ObserverParams(enabled=flavor is Flavor.PX4))
+#: The autopilots' acceleration response lag (attitude loop and input shaping), measured from the executed
+#: against the commanded acceleration over S1 (docs/results.md): ArduCopter 70–140 ms, PX4 SIH 40–180 ms.
+#: skybid's own vehicles respond in 40 ms; the launcher says so (``--response-lag-s``).
+RESPONSE_LAG_S = {Flavor.ARDUPILOT: 0.1, Flavor.PX4: 0.1}
 
 
-def state_of(sample: Sample, velocity: ConsistentVelocity | None = None) -> VehicleState:
-    """The controller's state from a sample; with ``velocity``, the velocity made consistent with the
-    position (onboard.control.estimate: the real autopilots' are not)."""
+def execution_params(flavor: Flavor | None, response_lag_s: float | None = None) -> ExecutionParams:
+    """How the controller meets this autopilot (onboard.control.execution).
+
+    The response lag is predicted over (``response_lag_s``, else the flavour's measured one). PX4 executes
+    an acceleration-only OFFBOARD setpoint open-loop (its position controller adds no feedback for a NaN
+    position and velocity), so what it does not execute (SIH's drag, the hover-thrust model) is observed and
+    cancelled: S1 RMS 28 → 19 cm on PX4 SIH. ArduPilot integrates an acceleration-only GUIDED setpoint
+    into position and velocity targets of its own and stabilises on them, which already cancels its
+    airframe's share; an observer there fights that loop (measured: the circle diverged to 3.6 m RMS, the S2
+    run hit the sphere), so it is off."""
+    lag = response_lag_s if response_lag_s is not None else RESPONSE_LAG_S.get(flavor, 0.0) if flavor else 0.0
+    return ExecutionParams(response_lag_s=lag, observer=ObserverParams(enabled=flavor is Flavor.PX4))
+
+
+def controlled_state(execution: Execution, t_s: float, sample: Sample) -> tuple[VehicleState, VehicleState, float]:
+    """(the state to log, the state to control, the time to control at) for one sample."""
     yaw = sample.yaw_rad if math.isfinite(sample.yaw_rad) else 0.0
-    vel = sample.vel_enu_m_s
-    if velocity is not None:
-        vel = velocity.velocity(sample.time_boot_ms / 1000.0, sample.pos_enu_m, vel)
-    return VehicleState(sample.pos_enu_m, vel, yaw)
+    pos, vel, p_ctl, v_ctl, t_ctl = execution.state(t_s, sample.pos_enu_m, sample.vel_enu_m_s)
+    return VehicleState(pos, vel, yaw), VehicleState(p_ctl, v_ctl, yaw), t_ctl
 
 
 async def settle_at(link: VehicleLink, point: tuple[float, float, float], log: EventLog) -> Sample:
@@ -139,17 +145,16 @@ async def run_circle(link: VehicleLink, scenario: Scenario, drone: DroneSpec, op
     log("mission_start", t0, controller=options.controller.value)
     certs = CertificateLog(options.out_dir / "certificates.csv", len(obstacles)) if options.out_dir else None
     steps = 0
-    observer = execution_observer(link.flavor)
-    velocity = ConsistentVelocity()
+    execution = Execution(execution_params(link.flavor, options.response_lag_s))
     try:
         async with contextlib.aclosing(link.samples()) as samples:
             async for sample in samples:
                 t = sample.time_boot_ms / 1000.0 - t0
-                state = state_of(sample, velocity)
+                measured, state, t_control = controlled_state(execution, t, sample)
                 if steps == 0:
                     controller.set_mission(0.0, state, circle_mission(circle, options.controller, obstacles, gains),
                                            obstacles)
-                out = controller.step(t, state, obstacles)
+                out = controller.step(t_control, state, obstacles)
                 logged = reference.at(t)
                 if options.own_control is OwnControl.HOLD:
                     logged = HoldReference(circle.start_enu_m).at(t)
@@ -158,10 +163,10 @@ async def run_circle(link: VehicleLink, scenario: Scenario, drone: DroneSpec, op
                     link.send_trajectory(sample, logged.pos_enu_m, logged.vel_enu_m_s, logged.acc_enu_m_s2,
                                          logged.yaw_rad)
                 else:
-                    link.send_acceleration(sample, observer.command(t, state.vel_enu_m_s, out.acc_enu_m_s2),
+                    link.send_acceleration(sample, execution.command(t, measured.vel_enu_m_s, out.acc_enu_m_s2),
                                            out.yaw_rad)
                 if certs is not None:
-                    certs.write(t, sample.time_boot_ms, state, logged, out)
+                    certs.write(t, sample.time_boot_ms, measured, logged, out)
                 steps += 1
                 if t >= circle.duration_s:
                     break

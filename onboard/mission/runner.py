@@ -24,13 +24,13 @@ from typing import Any, overload
 
 from onboard.control.baselines import make_controller
 from onboard.control.clbf import Controller
-from onboard.control.estimate import ConsistentVelocity
+from onboard.control.execution import Execution
 from onboard.control.gains import Neighbour
 from onboard.control.geometry import Sphere
 from onboard.control.reference import RouteParams, WaypointRoute
 from onboard.gossip.zenoh_bus import PoseSeen, ZenohBus, open_bus
 from onboard.mission.certlog import CertificateLog
-from onboard.mission.circle import RunOptions, execution_observer, gains_for, state_of
+from onboard.mission.circle import RunOptions, controlled_state, execution_params, gains_for
 from onboard.mission.events import EventLog
 from onboard.mission.options import FleetOptions, FleetUnreachableError, inside_fence, route_fence
 from onboard.mission.phases import Phase, ReturnReason, WaypointMission
@@ -393,15 +393,15 @@ class MissionRunner:
     async def _fly_route(self) -> None:
         """The barrier filter flies the vehicle (OFFBOARD/GUIDED) until the route ends above the base."""
         link, log = self.link, self.log
-        velocity = ConsistentVelocity()  # per sortie: the last flight's estimator bias is not this one's
-        observer = execution_observer(link.flavor)
+        # Per sortie: the last flight's estimator bias and disturbance are not this one's.
+        execution = Execution(execution_params(link.flavor, self.options.response_lag_s))
         async with contextlib.aclosing(link.samples()) as samples:
             async for raw in samples:
                 sample = self.in_fleet_frame(raw)  # accelerations are the same in both frames
                 t = sample.time_boot_ms / 1000.0
                 await self.hold_for_decisions()
                 self.take_agreement()
-                state = state_of(sample, velocity)
+                measured, state, t_control = controlled_state(execution, t, sample)
                 step = self.logic.step(t, sample.pos_enu_m, _charge_ah(link, self.drone), self.fleet_visited(),
                                        landed=False, all_waypoint_ids=self.all_ids, vel_enu_m_s=sample.vel_enu_m_s)
                 for w in step.visited:
@@ -422,13 +422,14 @@ class MissionRunner:
                 self.report(t, sample.pos_enu_m, sample.vel_enu_m_s)
                 if step.route_enu_m and step.route_enu_m != self.route_flown:
                     self.route_flown = step.route_enu_m
-                    self.controller.set_mission(t, state, WaypointRoute(step.route_enu_m, self.route_params),
+                    self.controller.set_mission(t_control, state, WaypointRoute(step.route_enu_m, self.route_params),
                                                 self.obstacles)
-                out = self.controller.step(t, state, self.obstacles, self.neighbours())
-                link.send_acceleration(sample, observer.command(t, state.vel_enu_m_s, out.acc_enu_m_s2), out.yaw_rad)
+                out = self.controller.step(t_control, state, self.obstacles, self.neighbours())
+                link.send_acceleration(sample, execution.command(t, measured.vel_enu_m_s, out.acc_enu_m_s2),
+                                       out.yaw_rad)
                 if self.certs is not None:
                     ref = out.reference
-                    self.certs.write(t, sample.time_boot_ms, state, ref, out)
+                    self.certs.write(t, sample.time_boot_ms, measured, ref, out)
                 if step.land:
                     break
 

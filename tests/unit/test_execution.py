@@ -1,4 +1,5 @@
-"""The execution observer makes an open-loop autopilot execute the certified acceleration (onboard.control.execution)."""
+"""Where the controller meets the autopilot (onboard.control.execution): the observer makes an open-loop autopilot
+execute the certified acceleration; the stage predicts over the response lag."""
 
 from __future__ import annotations
 
@@ -6,8 +7,8 @@ import math
 
 import pytest
 
-from onboard.control.execution import ExecutionObserver, ObserverParams
-from onboard.mission.circle import execution_observer
+from onboard.control.execution import Execution, ExecutionObserver, ExecutionParams, ObserverParams
+from onboard.mission.circle import execution_params
 from skybid.flavors import Flavor
 
 W_RAD_S = 2.0 * math.pi / 20.0
@@ -74,9 +75,24 @@ def test_vertical_and_disabled_pass_through() -> None:
 
 
 def test_only_an_open_loop_autopilot_gets_the_observer() -> None:
-    assert execution_observer(Flavor.PX4).params.enabled
-    assert not execution_observer(Flavor.ARDUPILOT).params.enabled  # its own loop already stabilises
-    assert not execution_observer(None).params.enabled
+    assert execution_params(Flavor.PX4).observer.enabled
+    assert not execution_params(Flavor.ARDUPILOT).observer.enabled  # its own loop already stabilises
+    assert not execution_params(None).observer.enabled
+    assert execution_params(Flavor.ARDUPILOT).response_lag_s == 0.1
+    assert execution_params(Flavor.ARDUPILOT, 0.04).response_lag_s == 0.04  # skybid's vehicles, as launched
+    assert execution_params(None).response_lag_s == 0.0
+
+
+def test_the_stage_controls_the_state_predicted_over_the_response_lag() -> None:
+    stage = Execution(ExecutionParams(response_lag_s=0.1))
+    pos, vel, p, v, t = stage.state(1.0, (0.0, 0.0, 10.0), (1.0, 0.0, 0.0))
+    assert (p, v, t) == (pos, vel, 1.0)  # nothing commanded yet: the sample as it is
+    assert stage.command(1.0, vel, (2.0, 0.0, 0.0)) == (2.0, 0.0, 0.0)  # no observer: sent as certified
+    pos, vel, p, v, t = stage.state(1.01, (0.01, 0.0, 10.0), (1.02, 0.0, 0.0))
+    assert pos == (0.01, 0.0, 10.0) and t == pytest.approx(1.11)
+    assert p[0] == pytest.approx(0.01 + 0.1 * vel[0] + 0.5 * 2.0 * 0.01) and v[0] == pytest.approx(vel[0] + 0.2)
+    with pytest.raises(ValueError):
+        ExecutionParams(response_lag_s=-0.1)
 
 
 @pytest.mark.parametrize("bad", [{"time_constant_s": 0.0}, {"lag_s": -0.1}, {"max_gap_s": 0.0}])
