@@ -39,6 +39,7 @@ __all__ = [
     "P_ROTOR_MAX",
     "P_THRUST_COEFF",
     "P_TILT_MAX",
+    "P_VELOCITY_DRAG",
     "QuadParams",
     "pack_params",
 ]
@@ -65,7 +66,8 @@ P_TILT_MAX = 14  # theta_max [rad]
 P_ATT_K1 = 15  # K1 [1/s]
 P_ATT_K2 = 16  # K2 [1/s]
 P_ATT_OMEGA_F = 17  # command-filter natural frequency omega_f [rad/s]
-PARAMS_SIZE = 18
+P_VELOCITY_DRAG = 18  # k in F = -k v, first-order (linear) body drag [N s/m]
+PARAMS_SIZE = 19
 
 FloatArray = npt.NDArray[np.float64]
 
@@ -98,6 +100,8 @@ class QuadParams:
         Constant extra battery current [A].
     linear_drag_n_s2_m2 : float
         Optional quadratic body drag c_d, F = -c_d |v| v [N s^2/m^2] (0, as in the paper).
+    velocity_drag_n_s_m : float
+        Optional first-order (linear) body drag k, F = -k v [N s/m] (0, as in the paper; PX4 SIH's ``SIH_KDV``).
     radius_m : float
         Physical radius used for collisions [m].
     tilt_max_rad : float
@@ -119,6 +123,7 @@ class QuadParams:
     current_exp: float = 1.385
     avionics_current_a: float = 0.0
     linear_drag_n_s2_m2: float = 0.0
+    velocity_drag_n_s_m: float = 0.0
     radius_m: float = 0.36
     tilt_max_rad: float = math.radians(35.0)
     att_k1: float = 10.0
@@ -147,6 +152,7 @@ class QuadParams:
             "current_exp": self.current_exp,
             "avionics_current_a": self.avionics_current_a,
             "linear_drag_n_s2_m2": self.linear_drag_n_s2_m2,
+            "velocity_drag_n_s_m": self.velocity_drag_n_s_m,
             "radius_m": self.radius_m,
         }
         for name, value in non_negative.items():
@@ -167,6 +173,30 @@ class QuadParams:
     def paper_battery(cls) -> QuadParams:
         """The paper's battery scenario, total mass 1.0 kg (paper §2.4, control.md §6.4)."""
         return cls(mass_kg=1.0)
+
+    @classmethod
+    def px4_sih(cls) -> QuadParams:
+        """PX4 SIH's default quadrotor X (``sihsim_quadx``): ``SIH_MASS`` 1 kg, ``SIH_T_MAX`` 5 N and
+        ``SIH_Q_MAX`` 0.1 N m per rotor, roll/pitch arm ``SIH_L_ROLL`` 0.2 m, inertia ``SIH_IXX/IYY/IZZ``
+        0.025/0.025/0.03 kg m^2, rotor time constant ``SIH_T_TAU`` 0.05 s, linear drag ``SIH_KDV`` 1 N per m/s,
+        and PX4's tilt limit ``MPC_TILTMAX_AIR`` 45 deg (the dynamics calibration flies skybid's px4 flavour on it)."""
+        omega_max2 = cls().rotor_speed_max_rad_s**2
+        return cls(mass_kg=1.0, arm_length_m=0.2 * math.sqrt(2.0), thrust_coeff_n_s2=5.0 / omega_max2,
+                   drag_coeff_nm_s2=0.1 / omega_max2, inertia_kg_m2=(0.025, 0.025, 0.03), motor_tau_s=0.05,
+                   velocity_drag_n_s_m=1.0, tilt_max_rad=math.radians(45.0))
+
+    @classmethod
+    def arducopter_sitl(cls) -> QuadParams:
+        """ArduPilot SITL's built-in multicopter frame (``--model +``, SIM_Frame's default model): 3 kg,
+        hovering at 0.39 of full thrust (``hoverThrOut``), 0.35 m across, inertia from its mass ring
+        (0.023/0.023/0.046 kg m^2); its momentum drag (coefficient 0.2, about 0.72 N per m/s at hover thrust)
+        as linear drag and its body drag (fitted to 15.08 m/s at 45 deg, about 0.10 N s^2/m^2) as quadratic
+        drag; ArduCopter's ``ANGLE_MAX`` 30 deg as the tilt limit."""
+        omega_max2 = cls().rotor_speed_max_rad_s**2
+        thrust_max_n = 3.0 * GRAVITY_M_S2 / 0.39
+        return cls(mass_kg=3.0, arm_length_m=0.175, thrust_coeff_n_s2=thrust_max_n / 4.0 / omega_max2,
+                   drag_coeff_nm_s2=0.02 * thrust_max_n / 4.0 / omega_max2, inertia_kg_m2=(0.023, 0.023, 0.046),
+                   linear_drag_n_s2_m2=0.10, velocity_drag_n_s_m=0.72, tilt_max_rad=math.radians(30.0))
 
     # ---------------------------------------------------------- derived values
     @property
@@ -241,6 +271,7 @@ class QuadParams:
         row[P_ATT_K1] = self.att_k1
         row[P_ATT_K2] = self.att_k2
         row[P_ATT_OMEGA_F] = self.att_filter_omega_rad_s
+        row[P_VELOCITY_DRAG] = self.velocity_drag_n_s_m
         return row
 
 

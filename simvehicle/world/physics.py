@@ -3,7 +3,7 @@
 No I/O, no clock, no asyncio. The hot path is one numba kernel, `advance`, that steps N vehicles in place:
 
 * plant (control.md §1.1): p, v, unit quaternion (scalar first, body FLU -> world ENU), body rates and
-  first-order rotor speeds; full rigid body ``J w' = tau - w x J w``; optional quadratic drag;
+  first-order rotor speeds; full rigid body ``J w' = tau - w x J w``; optional quadratic and linear drag;
 * integrator (§1.4): classic RK4 at ``dt_s`` with the rotor-speed command held over each step, quaternion
   renormalised after each step;
 * inner loop (§4), evaluated once per step: exact critically damped command filter, backstepping with exact
@@ -64,6 +64,7 @@ from simvehicle.world.params import (
     P_ROTOR_MAX,
     P_THRUST_COEFF,
     P_TILT_MAX,
+    P_VELOCITY_DRAG,
     PARAMS_SIZE,
 )
 
@@ -337,6 +338,7 @@ def _rhs_into(s: FloatArray, omega_cmd: FloatArray, p: FloatArray, ds: FloatArra
     iz = p[P_IZ]
     inv_tau = 1.0 / p[P_MOTOR_TAU]
     cd = p[P_LINEAR_DRAG]
+    kv = p[P_VELOCITY_DRAG] / m
 
     vx = s[3]
     vy = s[4]
@@ -368,8 +370,8 @@ def _rhs_into(s: FloatArray, omega_cmd: FloatArray, p: FloatArray, ds: FloatArra
     ds[1] = vy
     ds[2] = vz
     a_t = thrust / m
-    if cd > 0.0:
-        k = -cd / m * math.sqrt(vx * vx + vy * vy + vz * vz)
+    if cd > 0.0 or kv > 0.0:
+        k = -cd / m * math.sqrt(vx * vx + vy * vy + vz * vz) - kv
         ds[3] = a_t * r13 + k * vx
         ds[4] = a_t * r23 + k * vy
         ds[5] = a_t * r33 - _G + k * vz
