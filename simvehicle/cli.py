@@ -112,6 +112,10 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
     p.add_argument("--spacing", type=float, default=3.0, metavar="M", help="vehicle spacing along x (default 3 m)")
     p.add_argument("--param", type=_param, action="append", default=[], metavar="NAME=VALUE",
                    help="set an autopilot parameter on every vehicle (repeatable)")
+    p.add_argument("--airframe", choices=sorted(AIRFRAMES), default=None,
+                   help="the vehicles' airframe: paper (default, or the scenario's), px4-sih (PX4 SIH's quadx: 1 kg, "
+                        "4 x 5 N, linear drag 1 N/(m/s)) or arducopter-sitl (ArduPilot SITL's built-in frame: 3 kg, "
+                        "its drag); see docs/fidelity.md")
     p.add_argument("--battery-ah", type=float, default=2.0, metavar="AH", help="battery capacity (default 2.0)")
     p.add_argument("--prearm-delay", type=float, default=None, metavar="S",
                    help="seconds after boot before the vehicle is armable (default: px4 2, ardupilot 8)")
@@ -135,7 +139,20 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
     p.add_argument("--log-level", default="INFO", choices=["DEBUG", "INFO", "WARNING", "ERROR"])
 
 
+#: ``--airframe``: the quadrotor model a run's vehicles fly (the calibration runs compare like with like).
+AIRFRAMES = {"paper": QuadParams.paper, "px4-sih": QuadParams.px4_sih, "arducopter-sitl": QuadParams.arducopter_sitl}
+
+
 def build_world(args: argparse.Namespace) -> WorldConfig:
+    world = _build_world(args)
+    airframe = getattr(args, "airframe", None)
+    if airframe is None:
+        return world
+    quad = AIRFRAMES[airframe]()
+    return dataclasses.replace(world, vehicles=tuple(dataclasses.replace(v, quad=quad) for v in world.vehicles))
+
+
+def _build_world(args: argparse.Namespace) -> WorldConfig:
     flavors = args.flavor or [Flavor.PX4]
     if args.scenario is not None:
         world = load_world(args.scenario)

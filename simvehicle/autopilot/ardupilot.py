@@ -17,10 +17,22 @@ import math
 from typing import ClassVar
 
 from simvehicle.autopilot.core import Autopilot
-from simvehicle.autopilot.guidance import SpeedLimits, Target
+from simvehicle.autopilot.guidance import GuidanceGains, SpeedLimits, Target
 from simvehicle.autopilot.interface import MavResult, SensedState, Setpoint, Severity, Vec3
 from skybid import flavors
 from skybid.flavors import Flavor, FlightMode
+
+_G = 9.81
+
+
+def _sqrt_controller(error: float, p: float, accel: float) -> float:
+    """ArduPilot's sqrt_controller: linear (p * error) near zero, sqrt(2 a |e|) shaped beyond a / p^2."""
+    if p <= 0.0 or accel <= 0.0:
+        return p * error
+    linear = accel / (p * p)
+    if abs(error) <= linear:
+        return p * error
+    return math.copysign(math.sqrt(2.0 * accel * (abs(error) - linear / 2.0)), error)
 
 
 class ArduPilotAutopilot(Autopilot):
@@ -162,8 +174,28 @@ class ArduPilotAutopilot(Autopilot):
     def _offboard_limits(self) -> SpeedLimits:
         return self._limits()
 
-    def _land_speed(self) -> float:
-        return self.params.get("LAND_SPEED") / 100.0
+    def _gains(self) -> GuidanceGains:
+        # AC_PosControl: P position (PSC_POSXY_P / PSC_POSZ_P), PID velocity (PSC_VELXY_*, PSC_VELZ_P);
+        # the horizontal acceleration is bounded by the lean angle ANGLE_MAX (cdeg).
+        p = self.params
+        lean = math.radians(min(max(p.get("ANGLE_MAX") / 100.0, 10.0), 80.0))
+        return GuidanceGains(
+            kp_pos_xy_1_s=p.get("PSC_POSXY_P"), kp_pos_z_1_s=p.get("PSC_POSZ_P"),
+            kp_vel_xy_1_s=p.get("PSC_VELXY_P"), kp_vel_z_1_s=p.get("PSC_VELZ_P"),
+            ki_vel_xy_1_s2=p.get("PSC_VELXY_I"), kd_vel_xy=p.get("PSC_VELXY_D"),
+            acc_max_xy_m_s2=_G * math.tan(lean), acc_max_z_m_s2=4.0, int_max_xy_m_s2=_G * math.tan(lean))
+
+    def _land_speed(self, height_m: float) -> float:
+        # Mode::land_run_vertical_control: a sqrt controller towards LAND_ALT_LOW, bounded between LAND_SPEED
+        # and LAND_SPEED_HIGH (0: WPNAV_SPEED_DN), so the whole descent below LAND_ALT_LOW is at LAND_SPEED.
+        p = self.params
+        slow = abs(p.get("LAND_SPEED")) / 100.0
+        high = p.get("LAND_SPEED_HIGH") / 100.0
+        fast = max(slow, high if high > 0 else p.get("WPNAV_SPEED_DN") / 100.0)
+        err_m = height_m - max(p.get("LAND_ALT_LOW"), 100.0) / 100.0
+        if err_m <= 0.0:
+            return slow
+        return min(fast, max(slow, _sqrt_controller(err_m, p.get("PSC_POSZ_P"), p.get("WPNAV_ACCEL_Z") / 100.0)))
 
     def _manual_target(self) -> Target:
         # ArduPilot ALT_HOLD/LOITER without RC: throttle at zero -> the vehicle descends.

@@ -33,7 +33,7 @@ from collections import deque
 from dataclasses import dataclass
 
 from simvehicle.autopilot.flavor import FlavorRules
-from simvehicle.autopilot.guidance import SpeedLimits, Target, horizontal_distance, track
+from simvehicle.autopilot.guidance import SpeedLimits, Target, TrackerState, horizontal_distance, track
 from simvehicle.autopilot.interface import (
     AttitudeTarget,
     CurrentItemChanged,
@@ -123,6 +123,8 @@ class Autopilot(FlavorRules):
         self._prearm_reported = False
         self._ap_brake_stopped = False
         self._yaw_rate_at_s: float | None = None  # when the yaw-rate setpoint was last integrated
+        self._tracker = TrackerState()  # the velocity loop's integral and filtered derivative
+        self._guided_at_s: float | None = None  # the last tick the position controller ran
 
     # -- status -------------------------------------------------------------------------------------
     def prearm_ok(self, now: float) -> bool:
@@ -323,10 +325,16 @@ class Autopilot(FlavorRules):
         self._update_landed(now, s)
         self._failsafes(now, s)
         if not self.armed:
+            self._reset_tracker()
             return InnerCommand(motors_on=False, yaw_rad=s.yaw_rad)
         if self.landed_state is LandedState.ON_GROUND and not self._wants_climb(now, s):
+            self._reset_tracker()  # no integral wind-up on the ground (both autopilots reset it there)
             return InnerCommand(motors_on=True, idle=True, yaw_rad=s.yaw_rad)
         return self._guide(now, s)
+
+    def _reset_tracker(self) -> None:
+        self._tracker.reset()
+        self._guided_at_s = None
 
     def _update_landed(self, now: float, s: SensedState) -> None:
         if s.on_ground:
@@ -407,7 +415,9 @@ class Autopilot(FlavorRules):
             manual = mode in (FlightMode.ALTCTL, FlightMode.STABILIZED, FlightMode.MANUAL)
             target = self._manual_target() if manual else Target(pos_enu_m=self._hold_point)
         self.target = target
-        acc = track(s.pos_enu_m, s.vel_enu_m_s, target, limits)
+        dt_s = 0.0 if self._guided_at_s is None else min(max(now - self._guided_at_s, 0.0), 0.1)
+        self._guided_at_s = now
+        acc = track(s.pos_enu_m, s.vel_enu_m_s, target, limits, self._gains(), self._tracker, dt_s)
         return InnerCommand(acc_enu_m_s2=acc, yaw_rad=yaw, motors_on=True)
 
     def _attitude_fresh(self, now: float) -> bool:
@@ -440,7 +450,8 @@ class Autopilot(FlavorRules):
 
     def _land_target(self, s: SensedState) -> Target:
         p = self._hold_point
-        return Target(pos_enu_m=(p[0], p[1], s.pos_enu_m[2]), vel_enu_m_s=(0.0, 0.0, -self._land_speed()))
+        speed = self._land_speed(s.pos_enu_m[2] - self.home_enu_m[2])  # the ground is at home's height
+        return Target(pos_enu_m=(p[0], p[1], s.pos_enu_m[2]), vel_enu_m_s=(0.0, 0.0, -speed))
 
     def _rtl_target(self, now: float, s: SensedState) -> Target:
         home = self.home_enu_m
@@ -520,7 +531,7 @@ class Autopilot(FlavorRules):
                 return Target(pos_enu_m=self._hold_point)
             if not self.in_air:
                 self._reach(m.current, now)
-                return Target(vel_enu_m_s=(0.0, 0.0, -self._land_speed()))
+                return Target(vel_enu_m_s=(0.0, 0.0, -self._land_speed(0.0)))
             return self._land_target(s)
         # NAV_WAYPOINT: fly to it, wait param1 seconds inside the acceptance radius.
         dest = self._item_position(item, s)

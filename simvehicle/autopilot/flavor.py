@@ -14,7 +14,7 @@ from __future__ import annotations
 from abc import ABC, abstractmethod
 from typing import ClassVar
 
-from simvehicle.autopilot.guidance import SpeedLimits, Target
+from simvehicle.autopilot.guidance import GuidanceGains, SpeedLimits, Target
 from simvehicle.autopilot.interface import MavResult, SensedState, Setpoint, Vec3
 from skybid.flavors import Flavor, FlightMode
 
@@ -124,8 +124,12 @@ class FlavorRules(ABC):
         """Speed limits while following external setpoints."""
 
     @abstractmethod
-    def _land_speed(self) -> float:
-        """Descent speed of LAND [m/s]."""
+    def _gains(self) -> GuidanceGains:
+        """The position controller's gains and acceleration limits, from the served parameters (MPC_* / PSC_*)."""
+
+    @abstractmethod
+    def _land_speed(self, height_m: float) -> float:
+        """Descent speed of LAND at ``height_m`` above the ground [m/s]."""
 
     @abstractmethod
     def _manual_target(self) -> Target:

@@ -16,10 +16,12 @@ import math
 from typing import ClassVar
 
 from simvehicle.autopilot.core import Autopilot
-from simvehicle.autopilot.guidance import SpeedLimits, Target
+from simvehicle.autopilot.guidance import GuidanceGains, SpeedLimits, Target
 from simvehicle.autopilot.interface import MavResult, SensedState, Setpoint, Severity, Vec3
 from skybid import flavors
 from skybid.flavors import Flavor, FlightMode
+
+_G = 9.81
 
 
 class Px4Autopilot(Autopilot):
@@ -137,8 +139,32 @@ class Px4Autopilot(Autopilot):
         p = self.params
         return SpeedLimits(p.get("MPC_XY_VEL_MAX"), p.get("MPC_Z_VEL_MAX_UP"), p.get("MPC_Z_VEL_MAX_DN"))
 
-    def _land_speed(self) -> float:
-        return self.params.get("MPC_LAND_SPEED")
+    def _gains(self) -> GuidanceGains:
+        # mc_pos_control's PositionControl: P position, PID velocity (D on the MPC_VELD_LP-filtered velocity
+        # derivative); the horizontal acceleration is bounded by the tilt limit MPC_TILTMAX_AIR only.
+        p = self.params
+        tilt = math.radians(min(max(p.get("MPC_TILTMAX_AIR"), 1.0), 89.0))
+        return GuidanceGains(
+            kp_pos_xy_1_s=p.get("MPC_XY_P"), kp_pos_z_1_s=p.get("MPC_Z_P"),
+            kp_vel_xy_1_s=p.get("MPC_XY_VEL_P_ACC"), kp_vel_z_1_s=p.get("MPC_Z_VEL_P_ACC"),
+            ki_vel_xy_1_s2=p.get("MPC_XY_VEL_I_ACC"), ki_vel_z_1_s2=p.get("MPC_Z_VEL_I_ACC"),
+            kd_vel_xy=p.get("MPC_XY_VEL_D_ACC"), kd_vel_z=p.get("MPC_Z_VEL_D_ACC"),
+            vel_deriv_lp_hz=p.get("MPC_VELD_LP"), acc_max_xy_m_s2=_G * math.tan(tilt), acc_max_z_m_s2=4.0,
+            int_max_xy_m_s2=_G * math.tan(tilt), int_max_z_m_s2=_G)
+
+    def _land_speed(self, height_m: float) -> float:
+        # FlightTaskAuto: MPC_Z_VEL_MAX_DN above MPC_LAND_ALT1, MPC_LAND_SPEED below MPC_LAND_ALT2, linear in
+        # between; MPC_LAND_CRWL below MPC_LAND_ALT3 (SIH has a range finder, so the crawl applies).
+        p = self.params
+        alt1, alt2, alt3 = p.get("MPC_LAND_ALT1"), p.get("MPC_LAND_ALT2"), p.get("MPC_LAND_ALT3")
+        slow, fast = p.get("MPC_LAND_SPEED"), p.get("MPC_Z_VEL_MAX_DN")
+        if height_m <= alt3:
+            return p.get("MPC_LAND_CRWL")
+        if height_m <= alt2 or alt1 <= alt2:
+            return slow if height_m <= alt2 else fast
+        if height_m >= alt1:
+            return fast
+        return slow + (fast - slow) * (height_m - alt2) / (alt1 - alt2)
 
     def _manual_target(self) -> Target:
         return Target(pos_enu_m=self._hold_point)

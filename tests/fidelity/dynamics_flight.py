@@ -163,8 +163,7 @@ class Flight:
 
     # -- the flight ----------------------------------------------------------------------------------------
     def fly(self) -> Trace:
-        self.command(511, 32, 20000)  # LOCAL_POSITION_NED at 50 Hz
-        self.command(511, 1, 500000)  # SYS_STATUS at 2 Hz (ArduPilot streams nothing unasked)
+        self._request_streams()  # ArduPilot streams nothing unasked
         self._wait_ready()
         self.ground_down_m = float(self.last.z)
         if self.ap:
@@ -185,15 +184,26 @@ class Flight:
         return Trace(tuple(self.samples), dict(self.phase_start_ms), dict(self.anchor), self.disarmed_ms,
                      self.ground_down_m)
 
+    def _request_streams(self) -> None:
+        for msg_id, interval_us in ((32, 20000), (1, 500000)):  # LOCAL_POSITION_NED 50 Hz, SYS_STATUS 2 Hz
+            self.c.mav.command_long_send(self.c.target_system, self.c.target_component, 511, 0, msg_id,
+                                         interval_us, 0, 0, 0, 0, 0)
+
     def _wait_ready(self) -> None:
         self.phase = "ready"
-        ready = {"ok": False}
+        ready = {"ok": False, "asked": time.monotonic(), "status": False}
 
         def check() -> bool:
+            # ArduCopter forgets stream intervals set while it boots: ask again until both streams come.
+            if (not ready["status"] or self.last is None) and time.monotonic() - ready["asked"] > 3.0:
+                self._request_streams()
+                ready["asked"] = time.monotonic()
             m = self.pump()
-            if m is not None and m.get_type() == "SYS_STATUS" and m.onboard_control_sensors_health & PREARM_BIT:
-                ready["ok"] = True
-            return ready["ok"] and self.last is not None
+            if m is not None and m.get_type() == "SYS_STATUS":
+                ready["status"] = True
+                if m.onboard_control_sensors_health & PREARM_BIT:
+                    ready["ok"] = True
+            return bool(ready["ok"]) and self.last is not None
 
         self.wait(lambda: check(), 180.0, "pre-arm checks")
         self.wait_vehicle_s(1.0)
