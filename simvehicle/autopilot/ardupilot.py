@@ -14,11 +14,12 @@
 from __future__ import annotations
 
 import math
-from typing import ClassVar
+from typing import Any, ClassVar
 
 from simvehicle.autopilot.core import Autopilot
 from simvehicle.autopilot.guidance import GuidanceGains, SpeedLimits, Target
 from simvehicle.autopilot.interface import MavResult, SensedState, Setpoint, Severity, Vec3
+from simvehicle.autopilot.shaping import Shaper, ShapingLimits
 from skybid import flavors
 from skybid.flavors import Flavor, FlightMode
 
@@ -65,6 +66,10 @@ class ArduPilotAutopilot(Autopilot):
                                   202, 203, 204, 205, 206, 207, 211, 212, 213, 214, 215, 216, 217, 218, 219, 220,
                                   221, 222, 223, 530, 531, 600, 601, 1000, 1001, 2000, 2001, 2500, 2501, 3000,
                                   30001, 30002, 31000, 42600, 42703, 42704})
+
+    def __init__(self, *args: Any, **kwargs: Any) -> None:
+        super().__init__(*args, **kwargs)
+        self._shaper = Shaper()  # AC_PosControl's reference state in GUIDED
 
     @classmethod
     def battery_params(cls, capacity_mah: float) -> dict[str, float]:
@@ -174,6 +179,19 @@ class ArduPilotAutopilot(Autopilot):
     def _offboard_limits(self) -> SpeedLimits:
         return self._limits()
 
+    def _shape(self, target: Target, s: SensedState, dt_s: float) -> Target:
+        # GUIDED flies every target through AC_PosControl's input shaping (WPNAV_SPEED*, WPNAV_ACCEL*, PSC_JERK_*);
+        # the other modes fly their own targets, and GUIDED restarts the reference from the vehicle.
+        if self.mode is not FlightMode.OFFBOARD:
+            self._shaper.pos = None
+            return target
+        p = self.params
+        lim = ShapingLimits(p.get("WPNAV_SPEED") / 100.0, p.get("WPNAV_SPEED_UP") / 100.0,
+                            p.get("WPNAV_SPEED_DN") / 100.0, max(p.get("WPNAV_ACCEL") / 100.0, 0.1),
+                            max(p.get("WPNAV_ACCEL_Z") / 100.0, 0.1), max(p.get("PSC_JERK_XY"), 0.1),
+                            max(p.get("PSC_JERK_Z"), 0.1))
+        return self._shaper.step(target, s.pos_enu_m, s.vel_enu_m_s, lim, dt_s)
+
     def _gains(self) -> GuidanceGains:
         # AC_PosControl: P position (PSC_POSXY_P / PSC_POSZ_P), PID velocity (PSC_VELXY_*, PSC_VELZ_P);
         # the horizontal acceleration is bounded by the lean angle ANGLE_MAX (cdeg).
@@ -182,7 +200,7 @@ class ArduPilotAutopilot(Autopilot):
         return GuidanceGains(
             kp_pos_xy_1_s=p.get("PSC_POSXY_P"), kp_pos_z_1_s=p.get("PSC_POSZ_P"),
             kp_vel_xy_1_s=p.get("PSC_VELXY_P"), kp_vel_z_1_s=p.get("PSC_VELZ_P"),
-            ki_vel_xy_1_s2=p.get("PSC_VELXY_I"), kd_vel_xy=p.get("PSC_VELXY_D"),
+            ki_vel_xy_1_s2=p.get("PSC_VELXY_I"), kd_vel_xy=p.get("PSC_VELXY_D"), d_on_error=True,
             acc_max_xy_m_s2=_G * math.tan(lean), acc_max_z_m_s2=4.0, int_max_xy_m_s2=_G * math.tan(lean))
 
     def _land_speed(self, height_m: float) -> float:

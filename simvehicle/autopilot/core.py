@@ -398,8 +398,7 @@ class Autopilot(FlavorRules):
                 limits = self._offboard_limits()
             yaw = self.target_yaw_rad
         elif mode is FlightMode.TAKEOFF:  # only PX4 has a TAKEOFF mode (ArduPilot takes off in GUIDED)
-            up = self.params.get("MPC_TKO_SPEED")
-            limits = SpeedLimits(limits.xy_m_s, up, limits.down_m_s)
+            limits = SpeedLimits(limits.xy_m_s, self._takeoff_climb_limit(now), limits.down_m_s)
             target = Target(pos_enu_m=self._hold_point)
             if s.pos_enu_m[2] >= self._takeoff_alt_m - 0.2:
                 self._say(Severity.INFO, "Takeoff detected")
@@ -417,7 +416,8 @@ class Autopilot(FlavorRules):
         self.target = target
         dt_s = 0.0 if self._guided_at_s is None else min(max(now - self._guided_at_s, 0.0), 0.1)
         self._guided_at_s = now
-        acc = track(s.pos_enu_m, s.vel_enu_m_s, target, limits, self._gains(), self._tracker, dt_s)
+        acc = track(s.pos_enu_m, s.vel_enu_m_s, self._shape(target, s, dt_s), limits, self._gains(), self._tracker,
+                    dt_s)
         return InnerCommand(acc_enu_m_s2=acc, yaw_rad=yaw, motors_on=True)
 
     def _attitude_fresh(self, now: float) -> bool:

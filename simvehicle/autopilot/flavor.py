@@ -123,6 +123,14 @@ class FlavorRules(ABC):
     def _offboard_limits(self) -> SpeedLimits:
         """Speed limits while following external setpoints."""
 
+    def _takeoff_climb_limit(self, now: float) -> float:
+        """PX4's AUTO.TAKEOFF: the climb-speed limit at ``now`` [m/s] (only PX4 has a TAKEOFF mode)."""
+        return 0.0
+
+    @abstractmethod
+    def _shape(self, target: Target, s: SensedState, dt_s: float) -> Target:
+        """What the position controller flies for ``target`` this tick (ArduPilot shapes it, PX4 does not)."""
+
     @abstractmethod
     def _gains(self) -> GuidanceGains:
         """The position controller's gains and acceleration limits, from the served parameters (MPC_* / PSC_*)."""

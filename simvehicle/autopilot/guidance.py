@@ -27,6 +27,7 @@ class GuidanceGains:
     kd_vel_xy: float = 0.0  # on the (low-passed) measured acceleration, as PX4's D term
     kd_vel_z: float = 0.0
     vel_deriv_lp_hz: float = 5.0  # PX4 MPC_VELD_LP
+    d_on_error: bool = False  # D on the velocity error's derivative (ArduPilot's PID) instead of on the measurement
     int_max_xy_m_s2: float = 5.0  # the integrator's bound [m/s^2]
     int_max_z_m_s2: float = 9.81
 
@@ -102,8 +103,9 @@ def track(pos_enu_m: Vec3, vel_enu_m_s: Vec3, target: Target, limits: SpeedLimit
     ix = iy = iz = dx = dy = dz = 0.0
     if state is not None:
         ix, iy, iz = state.integral
-        dx, dy, dz = (gains.kd_vel_xy * state.acc_lp[0], gains.kd_vel_xy * state.acc_lp[1],
-                      gains.kd_vel_z * state.acc_lp[2])
+        ref = target.acc_enu_m_s2 if gains.d_on_error and target.acc_enu_m_s2 is not None else (0.0, 0.0, 0.0)
+        dx, dy, dz = (gains.kd_vel_xy * (state.acc_lp[0] - ref[0]), gains.kd_vel_xy * (state.acc_lp[1] - ref[1]),
+                      gains.kd_vel_z * (state.acc_lp[2] - ref[2]))
     raw_x = gains.kp_vel_xy_1_s * ex + ix - dx
     raw_y = gains.kp_vel_xy_1_s * ey + iy - dy
     ax, ay = _clip_norm2(raw_x, raw_y, gains.acc_max_xy_m_s2)

@@ -22,6 +22,7 @@ from skybid import flavors
 from skybid.flavors import Flavor, FlightMode
 
 _G = 9.81
+LAND_DETECTOR_S = 1.0  # MulticopterLandDetector: three hysteresis stages of land_detection_time / 3
 
 
 class Px4Autopilot(Autopilot):
@@ -79,7 +80,9 @@ class Px4Autopilot(Autopilot):
             self._hold_point = self._sensed.pos_enu_m if self._sensed else self.home_enu_m
 
     def _disarm_delay_s(self) -> float:
-        return self.params.get("COM_DISARM_LAND" if self._has_flown else "COM_DISARM_PRFLT")
+        if self._has_flown:  # the land detector's ground contact, maybe landed and landed: 1/3 s each
+            return self.params.get("COM_DISARM_LAND") + LAND_DETECTOR_S
+        return self.params.get("COM_DISARM_PRFLT")
 
     # -- modes and take-off --------------------------------------------------------------------------
     def _refuse_mode(self, now: float, mode: FlightMode) -> MavResult | None:
@@ -100,6 +103,7 @@ class Px4Autopilot(Autopilot):
         else:
             alt_rel = self.params.get("MIS_TAKEOFF_ALT")
         self._takeoff_alt_m = self.home_enu_m[2] + max(1.0, alt_rel)
+        self._takeoff_cmd_s = now
         self._hold_point = (here[0], here[1], self._takeoff_alt_m)
         self._set_mode(FlightMode.TAKEOFF, now)
         self.mode = FlightMode.TAKEOFF
@@ -108,6 +112,20 @@ class Px4Autopilot(Autopilot):
     @property
     def flying_own_takeoff(self) -> bool:
         return False
+
+    def _takeoff_climb_limit(self, now: float) -> float:
+        # mc_pos_control's TakeoffHandling: no climb until COM_SPOOLUP_TIME after arming, then the upward
+        # speed limit ramps from -g / MPC_Z_VEL_P_ACC to MPC_TKO_SPEED over MPC_TKO_RAMP_T.
+        p = self.params
+        speed = p.get("MPC_TKO_SPEED")
+        start = max(self._armed_at_s + p.get("COM_SPOOLUP_TIME"), getattr(self, "_takeoff_cmd_s", now))
+        if now < start:
+            return 0.0
+        ramp_s = p.get("MPC_TKO_RAMP_T")
+        if ramp_s <= 0.0 or now - start >= ramp_s:
+            return speed
+        v0 = -_G / max(p.get("MPC_Z_VEL_P_ACC"), 0.01)
+        return v0 + (now - start) / ramp_s * (speed - v0)
 
     # -- external setpoints (OFFBOARD) ---------------------------------------------------------------
     def _after_setpoint(self) -> None:
@@ -138,6 +156,9 @@ class Px4Autopilot(Autopilot):
     def _offboard_limits(self) -> SpeedLimits:
         p = self.params
         return SpeedLimits(p.get("MPC_XY_VEL_MAX"), p.get("MPC_Z_VEL_MAX_UP"), p.get("MPC_Z_VEL_MAX_DN"))
+
+    def _shape(self, target: Target, s: SensedState, dt_s: float) -> Target:
+        return target  # OFFBOARD setpoints go straight to PositionControl; Hold's own targets are points
 
     def _gains(self) -> GuidanceGains:
         # mc_pos_control's PositionControl: P position, PID velocity (D on the MPC_VELD_LP-filtered velocity

@@ -17,6 +17,7 @@ import math
 import statistics
 from collections.abc import Sequence
 from dataclasses import dataclass
+from typing import Any
 
 Vec3 = tuple[float, float, float]
 
@@ -51,6 +52,12 @@ SEQUENCE: tuple[Phase, ...] = (
     Phase("hold_after_acc", Kind.HOLD, 6.0),
     Phase("full_move", Kind.FULL, 8.0, (-5.0, 0.0, 0.0), move_s=5.0),
 )
+
+
+def sequence_as_json() -> list[dict[str, object]]:
+    """The sequence as the fixtures record it (a changed sequence needs new fixtures)."""
+    return [{"id": p.id, "kind": p.kind.value, "duration_s": p.duration_s, "value_ned": list(p.value_ned),
+             "move_s": p.move_s} for p in SEQUENCE]
 
 
 def min_jerk(offset_ned: Vec3, move_s: float, t_s: float) -> tuple[Vec3, Vec3, Vec3]:
@@ -116,15 +123,17 @@ def _slope(ts: Sequence[tuple[float, float]]) -> float:
 
 
 def _windowed_rates(ts: Sequence[tuple[float, float]], window_s: float) -> list[tuple[float, float]]:
-    """(t, slope of v over the window centred on t): a derivative robust to sensor noise."""
+    """(t, slope of v over the window centred on t): a derivative robust to sensor noise and uneven rates."""
     out = []
     half = window_s / 2
-    j0 = 0
-    for i, (t, _) in enumerate(ts):
-        while ts[j0][0] < t - half:
-            j0 += 1
-        win = [p for p in ts[j0:i + 40] if abs(p[0] - t) <= half]
-        if len(win) >= 3 and win[0][0] <= t - half * 0.8 and win[-1][0] >= t + half * 0.8:
+    lo = hi = 0
+    for t, _ in ts:
+        while ts[lo][0] < t - half:
+            lo += 1
+        while hi < len(ts) and ts[hi][0] <= t + half:
+            hi += 1
+        win = ts[lo:hi]
+        if len(win) >= 3 and win[-1][0] - win[0][0] >= 0.6 * window_s:
             out.append((t, _slope(win)))
     return out
 
@@ -148,12 +157,17 @@ def metrics(trace: Trace) -> dict[str, float | None]:
 def _takeoff_metrics(trace: Trace) -> dict[str, float | None]:
     samples = _phase(trace, "takeoff")
     t0 = trace.phase_start_ms.get("takeoff")
+    none: dict[str, float | None] = {"takeoff_liftoff_delay_s": None, "takeoff_climb_time_s": None,
+                                     "takeoff_climb_speed_m_s": None}
     if not samples or t0 is None:
-        return {"takeoff_time_to_90pct_s": None, "takeoff_climb_speed_m_s": None}
+        return none
     alt = [(t, trace.ground_down_m - s.pos_ned_m[2]) for t, s in _since(samples, t0)]
     climb = [(t, -s.vel_ned_m_s[2]) for t, s in _since(samples, t0)
              if 0.2 * TAKEOFF_ALT_M <= trace.ground_down_m - s.pos_ned_m[2] <= 0.8 * TAKEOFF_ALT_M]
-    return {"takeoff_time_to_90pct_s": _r(_crossing(alt, 0.9 * TAKEOFF_ALT_M)),
+    # Lift-off: 0.3 m up (above the estimate's noise on the ground); the climb: from there to 90 % of 10 m.
+    liftoff, top = _crossing(alt, 0.3), _crossing(alt, 0.9 * TAKEOFF_ALT_M)
+    return {"takeoff_liftoff_delay_s": _r(liftoff),
+            "takeoff_climb_time_s": _r(top - liftoff) if top is not None and liftoff is not None else None,
             "takeoff_climb_speed_m_s": _r(statistics.median(v for _, v in climb)) if climb else None}
 
 
@@ -226,18 +240,41 @@ def _full_move_metrics(trace: Trace) -> dict[str, float | None]:
 
 def _land_metrics(trace: Trace) -> dict[str, float | None]:
     samples = _phase(trace, "land")
-    if not samples:
-        return {"land_descent_speed_high_m_s": None, "land_descent_speed_low_m_s": None,
-                "land_touchdown_to_disarm_s": None}
-    g = trace.ground_down_m
+    none: dict[str, float | None] = {"land_descent_speed_high_m_s": None, "land_descent_speed_mid_m_s": None,
+                                     "land_descent_speed_low_m_s": None, "land_touchdown_to_disarm_s": None}
+    if len(samples) < 10:
+        return none
+    # Heights above where it came to rest (the estimate's ground drifts by decimetres over a flight).
+    g = statistics.median(s.pos_ned_m[2] for s in samples[-10:])
     high = [s.vel_ned_m_s[2] for s in samples if 6.0 <= g - s.pos_ned_m[2] <= 8.0]
+    mid = [s.vel_ned_m_s[2] for s in samples if 1.5 <= g - s.pos_ned_m[2] <= 4.0]
     low = [s.vel_ned_m_s[2] for s in samples if 0.3 <= g - s.pos_ned_m[2] <= 0.8]
-    touchdown = next((s.t_ms for s in samples if g - s.pos_ned_m[2] <= 0.05), None)
+    touchdown = next((s.t_ms for s in samples if g - s.pos_ned_m[2] <= 0.1), None)
     disarm = trace.disarmed_ms
     return {"land_descent_speed_high_m_s": _r(statistics.median(high)) if high else None,
+            "land_descent_speed_mid_m_s": _r(statistics.median(mid)) if mid else None,
             "land_descent_speed_low_m_s": _r(statistics.median(low)) if low else None,
             "land_touchdown_to_disarm_s": _r((disarm - touchdown) / 1000.0, 2)
             if disarm is not None and touchdown is not None else None}
+
+
+def mean_metrics(runs: Sequence[dict[str, float | None]]) -> dict[str, float | None]:
+    """Per metric, the mean over the runs that have it (None if none has)."""
+    out: dict[str, float | None] = {}
+    for name in runs[0]:
+        values = [v for r in runs if (v := r.get(name)) is not None]
+        out[name] = _r(statistics.fmean(values)) if values else None
+    return out
+
+
+def spread_metrics(runs: Sequence[dict[str, float | None]]) -> dict[str, float | None]:
+    """Per metric, (max - min) / |mean| over the runs: how alike the real autopilot is to itself."""
+    out: dict[str, float | None] = {}
+    for name in runs[0]:
+        values = [v for r in runs if (v := r.get(name)) is not None]
+        mean = statistics.fmean(values) if values else 0.0
+        out[name] = _r((max(values) - min(values)) / abs(mean), 3) if len(values) > 1 and mean != 0 else None
+    return out
 
 
 def relative_difference(real: float, sim: float) -> float:
@@ -251,6 +288,24 @@ def within_tolerance(real: float | None, sim: float | None, tolerance: float = T
     if real is None or sim is None:
         return real is None and sim is None
     return relative_difference(real, sim) <= tolerance
+
+
+def trace_to_json(trace: Trace) -> dict[str, object]:
+    """The whole trace as plain data (the fixtures keep it, gzipped, so metrics can be recomputed)."""
+    phases = sorted({s.phase for s in trace.samples})
+    return {"phase_start_ms": trace.phase_start_ms, "anchor_ned_m": {k: list(v) for k, v in trace.anchor_ned_m.items()},
+            "disarmed_ms": trace.disarmed_ms, "ground_down_m": trace.ground_down_m, "phases": phases,
+            "samples": [[s.t_ms, phases.index(s.phase), *(round(v, 4) for v in s.pos_ned_m),
+                         *(round(v, 4) for v in s.vel_ned_m_s)] for s in trace.samples]}
+
+
+def trace_from_json(doc: dict[str, Any]) -> Trace:
+    phases = doc["phases"]
+    samples = tuple(Sample(int(r[0]), phases[int(r[1])], (r[2], r[3], r[4]), (r[5], r[6], r[7]))
+                    for r in doc["samples"])
+    return Trace(samples, {k: int(v) for k, v in doc["phase_start_ms"].items()},
+                 {k: (v[0], v[1], v[2]) for k, v in doc["anchor_ned_m"].items()}, doc["disarmed_ms"],
+                 float(doc["ground_down_m"]))
 
 
 def summary(trace: Trace, every_ms: int = 100) -> list[list[float | int | str]]:

@@ -55,6 +55,8 @@ class Flight:
         self.ground_down_m = 0.0
         self.acks: dict[int, int] = {}
         self.texts: list[str] = []
+        self.stamps: list[int] = []  # the newest sample times (the stream's rate)
+        self.prearm_ok: bool | None = None  # SYS_STATUS's pre-arm health bit, once one came
         self._current: Phase | None = None
 
     # -- messages ------------------------------------------------------------------------------------------
@@ -73,6 +75,8 @@ class Flight:
                 self.disarmed_ms = int(self.last.time_boot_ms)
             self.armed = armed
             self.custom_mode = int(m.custom_mode)
+        elif kind == "SYS_STATUS":
+            self.prearm_ok = bool(m.onboard_control_sensors_health & PREARM_BIT)
         elif kind == "COMMAND_ACK":
             self.acks[int(m.command)] = int(m.result)
         elif kind == "STATUSTEXT":
@@ -86,6 +90,9 @@ class Flight:
 
     def _on_sample(self, m: Any) -> None:
         self.last = m
+        if not self.stamps or m.time_boot_ms > self.stamps[-1]:
+            self.stamps.append(int(m.time_boot_ms))
+            del self.stamps[:-40]
         pos, vel = (float(m.x), float(m.y), float(m.z)), (float(m.vx), float(m.vy), float(m.vz))
         t_ms = int(m.time_boot_ms)
         if self.phase not in ("ground", "ready"):
@@ -191,21 +198,22 @@ class Flight:
 
     def _wait_ready(self) -> None:
         self.phase = "ready"
-        ready = {"ok": False, "asked": time.monotonic(), "status": False}
+        asked = time.monotonic()
+
+        def fast() -> bool:  # LOCAL_POSITION_NED at 50 Hz (PX4's default on this link is 30 Hz)
+            st = self.stamps
+            return len(st) >= 20 and (st[-1] - st[-20]) / 19 <= 25
 
         def check() -> bool:
-            # ArduCopter forgets stream intervals set while it boots: ask again until both streams come.
-            if (not ready["status"] or self.last is None) and time.monotonic() - ready["asked"] > 3.0:
+            # A request sent before the autopilot has been heard is lost (udpin), and ArduCopter forgets
+            # intervals set while it boots: ask again until both streams come at their rates.
+            nonlocal asked
+            if (self.prearm_ok is None or not fast()) and time.monotonic() - asked > 3.0:
                 self._request_streams()
-                ready["asked"] = time.monotonic()
-            m = self.pump()
-            if m is not None and m.get_type() == "SYS_STATUS":
-                ready["status"] = True
-                if m.onboard_control_sensors_health & PREARM_BIT:
-                    ready["ok"] = True
-            return bool(ready["ok"]) and self.last is not None
+                asked = time.monotonic()
+            return bool(self.prearm_ok) and fast()
 
-        self.wait(lambda: check(), 180.0, "pre-arm checks")
+        self.wait(check, 180.0, "pre-arm checks and 50 Hz positions")
         self.wait_vehicle_s(1.0)
 
     def _takeoff_px4(self) -> None:
