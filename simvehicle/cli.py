@@ -116,6 +116,10 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
                    help="the vehicles' airframe: paper (default, or the scenario's), px4-sih (PX4 SIH's quadx: 1 kg, "
                         "4 x 5 N, linear drag 1 N/(m/s)) or arducopter-sitl (ArduPilot SITL's built-in frame: 3 kg, "
                         "its drag); see docs/fidelity.md")
+    p.add_argument("--dynamics", choices=("fast", "real"), default="fast",
+                   help="fast (default): take-off, landing and setpoints act at once; real: the autopilot's own "
+                        "response as the real one's (take-off ramp, land detector, ArduPilot's input shaping, "
+                        "PID velocity loop); see docs/fidelity.md")
     p.add_argument("--battery-ah", type=float, default=2.0, metavar="AH", help="battery capacity (default 2.0)")
     p.add_argument("--prearm-delay", type=float, default=None, metavar="S",
                    help="seconds after boot before the vehicle is armable (default: px4 2, ardupilot 8)")
@@ -146,10 +150,15 @@ AIRFRAMES = {"paper": QuadParams.paper, "px4-sih": QuadParams.px4_sih, "arducopt
 def build_world(args: argparse.Namespace) -> WorldConfig:
     world = _build_world(args)
     airframe = getattr(args, "airframe", None)
-    if airframe is None:
+    real = getattr(args, "dynamics", "fast") == "real"
+    if airframe is None and not real:
         return world
-    quad = AIRFRAMES[airframe]()
-    return dataclasses.replace(world, vehicles=tuple(dataclasses.replace(v, quad=quad) for v in world.vehicles))
+    specs = []
+    for v in world.vehicles:
+        if airframe is not None:
+            v = dataclasses.replace(v, quad=AIRFRAMES[airframe]())
+        specs.append(dataclasses.replace(v, real_dynamics=real or v.real_dynamics))
+    return dataclasses.replace(world, vehicles=tuple(specs))
 
 
 def _build_world(args: argparse.Namespace) -> WorldConfig:

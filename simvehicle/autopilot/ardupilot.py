@@ -182,7 +182,7 @@ class ArduPilotAutopilot(Autopilot):
     def _shape(self, target: Target, s: SensedState, dt_s: float) -> Target:
         # GUIDED flies every target through AC_PosControl's input shaping (WPNAV_SPEED*, WPNAV_ACCEL*, PSC_JERK_*);
         # the other modes fly their own targets, and GUIDED restarts the reference from the vehicle.
-        if self.mode is not FlightMode.OFFBOARD:
+        if self.mode is not FlightMode.OFFBOARD or not self.options.real_dynamics:
             self._shaper.pos = None
             return target
         p = self.params
@@ -192,15 +192,20 @@ class ArduPilotAutopilot(Autopilot):
                             max(p.get("PSC_JERK_Z"), 0.1))
         return self._shaper.step(target, s.pos_enu_m, s.vel_enu_m_s, lim, dt_s)
 
+    def _tilt_time_constant_s(self) -> float:
+        return max(self.params.get("ATC_INPUT_TC"), 0.0)  # AC_AttitudeControl's input shaping time constant
+
     def _gains(self) -> GuidanceGains:
         # AC_PosControl: P position (PSC_POSXY_P / PSC_POSZ_P), PID velocity (PSC_VELXY_*, PSC_VELZ_P);
         # the horizontal acceleration is bounded by the lean angle ANGLE_MAX (cdeg).
         p = self.params
         lean = math.radians(min(max(p.get("ANGLE_MAX") / 100.0, 10.0), 80.0))
+        real = self.options.real_dynamics  # the I and D terms only with real dynamics
         return GuidanceGains(
             kp_pos_xy_1_s=p.get("PSC_POSXY_P"), kp_pos_z_1_s=p.get("PSC_POSZ_P"),
             kp_vel_xy_1_s=p.get("PSC_VELXY_P"), kp_vel_z_1_s=p.get("PSC_VELZ_P"),
-            ki_vel_xy_1_s2=p.get("PSC_VELXY_I"), kd_vel_xy=p.get("PSC_VELXY_D"), d_on_error=True,
+            ki_vel_xy_1_s2=p.get("PSC_VELXY_I") if real else 0.0, kd_vel_xy=p.get("PSC_VELXY_D") if real else 0.0,
+            d_on_error=True,
             acc_max_xy_m_s2=_G * math.tan(lean), acc_max_z_m_s2=4.0, int_max_xy_m_s2=_G * math.tan(lean))
 
     def _land_speed(self, height_m: float) -> float:
@@ -208,6 +213,8 @@ class ArduPilotAutopilot(Autopilot):
         # and LAND_SPEED_HIGH (0: WPNAV_SPEED_DN), so the whole descent below LAND_ALT_LOW is at LAND_SPEED.
         p = self.params
         slow = abs(p.get("LAND_SPEED")) / 100.0
+        if not self.options.real_dynamics:
+            return slow
         high = p.get("LAND_SPEED_HIGH") / 100.0
         fast = max(slow, high if high > 0 else p.get("WPNAV_SPEED_DN") / 100.0)
         err_m = height_m - max(p.get("LAND_ALT_LOW"), 100.0) / 100.0

@@ -125,6 +125,7 @@ class Autopilot(FlavorRules):
         self._yaw_rate_at_s: float | None = None  # when the yaw-rate setpoint was last integrated
         self._tracker = TrackerState()  # the velocity loop's integral and filtered derivative
         self._guided_at_s: float | None = None  # the last tick the position controller ran
+        self._tilt_acc: tuple[float, float] | None = None  # the lagged horizontal acceleration (real dynamics)
 
     # -- status -------------------------------------------------------------------------------------
     def prearm_ok(self, now: float) -> bool:
@@ -335,6 +336,19 @@ class Autopilot(FlavorRules):
     def _reset_tracker(self) -> None:
         self._tracker.reset()
         self._guided_at_s = None
+        self._tilt_acc = None
+
+    def _tilt_response(self, acc: Vec3, dt_s: float) -> Vec3:
+        """Real dynamics: the horizontal acceleration follows the demand with the attitude loop's time constant
+        (skybid's own attitude loop, in the physics, is much faster than the real autopilots')."""
+        tau = self._tilt_time_constant_s() if self.options.real_dynamics else 0.0
+        if tau <= 0.0:
+            return acc
+        prev = self._tilt_acc if self._tilt_acc is not None else (0.0, 0.0)
+        k = min(1.0, dt_s / tau) if dt_s > 0 else 0.0
+        ax, ay = prev[0] + k * (acc[0] - prev[0]), prev[1] + k * (acc[1] - prev[1])
+        self._tilt_acc = (ax, ay)
+        return (ax, ay, acc[2])
 
     def _update_landed(self, now: float, s: SensedState) -> None:
         if s.on_ground:
@@ -418,6 +432,7 @@ class Autopilot(FlavorRules):
         self._guided_at_s = now
         acc = track(s.pos_enu_m, s.vel_enu_m_s, self._shape(target, s, dt_s), limits, self._gains(), self._tracker,
                     dt_s)
+        acc = self._tilt_response(acc, dt_s)
         return InnerCommand(acc_enu_m_s2=acc, yaw_rad=yaw, motors_on=True)
 
     def _attitude_fresh(self, now: float) -> bool:

@@ -123,6 +123,10 @@ class FlavorRules(ABC):
     def _offboard_limits(self) -> SpeedLimits:
         """Speed limits while following external setpoints."""
 
+    def _tilt_time_constant_s(self) -> float:
+        """Real dynamics: the attitude loop's time constant for the tilt (0: immediate)."""
+        return 0.0
+
     def _takeoff_climb_limit(self, now: float) -> float:
         """PX4's AUTO.TAKEOFF: the climb-speed limit at ``now`` [m/s] (only PX4 has a TAKEOFF mode)."""
         return 0.0

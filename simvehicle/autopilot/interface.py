@@ -89,3 +89,8 @@ class VehicleOptions:
     prearm_delay_s: float = 2.0  # PX4: GPS lock; ArduPilot: the EKF-not-ready period
     max_thrust_n: float = 27.2
     mass_kg: float = 0.65
+    # The autopilot's own response as the real one has it (``skybid sim --dynamics real``): PX4's take-off
+    # spool-up and ramp, land detector and landing-speed profile, ArduPilot's GUIDED input shaping, and the
+    # velocity loop's integral and derivative terms. Off by default: take-offs, landings and setpoints stay
+    # immediate, which keeps missions short and the companion's own control (CLBF) in charge.
+    real_dynamics: bool = False

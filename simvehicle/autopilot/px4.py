@@ -80,8 +80,8 @@ class Px4Autopilot(Autopilot):
             self._hold_point = self._sensed.pos_enu_m if self._sensed else self.home_enu_m
 
     def _disarm_delay_s(self) -> float:
-        if self._has_flown:  # the land detector's ground contact, maybe landed and landed: 1/3 s each
-            return self.params.get("COM_DISARM_LAND") + LAND_DETECTOR_S
+        if self._has_flown:  # real dynamics: the land detector's ground contact, maybe landed, landed (1/3 s each)
+            return self.params.get("COM_DISARM_LAND") + (LAND_DETECTOR_S if self.options.real_dynamics else 0.0)
         return self.params.get("COM_DISARM_PRFLT")
 
     # -- modes and take-off --------------------------------------------------------------------------
@@ -113,7 +113,14 @@ class Px4Autopilot(Autopilot):
     def flying_own_takeoff(self) -> bool:
         return False
 
+    def _tilt_time_constant_s(self) -> float:
+        # mc_att_control: a P loop on the attitude error (MC_ROLL_P / MC_PITCH_P, 1/s) over a fast rate loop.
+        p = min(self.params.get("MC_ROLL_P"), self.params.get("MC_PITCH_P"))
+        return 1.0 / p if p > 0 else 0.0
+
     def _takeoff_climb_limit(self, now: float) -> float:
+        if not self.options.real_dynamics:
+            return self.params.get("MPC_TKO_SPEED")
         # mc_pos_control's TakeoffHandling: no climb until COM_SPOOLUP_TIME after arming, then the upward
         # speed limit ramps from -g / MPC_Z_VEL_P_ACC to MPC_TKO_SPEED over MPC_TKO_RAMP_T.
         p = self.params
@@ -165,22 +172,24 @@ class Px4Autopilot(Autopilot):
         # derivative); the horizontal acceleration is bounded by the tilt limit MPC_TILTMAX_AIR only.
         p = self.params
         tilt = math.radians(min(max(p.get("MPC_TILTMAX_AIR"), 1.0), 89.0))
+        real = self.options.real_dynamics  # the I and D terms only with real dynamics
         return GuidanceGains(
             kp_pos_xy_1_s=p.get("MPC_XY_P"), kp_pos_z_1_s=p.get("MPC_Z_P"),
             kp_vel_xy_1_s=p.get("MPC_XY_VEL_P_ACC"), kp_vel_z_1_s=p.get("MPC_Z_VEL_P_ACC"),
-            ki_vel_xy_1_s2=p.get("MPC_XY_VEL_I_ACC"), ki_vel_z_1_s2=p.get("MPC_Z_VEL_I_ACC"),
-            kd_vel_xy=p.get("MPC_XY_VEL_D_ACC"), kd_vel_z=p.get("MPC_Z_VEL_D_ACC"),
+            ki_vel_xy_1_s2=p.get("MPC_XY_VEL_I_ACC") if real else 0.0,
+            ki_vel_z_1_s2=p.get("MPC_Z_VEL_I_ACC") if real else 0.0,
+            kd_vel_xy=p.get("MPC_XY_VEL_D_ACC") if real else 0.0, kd_vel_z=p.get("MPC_Z_VEL_D_ACC") if real else 0.0,
             vel_deriv_lp_hz=p.get("MPC_VELD_LP"), acc_max_xy_m_s2=_G * math.tan(tilt), acc_max_z_m_s2=4.0,
             int_max_xy_m_s2=_G * math.tan(tilt), int_max_z_m_s2=_G)
 
     def _land_speed(self, height_m: float) -> float:
         # FlightTaskAuto: MPC_Z_VEL_MAX_DN above MPC_LAND_ALT1, MPC_LAND_SPEED below MPC_LAND_ALT2, linear in
-        # between; MPC_LAND_CRWL below MPC_LAND_ALT3 (SIH has a range finder, so the crawl applies).
+        # between. (MPC_LAND_CRWL below MPC_LAND_ALT3 needs a distance sensor, which SIH's quadx lacks.)
         p = self.params
-        alt1, alt2, alt3 = p.get("MPC_LAND_ALT1"), p.get("MPC_LAND_ALT2"), p.get("MPC_LAND_ALT3")
+        if not self.options.real_dynamics:
+            return p.get("MPC_LAND_SPEED")
+        alt1, alt2 = p.get("MPC_LAND_ALT1"), p.get("MPC_LAND_ALT2")
         slow, fast = p.get("MPC_LAND_SPEED"), p.get("MPC_Z_VEL_MAX_DN")
-        if height_m <= alt3:
-            return p.get("MPC_LAND_CRWL")
         if height_m <= alt2 or alt1 <= alt2:
             return slow if height_m <= alt2 else fast
         if height_m >= alt1:

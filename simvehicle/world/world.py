@@ -62,6 +62,7 @@ class VehicleSpec:
     collision_radius_m: float | None = None
     charge_time_s: float = 0.0
     param_overrides: tuple[tuple[str, float], ...] = ()
+    real_dynamics: bool = False  # see VehicleOptions.real_dynamics
 
     def __post_init__(self) -> None:
         if not 1 <= self.sysid <= 250:
@@ -156,7 +157,8 @@ class SimVehicle:
         if prearm is None:
             prearm = flavor.DEFAULT_PREARM_S
         self.autopilot = flavor(self.params, spec.home_enu_m, spec.yaw_rad,
-                                VehicleOptions(prearm, spec.quad.max_thrust_n, spec.quad.mass_kg), origin)
+                                VehicleOptions(prearm, spec.quad.max_thrust_n, spec.quad.mass_kg, spec.real_dynamics),
+                                origin)
         self.charge_used_ah = (1.0 - spec.initial_soc_frac) * spec.battery_capacity_ah
         self.depleted = False
         self.telemetry: Telemetry | None = None

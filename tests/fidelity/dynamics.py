@@ -215,11 +215,12 @@ def _acceleration_metrics(trace: Trace) -> dict[str, float | None]:
     fwd_s = next(p for p in SEQUENCE if p.id == "acc_fwd").duration_s
     mean_fwd = _slope([(t, v) for t, v in dv if 0.5 * fwd_s <= t <= fwd_s])
     mean_back = _slope([(t, v) for t, v in dv if fwd_s + 0.5 <= t <= fwd_s + 1.0])
-    # Lag: when the velocity change reaches what the commanded acceleration gives in 0.5 s, minus 0.5 s.
-    t_half = _crossing(dv, cmd * 0.5)
+    # Lag: when the velocity change reaches what the commanded acceleration gives in 0.25 s, minus 0.25 s
+    # (early in the step, so that drag, which caps PX4 SIH's gain near 1 m/s, does not decide it).
+    t_quarter = _crossing(dv, cmd * 0.25)
     peak = max((v for _, v in dv), default=math.nan)
     return {"acc_fwd_measured_m_s2": _r(mean_fwd), "acc_back_measured_m_s2": _r(mean_back),
-            "acc_lag_s": _r(t_half - 0.5) if t_half is not None else None,
+            "acc_lag_s": _r(t_quarter - 0.25) if t_quarter is not None else None,
             "acc_peak_speed_m_s": _r(peak)}
 
 
@@ -246,14 +247,16 @@ def _land_metrics(trace: Trace) -> dict[str, float | None]:
         return none
     # Heights above where it came to rest (the estimate's ground drifts by decimetres over a flight).
     g = statistics.median(s.pos_ned_m[2] for s in samples[-10:])
-    high = [s.vel_ned_m_s[2] for s in samples if 6.0 <= g - s.pos_ned_m[2] <= 8.0]
-    mid = [s.vel_ned_m_s[2] for s in samples if 1.5 <= g - s.pos_ned_m[2] <= 4.0]
-    low = [s.vel_ned_m_s[2] for s in samples if 0.3 <= g - s.pos_ned_m[2] <= 0.8]
+    # Descent speeds from the height's least-squares slope over each band (PX4's vertical velocity estimate
+    # disagrees with its own height by up to 30 % while it descends).
+    def band(lo: float, hi: float) -> float | None:
+        pts = [(s.t_ms / 1000.0, g - s.pos_ned_m[2]) for s in samples if lo <= g - s.pos_ned_m[2] <= hi]
+        return _r(-_slope(pts)) if len(pts) >= 5 else None
+
     touchdown = next((s.t_ms for s in samples if g - s.pos_ned_m[2] <= 0.1), None)
     disarm = trace.disarmed_ms
-    return {"land_descent_speed_high_m_s": _r(statistics.median(high)) if high else None,
-            "land_descent_speed_mid_m_s": _r(statistics.median(mid)) if mid else None,
-            "land_descent_speed_low_m_s": _r(statistics.median(low)) if low else None,
+    return {"land_descent_speed_high_m_s": band(6.0, 8.0), "land_descent_speed_mid_m_s": band(1.5, 4.0),
+            "land_descent_speed_low_m_s": band(0.3, 0.8),
             "land_touchdown_to_disarm_s": _r((disarm - touchdown) / 1000.0, 2)
             if disarm is not None and touchdown is not None else None}
 

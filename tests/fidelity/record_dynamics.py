@@ -69,6 +69,14 @@ def recorded_metrics(path: Path) -> dict[str, float | None]:
     return mean_metrics([metrics(t) for t in read_traces(path)])
 
 
+def refresh(out: Path, flavor: str) -> None:
+    """Rewrite a fixture's metrics, spread and runs from its trace file, keeping what was recorded with it."""
+    old = json.loads((out / FIXTURE_FILES[flavor]).read_text())
+    doc = document(read_traces(out / TRACE_FILES[flavor]), flavor, old["conditions"], old["airframe"])
+    doc["recorded"] = old["recorded"]
+    write_fixture(doc, out / FIXTURE_FILES[flavor])
+
+
 def write_fixture(doc: dict[str, Any], path: Path) -> None:
     path.parent.mkdir(parents=True, exist_ok=True)
     lines = json.dumps({k: v for k, v in doc.items() if k != "trace"}, indent=1)[:-2]
@@ -90,7 +98,13 @@ def main(argv: list[str] | None = None) -> int:
     ap.add_argument("--workdir", type=Path, default=Path("/var/tmp/skybid-fidelity"))
     ap.add_argument("--out", type=Path, default=FIXTURES)
     ap.add_argument("--runs", type=int, default=3, help="flights per autopilot, each from a fresh boot (default 3)")
+    ap.add_argument("--refresh", action="store_true",
+                    help="no flight: recompute the fixtures' metrics from their recorded traces (after a metric changed)")
     args = ap.parse_args(argv)
+    if args.refresh:
+        for flavor in FIXTURE_FILES:
+            refresh(args.out, flavor)
+        return 0
     sitl.outside_tmp(args.workdir, args.out)
     if not sitl.in_private_namespace():
         return sitl.reexec_in_private_namespace("tests.fidelity.record_dynamics",

@@ -4,8 +4,8 @@
 The real side is the fixture (tests/fidelity/fixtures/{px4,ardupilot}_dynamics.json and the whole trace beside
 it, recorded by ``python -m tests.fidelity.record_dynamics``); the metrics are recomputed from the recorded
 trace, so a changed metric needs no new flight. The skybid side is a real ``skybid sim`` in lockstep on the
-same airframe as the real one (``--airframe px4-sih`` / ``arducopter-sitl``), flown by the same pymavlink
-driver. Metrics skybid does not match today are in ``KNOWN_DIFFERENCES`` with the figures and the reason, as
+same airframe as the real one (``--airframe px4-sih`` / ``arducopter-sitl``) with the autopilot's own
+response switched on (``--dynamics real``), flown by the same pymavlink driver. Metrics skybid does not match today are in ``KNOWN_DIFFERENCES`` with the figures and the reason, as
 xfail(strict=True): one that comes within 10 % XPASSes, which fails, until it leaves the list. The opt-in
 autopilot tier re-flies the real autopilot and checks the fixture still describes it.
 """
@@ -68,7 +68,7 @@ def _cases() -> Iterator[Any]:
 
 
 async def _fly_on_skybid(flavor: str) -> list[dict[str, Any]]:
-    async with launch_world(1, flavor, "max", extra_args=["--airframe", AIRFRAME[flavor]]) as world:
+    async with launch_world(1, flavor, "max", extra_args=["--airframe", AIRFRAME[flavor], "--dynamics", "real"]) as world:
         ep = world.vehicles[0]
 
         def go() -> Trace:
