@@ -102,8 +102,13 @@ class ArduPilotAutopilot(Autopilot):
 
     def _disarm_delay_s(self) -> float:
         if self._has_flown and self.mode in (FlightMode.LAND, FlightMode.RTL, FlightMode.MISSION):
-            # LAND (and RTL's and AUTO's landing) disarms once land_complete holds: its detector's 1 s.
-            return 1.0
+            # LAND (and RTL's and AUTO's landing) disarms once land_complete holds: its detector's 1 s; with real
+            # dynamics also once the motors have spooled down to ground idle (MOT_SPOOL_TIM_DN, 0: MOT_SPOOL_TIME).
+            if not self.options.real_dynamics:
+                return 1.0
+            p = self.params
+            spool = p.get("MOT_SPOOL_TIM_DN") if p.get("MOT_SPOOL_TIM_DN") > 0 else p.get("MOT_SPOOL_TIME")
+            return 1.0 + max(spool, 0.0)
         return self.params.get("DISARM_DELAY")
 
     # -- modes and take-off --------------------------------------------------------------------------
@@ -205,6 +210,8 @@ class ArduPilotAutopilot(Autopilot):
             kp_pos_xy_1_s=p.get("PSC_POSXY_P"), kp_pos_z_1_s=p.get("PSC_POSZ_P"),
             kp_vel_xy_1_s=p.get("PSC_VELXY_P"), kp_vel_z_1_s=p.get("PSC_VELZ_P"),
             ki_vel_xy_1_s2=p.get("PSC_VELXY_I") if real else 0.0, kd_vel_xy=p.get("PSC_VELXY_D") if real else 0.0,
+            # the vertical acceleration loop's integrator (PSC_ACCZ_I) leaves no steady climb-rate error
+            ki_vel_z_1_s2=p.get("PSC_VELZ_P") * p.get("PSC_ACCZ_I") if real else 0.0,
             d_on_error=True,
             acc_max_xy_m_s2=_G * math.tan(lean), acc_max_z_m_s2=4.0, int_max_xy_m_s2=_G * math.tan(lean))
 

@@ -13,6 +13,7 @@ Everything here is pure: no I/O, no clock; times are the vehicle's.
 from __future__ import annotations
 
 import enum
+import itertools
 import math
 import statistics
 from collections.abc import Sequence
@@ -103,7 +104,7 @@ def _since(samples: Sequence[Sample], t0_ms: int) -> list[tuple[float, Sample]]:
 
 def _crossing(ts: Sequence[tuple[float, float]], level: float) -> float | None:
     """First time the series reaches ``level`` (rising), linearly interpolated."""
-    for (t0, v0), (t1, v1) in zip(ts, ts[1:], strict=False):
+    for (t0, v0), (t1, v1) in itertools.pairwise(ts):
         if v0 < level <= v1:
             return t0 + (level - v0) / (v1 - v0) * (t1 - t0) if v1 != v0 else t1
     if ts and ts[0][1] >= level:

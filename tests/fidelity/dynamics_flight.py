@@ -111,9 +111,7 @@ class Flight:
         start = self.phase_start_ms.setdefault(ph.id, t_ms)
         if ph.id not in self.anchor:
             self.anchor[ph.id] = self.hold_ned if self.hold_ned is not None else here
-            if ph.kind is Kind.POSITION:
-                self.hold_ned = _add(self.anchor[ph.id], ph.value_ned)
-            elif ph.kind is Kind.FULL:
+            if ph.kind in (Kind.POSITION, Kind.FULL):
                 self.hold_ned = _add(self.anchor[ph.id], ph.value_ned)
             elif ph.kind in (Kind.VELOCITY, Kind.ACCELERATION):
                 self.hold_ned = None

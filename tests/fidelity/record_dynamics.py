@@ -5,8 +5,9 @@
 Flies `tests.fidelity.dynamics.SEQUENCE` (tests/fidelity/dynamics_flight.py) ``--runs`` times (default 3, each
 from a fresh boot: PX4's simulated GPS noise makes single flights differ) against PX4 SIH (1x) and ArduCopter
 SITL (``--model +``, speed-up 3) and writes tests/fidelity/fixtures/{px4,ardupilot}_dynamics.json:
-the mean metrics over the flights (compared by test_dynamics_alike.py), each flight's and their spread, the conditions and a 10 Hz summary of the first flight, and the
-flights' whole 50 Hz traces beside it (``*_dynamics_trace.json.gz``, so changed metrics need no new flight). Runs as
+the mean metrics over the flights (compared by test_dynamics_alike.py), each flight's and their spread, the
+conditions and a 10 Hz summary of the first flight, and the flights' whole 50 Hz traces beside it
+(``*_dynamics_trace.json.gz``, so a changed metric needs no new flight: ``--refresh``). Runs as
 root: it re-runs itself in private namespaces (see tests/fidelity/sitl.py).
 """
 
@@ -99,7 +100,7 @@ def main(argv: list[str] | None = None) -> int:
     ap.add_argument("--out", type=Path, default=FIXTURES)
     ap.add_argument("--runs", type=int, default=3, help="flights per autopilot, each from a fresh boot (default 3)")
     ap.add_argument("--refresh", action="store_true",
-                    help="no flight: recompute the fixtures' metrics from their recorded traces (after a metric changed)")
+                    help="no flight: recompute the fixtures' metrics from their recorded traces (a metric changed)")
     args = ap.parse_args(argv)
     if args.refresh:
         for flavor in FIXTURE_FILES:
