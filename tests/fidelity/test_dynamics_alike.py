@@ -7,7 +7,8 @@ trace, so a changed metric needs no new flight. The skybid side is a real ``skyb
 same airframe as the real one (``--airframe px4-sih`` / ``arducopter-sitl``) with the autopilot's own
 response switched on (``--dynamics real``), flown by the same pymavlink driver. Metrics skybid does not match
 today are in ``KNOWN_DIFFERENCES`` with the figures and the reason, as xfail(strict=True): one that comes
-within 10 % XPASSes, which fails, until it leaves the list. The opt-in autopilot tier re-flies the real autopilot and checks the fixture still describes it.
+within 10 % XPASSes, which fails, until it leaves the list. The opt-in autopilot tier re-flies the real
+autopilot and checks the fixture still describes it.
 """
 
 from __future__ import annotations
