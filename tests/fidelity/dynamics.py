@@ -299,8 +299,8 @@ def trace_to_json(trace: Trace) -> dict[str, object]:
     phases = sorted({s.phase for s in trace.samples})
     return {"phase_start_ms": trace.phase_start_ms, "anchor_ned_m": {k: list(v) for k, v in trace.anchor_ned_m.items()},
             "disarmed_ms": trace.disarmed_ms, "ground_down_m": trace.ground_down_m, "phases": phases,
-            "samples": [[s.t_ms, phases.index(s.phase), *(round(v, 4) for v in s.pos_ned_m),
-                         *(round(v, 4) for v in s.vel_ned_m_s)] for s in trace.samples]}
+            "samples": [[s.t_ms, phases.index(s.phase), *(round(v, 3) for v in s.pos_ned_m),
+                         *(round(v, 3) for v in s.vel_ned_m_s)] for s in trace.samples]}
 
 
 def trace_from_json(doc: dict[str, Any]) -> Trace:
@@ -312,12 +312,12 @@ def trace_from_json(doc: dict[str, Any]) -> Trace:
                  float(doc["ground_down_m"]))
 
 
-def summary(trace: Trace, every_ms: int = 100) -> list[list[float | int | str]]:
-    """A small trace for the fixture: [t_ms, phase, x, y, z, vx, vy, vz] every ``every_ms``, rounded."""
+def summary(trace: Trace, every_ms: int = 200) -> list[list[float | int | str]]:
+    """A small trace for the fixture: [t_ms, phase, x, y, z, vx, vy, vz] every ``every_ms``, rounded to cm."""
     out: list[list[float | int | str]] = []
     next_ms = -math.inf
     for s in trace.samples:
         if s.t_ms >= next_ms:
-            out.append([s.t_ms, s.phase, *(round(v, 3) for v in s.pos_ned_m), *(round(v, 3) for v in s.vel_ned_m_s)])
+            out.append([s.t_ms, s.phase, *(round(v, 2) for v in s.pos_ned_m), *(round(v, 2) for v in s.vel_ned_m_s)])
             next_ms = s.t_ms + every_ms
     return out
