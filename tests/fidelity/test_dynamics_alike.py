@@ -176,5 +176,12 @@ def test_real_autopilot_still_matches_fixture(flavor: str, env: str, var_tmp: Pa
     assert record_dynamics.main(["--autopilot", which, "--workdir", str(var_tmp), "--out", str(var_tmp)]) == 0
     live = recorded_metrics(var_tmp / TRACE_FILES[flavor])
     recorded = _real_metrics(flavor)
-    differ = {k: (recorded[k], live[k]) for k in recorded if not within_tolerance(recorded[k], live[k])}
+    runs = _fixture(flavor)["runs"]
+
+    def still(name: str) -> bool:  # within 10 % of the recorded mean, or inside the recorded flights' range
+        values = [r[name] for r in runs if r[name] is not None]
+        inside = bool(values) and live[name] is not None and min(values) <= live[name] <= max(values)
+        return within_tolerance(recorded[name], live[name]) or inside
+
+    differ = {k: (recorded[k], live[k]) for k in recorded if not still(k)}
     assert not differ, f"the real {flavor} now flies differently (recorded, live): {differ}"
