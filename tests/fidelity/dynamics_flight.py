@@ -55,6 +55,7 @@ class Flight:
         self.ground_down_m = 0.0
         self.acks: dict[int, int] = {}
         self.texts: list[str] = []
+        self.params_seen: set[str] = set()  # names of the PARAM_VALUEs that came
         self.stamps: list[int] = []  # the newest sample times (the stream's rate)
         self.prearm_ok: bool | None = None  # SYS_STATUS's pre-arm health bit, once one came
         self._current: Phase | None = None
@@ -75,6 +76,8 @@ class Flight:
                 self.disarmed_ms = int(self.last.time_boot_ms)
             self.armed = armed
             self.custom_mode = int(m.custom_mode)
+        elif kind == "PARAM_VALUE":
+            self.params_seen.add(str(m.param_id).rstrip("\x00"))
         elif kind == "SYS_STATUS":
             self.prearm_ok = bool(m.onboard_control_sensors_health & PREARM_BIT)
         elif kind == "COMMAND_ACK":
@@ -159,12 +162,15 @@ class Flight:
         raise FlightError(f"no COMMAND_ACK for {cmd}")
 
     def set_param(self, name: str, value: float) -> None:
-        self.c.mav.param_set_send(self.c.target_system, self.c.target_component, name.encode(), value, 9)
-        self.wait(lambda: self._param_seen(name), 5.0, f"PARAM_VALUE {name}")
-
-    def _param_seen(self, name: str) -> bool:
-        m = self.pump()
-        return m is not None and m.get_type() == "PARAM_VALUE" and str(m.param_id).rstrip("\x00") == name
+        for _ in range(5):
+            self.params_seen.discard(name)
+            self.c.mav.param_set_send(self.c.target_system, self.c.target_component, name.encode(), value, 9)
+            end = time.monotonic() + 2.0
+            while name not in self.params_seen and time.monotonic() < end:
+                self.pump()
+            if name in self.params_seen:
+                return
+        raise FlightError(f"no PARAM_VALUE for {name}")
 
     # -- the flight ----------------------------------------------------------------------------------------
     def fly(self) -> Trace:
