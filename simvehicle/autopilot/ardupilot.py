@@ -14,13 +14,26 @@
 from __future__ import annotations
 
 import math
-from typing import ClassVar
+from typing import Any, ClassVar
 
 from simvehicle.autopilot.core import Autopilot
-from simvehicle.autopilot.guidance import SpeedLimits, Target
+from simvehicle.autopilot.guidance import GuidanceGains, SpeedLimits, Target
 from simvehicle.autopilot.interface import MavResult, SensedState, Setpoint, Severity, Vec3
+from simvehicle.autopilot.shaping import Shaper, ShapingLimits
 from skybid import flavors
 from skybid.flavors import Flavor, FlightMode
+
+_G = 9.81
+
+
+def _sqrt_controller(error: float, p: float, accel: float) -> float:
+    """ArduPilot's sqrt_controller: linear (p * error) near zero, sqrt(2 a |e|) shaped beyond a / p^2."""
+    if p <= 0.0 or accel <= 0.0:
+        return p * error
+    linear = accel / (p * p)
+    if abs(error) <= linear:
+        return p * error
+    return math.copysign(math.sqrt(2.0 * accel * (abs(error) - linear / 2.0)), error)
 
 
 class ArduPilotAutopilot(Autopilot):
@@ -54,6 +67,10 @@ class ArduPilotAutopilot(Autopilot):
                                   221, 222, 223, 530, 531, 600, 601, 1000, 1001, 2000, 2001, 2500, 2501, 3000,
                                   30001, 30002, 31000, 42600, 42703, 42704})
 
+    def __init__(self, *args: Any, **kwargs: Any) -> None:
+        super().__init__(*args, **kwargs)
+        self._shaper = Shaper()  # AC_PosControl's reference state in GUIDED
+
     @classmethod
     def battery_params(cls, capacity_mah: float) -> dict[str, float]:
         # Thresholds in mAh: keep them at PX4's fractions of this battery.
@@ -85,8 +102,13 @@ class ArduPilotAutopilot(Autopilot):
 
     def _disarm_delay_s(self) -> float:
         if self._has_flown and self.mode in (FlightMode.LAND, FlightMode.RTL, FlightMode.MISSION):
-            # LAND (and RTL's and AUTO's landing) disarms once land_complete holds: its detector's 1 s.
-            return 1.0
+            # LAND (and RTL's and AUTO's landing) disarms once land_complete holds: its detector's 1 s; with real
+            # dynamics also once the motors have spooled down to ground idle (MOT_SPOOL_TIM_DN, 0: MOT_SPOOL_TIME).
+            if not self.options.real_dynamics:
+                return 1.0
+            p = self.params
+            spool = p.get("MOT_SPOOL_TIM_DN") if p.get("MOT_SPOOL_TIM_DN") > 0 else p.get("MOT_SPOOL_TIME")
+            return 1.0 + max(spool, 0.0)
         return self.params.get("DISARM_DELAY")
 
     # -- modes and take-off --------------------------------------------------------------------------
@@ -162,8 +184,50 @@ class ArduPilotAutopilot(Autopilot):
     def _offboard_limits(self) -> SpeedLimits:
         return self._limits()
 
-    def _land_speed(self) -> float:
-        return self.params.get("LAND_SPEED") / 100.0
+    def _shape(self, target: Target, s: SensedState, dt_s: float) -> Target:
+        # GUIDED flies every target through AC_PosControl's input shaping (WPNAV_SPEED*, WPNAV_ACCEL*, PSC_JERK_*);
+        # the other modes fly their own targets, and GUIDED restarts the reference from the vehicle.
+        if self.mode is not FlightMode.OFFBOARD or not self.options.real_dynamics:
+            self._shaper.pos = None
+            return target
+        p = self.params
+        lim = ShapingLimits(p.get("WPNAV_SPEED") / 100.0, p.get("WPNAV_SPEED_UP") / 100.0,
+                            p.get("WPNAV_SPEED_DN") / 100.0, max(p.get("WPNAV_ACCEL") / 100.0, 0.1),
+                            max(p.get("WPNAV_ACCEL_Z") / 100.0, 0.1), max(p.get("PSC_JERK_XY"), 0.1),
+                            max(p.get("PSC_JERK_Z"), 0.1))
+        return self._shaper.step(target, s.pos_enu_m, s.vel_enu_m_s, lim, dt_s)
+
+    def _tilt_time_constant_s(self) -> float:
+        return max(self.params.get("ATC_INPUT_TC"), 0.0)  # AC_AttitudeControl's input shaping time constant
+
+    def _gains(self) -> GuidanceGains:
+        # AC_PosControl: P position (PSC_POSXY_P / PSC_POSZ_P), PID velocity (PSC_VELXY_*, PSC_VELZ_P);
+        # the horizontal acceleration is bounded by the lean angle ANGLE_MAX (cdeg).
+        p = self.params
+        lean = math.radians(min(max(p.get("ANGLE_MAX") / 100.0, 10.0), 80.0))
+        real = self.options.real_dynamics  # the I and D terms only with real dynamics
+        return GuidanceGains(
+            kp_pos_xy_1_s=p.get("PSC_POSXY_P"), kp_pos_z_1_s=p.get("PSC_POSZ_P"),
+            kp_vel_xy_1_s=p.get("PSC_VELXY_P"), kp_vel_z_1_s=p.get("PSC_VELZ_P"),
+            ki_vel_xy_1_s2=p.get("PSC_VELXY_I") if real else 0.0, kd_vel_xy=p.get("PSC_VELXY_D") if real else 0.0,
+            # the vertical acceleration loop's integrator (PSC_ACCZ_I) leaves no steady climb-rate error
+            ki_vel_z_1_s2=p.get("PSC_VELZ_P") * p.get("PSC_ACCZ_I") if real else 0.0,
+            d_on_error=True,
+            acc_max_xy_m_s2=_G * math.tan(lean), acc_max_z_m_s2=4.0, int_max_xy_m_s2=_G * math.tan(lean))
+
+    def _land_speed(self, height_m: float) -> float:
+        # Mode::land_run_vertical_control: a sqrt controller towards LAND_ALT_LOW, bounded between LAND_SPEED
+        # and LAND_SPEED_HIGH (0: WPNAV_SPEED_DN), so the whole descent below LAND_ALT_LOW is at LAND_SPEED.
+        p = self.params
+        slow = abs(p.get("LAND_SPEED")) / 100.0
+        if not self.options.real_dynamics:
+            return slow
+        high = p.get("LAND_SPEED_HIGH") / 100.0
+        fast = max(slow, high if high > 0 else p.get("WPNAV_SPEED_DN") / 100.0)
+        err_m = height_m - max(p.get("LAND_ALT_LOW"), 100.0) / 100.0
+        if err_m <= 0.0:
+            return slow
+        return min(fast, max(slow, _sqrt_controller(err_m, p.get("PSC_POSZ_P"), p.get("WPNAV_ACCEL_Z") / 100.0)))
 
     def _manual_target(self) -> Target:
         # ArduPilot ALT_HOLD/LOITER without RC: throttle at zero -> the vehicle descends.
