@@ -45,7 +45,21 @@ more than s0 + L_r behind, δ = 0
 and V with respect to the original reference resumes V̇ = −k1|σ|² − k2|z|² < 0; during the encounter the
 bend and the barrier correction are bounded, transient inputs (ISS, §3.3). The bypass is a heuristic, not
 a planner: several obstacles just add their bends, and the barrier remains the guarantee. Not covered (as
-in §3.4): inner-loop lag, sampling, estimation error (use the margin δ).
+in §3.4): sampling and estimation error (use the margin δ).
+
+What is actually sent (the real autopilots)
+-------------------------------------------
+The lemma holds for the acceleration the vehicle *executes*, so the runners put an execution stage
+(:mod:`onboard.control.execution`) around this step: (1) the velocity is made the derivative of the
+position it is certified against (:mod:`onboard.control.estimate`; the autopilots' estimates are not
+consistent, ArduCopter's by 1.7 cm/s); (2) the step is taken for the state predicted over the autopilot's
+response lag, with the acceleration already commanded until then, so the certified command is the one in
+force when it takes effect (the lag of §3.4's "inner loop", 0.1 s on the real autopilots); (3) where the
+autopilot executes the setpoint open-loop (PX4), an observer cancels what it does not execute (drag), so
+executed ≈ certified up to the observer's error; where it closes its own loop on the setpoint
+(ArduCopter), that loop does it. The autopilot must also be able to follow the command: ArduCopter's
+input shaping limits its rate of change to ``PSC_JERK_XY`` (the launcher sets the maximum, 20 m/s³). What
+remains uncertified is the residual of (2) and (3), bounded but not zero: the margin δ covers it.
 
 Performance: the hot path is float arithmetic on tuples (one numpy ufunc on a 3-vector costs about as
 much as the whole CLF); the parts are module-level functions called directly, so the split into
