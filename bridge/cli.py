@@ -104,6 +104,10 @@ def _add_run_arguments(p: argparse.ArgumentParser) -> None:
                             "../shared/sitl)")
         p.add_argument("--speedup", type=_positive_float, default=None, metavar="K",
                        help="the autopilots' speed-up (default: chosen for the machine's cores and the fleet)")
+        p.add_argument("--in-process", action="store_true",
+                       help="the world and every drone in this process: the same signed MAVLink frames and gossip "
+                            "messages over in-memory links, stepped as soon as every answer is in (lockstep only; "
+                            "not with --vehicle, --autopilot, --bridge, --secure or injected faults)")
     else:
         p.add_argument("--controllers", action="store_true",
                        help="compare the control laws even for a scenario with charging pads")
@@ -122,7 +126,12 @@ def _cmd_run(args: argparse.Namespace) -> int:
     from bridge.autopilots.sitl import AutopilotError
 
     try:
-        result = asyncio.run(_cancel_on_sigterm(run(req)))
+        if args.in_process:
+            from bridge.inproc import run_in_process
+
+            result = asyncio.run(_cancel_on_sigterm(run_in_process(req)))
+        else:
+            result = asyncio.run(_cancel_on_sigterm(run(req)))
     except (ScenarioError, AutopilotError) as err:
         print(f"skybid run: error: {err}", file=sys.stderr)
         return 2

@@ -19,7 +19,8 @@ import sys
 import time
 from dataclasses import dataclass, field
 from pathlib import Path
-from typing import Any
+from collections.abc import Callable
+from typing import IO, Any
 
 from onboard.mission.circle import RunOptions, run_circle, write_json
 from onboard.mission.events import EventLog
@@ -31,6 +32,7 @@ from onboard.vehicle.link_config import LinkConfig
 from onboard.vehicle.link_errors import ActionError, ConnectError, LinkError
 from onboard.vehicle.link_events import LinkStats
 from onboard.vehicle.spinloop import spin_loop
+from onboard.vehicle.transports import LinkEnd, Transport
 from skybid.endpoints import EndpointError
 from skybid.flavors import Flavor
 from skybid.frames import GeoOrigin
@@ -335,7 +337,17 @@ async def _main_roster(args: argparse.Namespace, shutdown: Shutdown) -> int:
     return 0
 
 
-async def _main(args: argparse.Namespace, shutdown: Shutdown) -> int:
+@dataclass(frozen=True, slots=True)
+class Wiring:
+    """A drone that shares its process with the world and the fleet (``skybid run --in-process``): its vehicle
+    link's transport, its gossip session and where its event lines go, instead of sockets, zenoh and stdout."""
+
+    transport: Callable[[LinkEnd], Transport]
+    session: Callable[[], Any] | None = None
+    stream: IO[str] | None = None
+
+
+async def _main(args: argparse.Namespace, shutdown: Shutdown, wiring: Wiring | None = None) -> int:
     apply_fleet(args)
     if args.scenario is None:
         return await _main_roster(args, shutdown)
@@ -345,7 +357,8 @@ async def _main(args: argparse.Namespace, shutdown: Shutdown) -> int:
     drone = scenario.drone(args.drone_id)
     if args.out is not None:
         args.out.mkdir(parents=True, exist_ok=True)
-    log = EventLog(args.drone_id, args.out / "events.jsonl" if args.out else None)
+    log = EventLog(args.drone_id, args.out / "events.jsonl" if args.out else None,
+                   wiring.stream if wiring is not None else None)
     controller = ControllerKind(args.controller) if args.controller else scenario.mission.controller
     options = RunOptions(controller, args.out, bypass=not args.no_bypass)
     signing = signing_from_key_file(args.signing_key) if args.signing_key else None
@@ -354,8 +367,9 @@ async def _main(args: argparse.Namespace, shutdown: Shutdown) -> int:
     fleet = fleet_options(args)
     route_fence(drone.base_enu_m, scenario.mission.takeoff_alt_m, fleet.max_alt_m, fleet.fence_radius_m)  # check
     wall0 = time.monotonic()
+    url = args.vehicle if wiring is not None else await resolve_ports_url(args.vehicle, args.drone_id)
     try:
-        async with open_link(await resolve_ports_url(args.vehicle, args.drone_id), config) as link:
+        async with open_link(url, config, transport=wiring.transport if wiring is not None else None) as link:
             log("connected", link.state.vehicle_time_s, flavor=link.flavor.value if link.flavor else "?")
             kill_task = start_kill(scenario, args, link, log) if args.inject_faults else None  # noqa: F841
             link_log = asyncio.get_running_loop().create_task(log_link_events(link, log))  # noqa: F841
@@ -372,6 +386,8 @@ async def _main(args: argparse.Namespace, shutdown: Shutdown) -> int:
                 zcfg = zenoh_config(args)
                 bus_options = fault_bus_options(scenario, args, link) if args.inject_faults else {}
                 bus_options |= link_guard_options(args)
+                if wiring is not None and wiring.session is not None:
+                    bus_options["session_factory"] = wiring.session
                 summary, done = await run_mission(link, scenario, drone, options, log, zcfg,
                                                         args.mission or scenario.name, fleet, shutdown.stop,
                                                         bus_options=bus_options)
@@ -432,3 +448,25 @@ def run_from_args(args: argparse.Namespace) -> int:
         return 1
     finally:
         loop.close()
+
+
+async def run_wired(argv: list[str], wiring: Wiring, shutdown: Shutdown | None = None) -> int:
+    """One drone of an in-process fleet: ``python -m onboard ARGV``'s mission and exit code, in the caller's
+    event loop, over ``wiring`` (no signal handlers, no loop of its own; event lines go to ``wiring.stream``)."""
+    parser = argparse.ArgumentParser(prog="python -m onboard", description=__doc__)
+    add_arguments(parser)
+    args = parser.parse_args(argv)
+    shutdown = shutdown or Shutdown()
+    out = wiring.stream or sys.stdout
+    try:
+        return await _main(args, shutdown, wiring)
+    except (ScenarioError, EndpointError, SigningKeyError, KeyError, ValueError) as err:
+        print(f"python -m onboard: error: {err}", file=out, flush=True)
+        return 2
+    except (ConnectError, ActionError, LinkError, FleetUnreachableError) as err:
+        print(f"drone={args.drone_id} event=failed reason=\"{err}\"", file=out, flush=True)
+        return 1
+    except Exception as err:  # a crash of the mission logic: the vehicle was handed back first (daemon)
+        logging.getLogger("onboard").exception("mission crashed")
+        print(f"drone={args.drone_id} event=failed reason=\"{type(err).__name__}: {err}\"", file=out, flush=True)
+        return 1

@@ -129,8 +129,11 @@ class ZenohBus:
         incarnation: int | None = None,
         clock: Callable[[], float] = time.monotonic,
         link_guard: LinkGuard | None = None,
+        session_factory: Callable[[], Any] | None = None,
     ) -> None:
         self.mission = mission
+        # An in-process session (`onboard.gossip.memory_session`) instead of opening zenoh with the config.
+        self._session_factory = session_factory
         self._link_guard = link_guard
         self.drone_id = drone_id
         self.core = GossipNode(
@@ -280,7 +283,10 @@ class ZenohBus:
         """Open the session and declare subscribers, queryable and publishers (no token yet)."""
         loop = asyncio.get_running_loop()
         self._loop = loop
-        self._session = await open_session(to_zenoh(self._zconfig), self._open_timeout_s)
+        if self._session_factory is not None:
+            self._session = self._session_factory()
+        else:
+            self._session = await open_session(to_zenoh(self._zconfig), self._open_timeout_s)
         if self._link_guard is not None:  # a fleet keystore's node: count links from non-members
             self._link_guard.attach(self._session, self._refused_link)
         try:
@@ -374,7 +380,10 @@ class ZenohBus:
                 entity.undeclare()
         self._entities.clear()
         self._publishers.clear()
-        await close_session(session, self._close_timeout_s, self.drone_id)
+        if self._session_factory is not None:
+            session.close()  # type: ignore[no-untyped-call]
+        else:
+            await close_session(session, self._close_timeout_s, self.drone_id)
 
     # -- zenoh threads → loop ------------------------------------------------------------------------
 
@@ -486,7 +495,7 @@ async def open_bus(
     """Open a drone's bus; close it (token first, then the session, bounded) on exit.
 
     ``options`` are the keyword arguments of :class:`ZenohBus` (``gossip``, ``faults``, timeouts,
-    ``queue_size``, ``incarnation``, ``clock``).
+    ``queue_size``, ``incarnation``, ``clock``, ``session_factory``).
 
     Raises
     ------

@@ -57,7 +57,14 @@ from onboard.vehicle.telemetry import (
     VehicleState,
     VelocitySetpoint,
 )
-from onboard.vehicle.transports import SerialTransport, TcpTransport, Transport, UdpTransport, check_endpoint
+from onboard.vehicle.transports import (
+    LinkEnd,
+    SerialTransport,
+    TcpTransport,
+    Transport,
+    UdpTransport,
+    check_endpoint,
+)
 from skybid.endpoints import Endpoint, Scheme
 from skybid.flavors import Flavor, FlightMode
 from skybid.mavcodec import SigningConfig, raw_frame, signing_timestamp
@@ -77,10 +84,12 @@ def signing_from_key_file(path: Path, *, require_signed: bool = True, link_id: i
 class VehicleLink:
     """The onboard computer's link to its autopilot. Create it with `open_link`."""
 
-    def __init__(self, core: LinkCore, endpoint: Endpoint, tick_s: float) -> None:
+    def __init__(self, core: LinkCore, endpoint: Endpoint, tick_s: float,
+                 transport: Callable[[LinkEnd], Transport] | None = None) -> None:
         self.core = core
         self.endpoint = endpoint
         self.tick_s = tick_s
+        self._make_transport = transport  # an in-memory link (`open_link(transport=...)`) instead of the endpoint's
         self._transport: Transport | None = None
         self._failure: Exception | None = None  # raised by the receive task
         self._wake = asyncio.Event()
@@ -339,7 +348,9 @@ class VehicleLink:
         ep = self.endpoint
         loop = asyncio.get_running_loop()
         try:
-            if ep.scheme in (Scheme.UDP_OUT, Scheme.UDP_IN):
+            if self._make_transport is not None:
+                self._transport = self._make_transport(self)
+            elif ep.scheme in (Scheme.UDP_OUT, Scheme.UDP_IN):
                 peer = (ep.host, ep.port) if ep.scheme is Scheme.UDP_OUT else None
                 local = None if ep.scheme is Scheme.UDP_OUT else (ep.host, ep.port)
                 _, proto = await loop.create_datagram_endpoint(lambda: UdpTransport(self, peer), local_addr=local,
@@ -382,8 +393,10 @@ class VehicleLink:
 
 @contextlib.asynccontextmanager
 async def open_link(url: str, config: LinkConfig = LinkConfig(), *, connect_timeout_s: float = 30.0,
-                    tick_s: float = 0.01) -> AsyncIterator[VehicleLink]:
-    """Open the link on ``url`` and wait for the autopilot's HEARTBEAT.
+                    tick_s: float = 0.01, transport: Callable[[LinkEnd], Transport] | None = None
+                    ) -> AsyncIterator[VehicleLink]:
+    """Open the link on ``url`` and wait for the autopilot's HEARTBEAT. ``transport``: make the link's
+    transport from this instead (an in-memory link, `transports.MemoryTransport`); ``url`` then only names it.
 
     Raises
     ------
@@ -392,12 +405,12 @@ async def open_link(url: str, config: LinkConfig = LinkConfig(), *, connect_time
     ConnectError
         If the endpoint cannot be opened or no autopilot is heard within ``connect_timeout_s`` (wall).
     """
-    endpoint = check_endpoint(url)
+    endpoint = check_endpoint(url) if transport is None else Endpoint(Scheme.UDP_OUT, url, 0)
     if config.signing is not None and config.signing.initial_timestamp == 0:
         # Signing timestamps guard against replay across runs: they come from the wall clock.
         config = dataclasses.replace(config, signing=dataclasses.replace(
             config.signing, initial_timestamp=signing_timestamp(time.time())))
-    link = VehicleLink(LinkCore(config), endpoint, tick_s)
+    link = VehicleLink(LinkCore(config), endpoint, tick_s, transport)
     # Python 3.11's TaskGroup wraps an exception raised in its body in an ExceptionGroup: catch ours and the
     # caller's and raise them unchanged once the group is done (cancellation passes through untouched).
     failure: Exception | None = None

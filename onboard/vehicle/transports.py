@@ -4,7 +4,8 @@ speak.
 Theory of operation
 -------------------
 Transports only move bytes: a UDP `DatagramProtocol` (``udpout://`` sends to a fixed address, ``udpin://``
-binds and answers whoever sent last), a TCP stream (``tcp://``, a client, as to ArduPilot SITL's 5760) or a
+binds and answers whoever sent last), an in-memory datagram link (`MemoryTransport`, for a fleet that shares
+one process with its simulated world: the same frames, handed over as bytes), a TCP stream (``tcp://``, a client, as to ArduPilot SITL's 5760) or a
 serial port (``serial:///dev/ttyX:baud``, termios raw mode + ``loop.add_reader``). What arrives is handed at
 once, from the transport's callback, to the link (`LinkEnd`), which feeds its core; the link writes the frames
 its core produces with ``send``.
@@ -16,6 +17,7 @@ import asyncio
 import logging
 import os
 import termios
+from collections.abc import Callable
 from typing import Protocol, cast
 
 from onboard.vehicle.link_errors import ConnectError
@@ -77,6 +79,31 @@ class UdpTransport(Transport, asyncio.DatagramProtocol):
     def close(self) -> None:
         if self.transport is not None:
             self.transport.close()
+
+
+class MemoryTransport(Transport):
+    """A datagram link inside one process: what the link writes goes to ``peer`` as one datagram of bytes
+    (the frames of one write, concatenated, as a UDP peer may receive them), and the other side hands its
+    datagrams to `deliver`. Both ends see only bytes, so the protocol path is the wire's."""
+
+    def __init__(self, link: LinkEnd, peer: Callable[[bytes], None]) -> None:
+        self.link = link
+        self.peer: Callable[[bytes], None] | None = peer
+        self.unsent = 0
+
+    def deliver(self, data: bytes) -> None:
+        """A datagram from the other end."""
+        if self.peer is not None:
+            self.link._feed(data, datagram=True)
+
+    def send(self, frames: list[bytes]) -> None:
+        if self.peer is None:
+            self.unsent += len(frames)
+            return
+        self.peer(b"".join(frames))
+
+    def close(self) -> None:
+        self.peer = None
 
 
 class TcpTransport(Transport):
