@@ -17,15 +17,20 @@ import asyncio
 import contextlib
 import dataclasses
 import json
+import threading
 import time
 from pathlib import Path
-from typing import IO, Any
+from typing import IO, TYPE_CHECKING, Any
 
 from bridge.launcher import LOCKSTEP_FLEET_TIMEOUT_S, RunRequest, default_out_dir
 from bridge.results import collect
-from skybid.scenario import ScenarioError
+from onboard.vehicle.transports import LinkEnd, MemoryTransport, Transport
+from skybid.scenario import MissionKind, ScenarioError
 from skybid.scenario_files import load_scenario
 from skybid.signing import write_run_keys
+
+if TYPE_CHECKING:  # the world and the onboard stack are imported inside the run: their imports count in its time
+    from simvehicle.memory import MemoryEndpoint
 
 STALL_S = 60.0  # wall seconds without the answer of a partner that can answer: a bug, logged and released
 
@@ -66,7 +71,6 @@ async def run_in_process(req: RunRequest) -> dict[str, Any]:
                             "run it without --in-process")
     from onboard.cli.daemon import Wiring, run_wired
     from onboard.gossip.memory_session import MemoryMesh
-    from onboard.vehicle.transports import LinkEnd, MemoryTransport, Transport
     from simvehicle.memory import MemoryRunner
     from simvehicle.record import RunRecorder
     from simvehicle.world.config import load_world
@@ -102,9 +106,14 @@ async def run_in_process(req: RunRequest) -> dict[str, Any]:
     runner.on_tick = recorder.after_tick
     runner.on_event = recorder.event
     world.warm_up()
-    import zenoh  # the bus compares sample kinds with zenoh's enum (no session is opened)
+    mesh: MemoryMesh | None = None
+    if scenario.mission.kind is not MissionKind.CIRCLE:  # a circle has no fleet: no gossip stack to import
+        import zenoh  # the bus compares sample kinds with zenoh's enum (no session is opened)
 
-    mesh = MemoryMesh(kinds=(zenoh.SampleKind.PUT, zenoh.SampleKind.DELETE))
+        mesh = MemoryMesh(kinds=(zenoh.SampleKind.PUT, zenoh.SampleKind.DELETE))
+        from onboard.allocation.auction import share_finish_guard
+
+        share_finish_guard(threading.Lock())
     mission_id = f"{scenario.name}-inproc"[:64]
     (out / "mesh.json").write_text(json.dumps({"mission": mission_id, "in_process": True}))
     codes: dict[int, int] = {}
@@ -119,7 +128,7 @@ async def run_in_process(req: RunRequest) -> dict[str, Any]:
             endpoint.attach(transport.deliver)
             return _Closing(transport, endpoint)
 
-        return Wiring(make, mesh.open, stream)
+        return Wiring(make, mesh.open if mesh is not None else None, stream)
 
     async def drone(drone_id: int) -> None:
         ddir = out / f"drone{drone_id}"
@@ -133,6 +142,7 @@ async def run_in_process(req: RunRequest) -> dict[str, Any]:
             runner.endpoint(drone_id).detach()
 
     budget_s = scenario.mission.time_limit_s + 120
+    started_s = 0.0
     world_task: asyncio.Task[Any] | None = None
     try:
         async with asyncio.timeout(budget_s):
@@ -143,6 +153,7 @@ async def run_in_process(req: RunRequest) -> dict[str, Any]:
                 await runner.run()
 
             world_task = asyncio.create_task(world_run())
+            started_s = time.monotonic() - wall0
             await asyncio.gather(*drones)
     except TimeoutError:
         pass
@@ -167,6 +178,10 @@ async def run_in_process(req: RunRequest) -> dict[str, Any]:
     result = collect(scenario if req.rebid else scenario.with_mission(rebid=False), out, controller, codes, wall_s)
     result["stopped_by_operator"] = stopped
     result["in_process"] = True
+    # Where the wall time went: set-up before the first tick (imports, kernels, files), the lockstep loop.
+    result["timing"] = {"setup_s": round(started_s, 3), "loop_s": round(runner.stats.wall_s, 3),
+                        "ticks": runner.stats.ticks, "held_s": round(runner.held_s, 3),
+                        "loop_us_per_tick": round(1e6 * runner.stats.wall_s / max(1, runner.stats.ticks), 1)}
     (out / "result.json").write_text(json.dumps(result, indent=2))
     if stopped:
         raise asyncio.CancelledError
@@ -179,10 +194,10 @@ def _codec_stats(servers: list[Any]) -> Any:
     return sim_faults.codec_stats(servers)
 
 
-class _Closing:
+class _Closing(Transport):
     """The drone's transport; closing it tells the world the client is gone (a process that exits)."""
 
-    def __init__(self, inner: Any, endpoint: Any) -> None:
+    def __init__(self, inner: Transport, endpoint: MemoryEndpoint) -> None:
         self.inner = inner
         self.endpoint = endpoint
 

@@ -8,7 +8,7 @@ take-off done) a few milliseconds of wall time late, and the world, whose sample
 meanwhile, runs on 1-3 ticks; under load more. So event times are compared to ``TIME_TOL_S``, distances and
 charges to a small tolerance, and what depends on the wall clock or the transport is left out:
 
-* wall time and real-time factor, the output folder, the mode flag;
+* wall time and real-time factor (and the in-process run's ``timing``), the output folder, the mode flag;
 * MAVLink frame counts and gossip message counts (heartbeats and re-publications follow the wall clock);
 * ``final_soc`` (a drone charging on its pad after the mission gains charge until it is stopped, in wall time).
 """
@@ -24,7 +24,7 @@ DISTANCE_TOL_M = 0.01
 SOC_TOL = 0.005
 
 EXCLUDED = frozenset({"wall_time_s", "real_time_factor", "out_dir", "in_process", "mavlink", "stopped_by_operator",
-                      "final_soc", "messages"})
+                      "final_soc", "messages", "timing"})
 _TIME_KEYS = ("_s", "at_s")
 _DISTANCE_KEYS = ("_m",)
 _SOC_KEYS = ("soc", "min_soc", "soc_at_returns")

@@ -106,6 +106,7 @@ class MemoryRunner:
         self._partner: dict[int, bool] = {s.sysid: False for s in servers}
         self._following_at_answer: dict[int, bool] = {s.sysid: False for s in servers}
         self._all_connected = asyncio.Event()
+        self.held_s = 0.0  # wall seconds the clock waited for answers beyond the settling (holds, slow clients)
 
     def endpoint(self, sysid: int) -> MemoryEndpoint:
         return next(ep for ep in self.endpoints if ep.server.sysid == sysid)
@@ -175,8 +176,14 @@ class MemoryRunner:
         if not pending:
             return
         self.stats.lockstep_waits += 1
-        yields = 0
         start = time.monotonic()
+        try:
+            await self._hold(pending, start)
+        finally:
+            self.held_s += time.monotonic() - start
+
+    async def _hold(self, pending: list[VehicleServer], start: float) -> None:
+        yields = 0
         next_keepalive = start + self.keepalive_s
         while pending and not self._stop:
             if all(self._released(s) for s in pending):

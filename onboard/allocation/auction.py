@@ -23,8 +23,10 @@ with :class:`AllocationDone`, then :class:`HashesAgreed` when every member's
 
 from __future__ import annotations
 
+import contextlib
 from collections.abc import Mapping
 from dataclasses import dataclass, field
+from typing import TYPE_CHECKING, Any
 
 from onboard.allocation.auction_rule import AuctionRule
 from onboard.allocation.chaos_bid import ChaosBidRule
@@ -33,6 +35,36 @@ from onboard.allocation.instance import Instance, instance_from_dict, instance_f
 from onboard.allocation.messages import Bid, LocalProtocolError, RemoteProtocolError, RoundAward, StateMessage
 from onboard.allocation.result import AllocationOutput, AllocationResult, allocation_output, evaluate_assignment, finish
 from onboard.allocation.rounds import BidRule, RoundState, advance, close_round
+
+if TYPE_CHECKING:
+    from onboard.allocation.assignment import Assignment
+    from onboard.allocation.routing import Problem
+
+# The local search after the last round is a pure function of the epoch's inputs (their digest) and the closed
+# rounds, identical on every drone. Drones that share a process (``skybid run --in-process``) share its result
+# instead of each running the same search (a second of CPU at 20x200); one drone per process misses every time.
+_FINISHED: dict[tuple[str, tuple[tuple[int, ...], ...], frozenset[int]], Assignment] = {}
+_FINISHED_MAX = 32
+_finish_guard: contextlib.AbstractContextManager[Any] = contextlib.nullcontext()
+
+
+def share_finish_guard(guard: contextlib.AbstractContextManager[Any]) -> None:
+    """Drones of one process on several threads (their gossip workers) finish the same epoch at the same
+    moment: with a lock here the first runs the search and the others wait for its result."""
+    global _finish_guard
+    _finish_guard = guard
+
+
+def _finish_shared(digest: str, problem: Problem, config: AllocatorConfig, state: RoundState) -> Assignment:
+    key = (digest, tuple(tuple(r) for r in state.routes), frozenset(state.open))
+    with _finish_guard:
+        hit = _FINISHED.get(key)
+        if hit is None:
+            hit = finish(problem, config, state)
+            while len(_FINISHED) >= _FINISHED_MAX:
+                _FINISHED.pop(next(iter(_FINISHED)))
+            _FINISHED[key] = hit
+    return hit
 
 __all__ = [
     "AllocationDone",
@@ -298,7 +330,8 @@ class AllocationNode:
                 del self._bids[key]
             changed = True
         if state.done and self._result is None:
-            self._result = evaluate_assignment(problem, finish(problem, self.inputs.config, state))
+            assignment = _finish_shared(self._digest, problem, self.inputs.config, state)
+            self._result = evaluate_assignment(problem, assignment)
             self._hashes[self.drone_id] = self._result.assignment_hash
             changed = True
             outputs.append(AllocationDone(self._result))

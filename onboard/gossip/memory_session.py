@@ -208,7 +208,7 @@ class MemoryMesh:
         for q, query in zip(targets, queries, strict=True):
             q.callback(query)
         deadline = time.monotonic() + timeout
-        for query in queries:
+        for _query in queries:
             if not pending.acquire(timeout=max(0.0, deadline - time.monotonic())):
                 break
         for query in queries:

@@ -16,20 +16,24 @@ import contextlib
 import os
 import signal
 from collections.abc import Callable
-from typing import Any
+from typing import TYPE_CHECKING, Any
 
-from onboard.gossip.zenoh_bus import FaultConfig
 from onboard.mission.events import EventLog
 from onboard.vehicle.link import VehicleLink
 from onboard.vehicle.link_events import ActionFinished, ActionKind, FailsafeResume, LinkLost, LinkRestored
 from skybid.flavors import Flavor, mode_name
 from skybid.scenario import FailureKind, Faults, Partition
 
+if TYPE_CHECKING:  # zenoh and the gossip stack: imported when a fleet mission needs them, not for a circle
+    from onboard.gossip.zenoh_bus import FaultConfig
+
 KILL_POLL_S = 0.002  # wall seconds between looks at the vehicle clock (lockstep waits for our answers anyway)
 
 
 def bus_faults(faults: Faults, drone_id: int) -> FaultConfig:
     g = faults.gossip
+    from onboard.gossip.zenoh_bus import FaultConfig
+
     return FaultConfig(g.loss_frac, g.latency_s, g.jitter_s, faults.seed)
 
 

@@ -5,10 +5,10 @@ Theory of operation
 -------------------
 Transports only move bytes: a UDP `DatagramProtocol` (``udpout://`` sends to a fixed address, ``udpin://``
 binds and answers whoever sent last), an in-memory datagram link (`MemoryTransport`, for a fleet that shares
-one process with its simulated world: the same frames, handed over as bytes), a TCP stream (``tcp://``, a client, as to ArduPilot SITL's 5760) or a
-serial port (``serial:///dev/ttyX:baud``, termios raw mode + ``loop.add_reader``). What arrives is handed at
-once, from the transport's callback, to the link (`LinkEnd`), which feeds its core; the link writes the frames
-its core produces with ``send``.
+one process with its simulated world: the same frames, handed over as bytes), a TCP stream (``tcp://``, a
+client, as to ArduPilot SITL's 5760) or a serial port (``serial:///dev/ttyX:baud``, termios raw mode +
+``loop.add_reader``). What arrives is handed at once, from the transport's callback, to the link (`LinkEnd`),
+which feeds its core; the link writes the frames its core produces with ``send``.
 """
 
 from __future__ import annotations
