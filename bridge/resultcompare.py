@@ -61,4 +61,6 @@ def differences(a: Any, b: Any, path: str = "", key: str = "") -> list[str]:
     tol = _tolerance(key)
     if math.isnan(a) and math.isnan(b):
         return []
-    return [] if abs(a - b) <= tol + 1e-9 else [f"{path}: {a!r} vs {b!r} (tolerance {tol:g})"]
+    if abs(a - b) <= tol + 1e-9:
+        return []
+    return [f"{path}: {a!r} vs {b!r}" + (f" (tolerance {tol:g})" if tol else "")]
