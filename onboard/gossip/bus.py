@@ -217,6 +217,13 @@ def _sender_of(message: BusMessage) -> NodeId | None:
     return None  # records are relayed: any drone may publish any record
 
 
+# Decoded samples by (mission, key, payload): decoding is a pure function of them and the messages are frozen, so
+# the drones of one process (``skybid run --in-process``, where every subscriber receives the same payload)
+# decode each sample once instead of once per receiver. Across processes every payload is new: one miss each.
+_DECODED: dict[tuple[str, str, bytes], tuple[NodeId, BusMessage]] = {}
+_DECODED_MAX = 4096
+
+
 def decode_sample(mission: str, key_expr: str, payload: bytes) -> tuple[NodeId, BusMessage]:
     """Decode a received sample: key checked against the mission, topic against the message kind, and
     the key's node against the sender named in the payload.
@@ -226,6 +233,18 @@ def decode_sample(mission: str, key_expr: str, payload: bytes) -> tuple[NodeId, 
     BusProtocolError
         Foreign or malformed key, invalid payload, or key and payload disagreeing.
     """
+    memo_key = (mission, key_expr, bytes(payload))
+    hit = _DECODED.get(memo_key)
+    if hit is not None:
+        return hit
+    decoded = _decode_sample(mission, key_expr, payload)
+    if len(_DECODED) >= _DECODED_MAX:
+        _DECODED.clear()
+    _DECODED[memo_key] = decoded
+    return decoded
+
+
+def _decode_sample(mission: str, key_expr: str, payload: bytes) -> tuple[NodeId, BusMessage]:
     node, topic = parse_key(key_expr, mission)
     if topic is Topic.ALIVE:
         raise BusProtocolError(f"key {key_expr!r}: {topic.value} carries no payload")
