@@ -46,12 +46,12 @@ def arducopter_binary() -> str | None:
     return str(default) if default.exists() else None
 
 
-def run_once(scenario: str, mode: str, out: Path) -> tuple[dict[str, Any], float]:
+def run_once(scenario: str, mode: str, out: Path, speedup: float | None = None) -> tuple[dict[str, Any], float]:
     cmd = [sys.executable, "-m", "bridge.cli", "run", scenario, "--out", str(out), "--quiet"]
     if mode == "inproc":
         cmd.append("--in-process")
     elif mode == "arducopter":
-        cmd += ["--autopilot", "arducopter"]
+        cmd += ["--autopilot", "arducopter", *(["--speedup", f"{speedup:g}"] if speedup else [])]
     t0 = time.monotonic()
     proc = subprocess.run(cmd, capture_output=True, text=True, cwd=ROOT)
     process_s = time.monotonic() - t0
@@ -72,7 +72,11 @@ def main() -> None:
     ap.add_argument("--repeat", type=int, default=2)
     ap.add_argument("--modes", default="inproc,multi", help="comma-separated: inproc, multi")
     ap.add_argument("--no-arducopter", action="store_true")
+    ap.add_argument("--arducopter-speedup", type=float, default=50.0,
+                    help="ArduCopter's --speedup (default 50: the 37-38x of /work/shared/sitl/README.md; 0: skybid's "
+                         "default for the machine)")
     ap.add_argument("--write-docs", action="store_true")
+    ap.add_argument("--keep", type=Path, default=None, metavar="DIR", help="keep every run's folder under DIR")
     args = ap.parse_args()
     scenarios = args.scenario or list(SCENARIOS)
     modes = [m for m in args.modes.split(",") if m]
@@ -84,26 +88,29 @@ def main() -> None:
              "|---|---|---|---|---|---|---|---|---|---|---|---|"]
     print(header, flush=True)
     print("\n".join(lines[2:]), flush=True)
+    ardu = not args.no_arducopter and arducopter_binary() is not None
     jobs: list[tuple[str, str]] = []
     for scenario in scenarios:
-        for _ in range(args.repeat):
+        for _ in range(args.repeat):  # interleaved: a change of load hits every mode
             jobs += [(scenario, m) for m in modes]
-    if not args.no_arducopter and arducopter_binary() is not None and "circle" in scenarios:
-        jobs += [("circle", "arducopter")] * args.repeat
+            if ardu and scenario == "circle":
+                jobs.append((scenario, "arducopter"))
     rows: dict[tuple[str, str], list[tuple[dict[str, Any], float, str]]] = {}
-    with tempfile.TemporaryDirectory() as tmp:
+    with tempfile.TemporaryDirectory() as scratch:
+        tmp = str(args.keep) if args.keep is not None else scratch
         for k, (scenario, mode) in enumerate(jobs):
             load = _load().split()[0]
-            doc, process_s = run_once(scenario, mode, Path(tmp) / f"{k}-{scenario}-{mode}")
+            doc, process_s = run_once(scenario, mode, Path(tmp) / f"{k}-{scenario}-{mode}",
+                                      args.arducopter_speedup or None)
             rows.setdefault((scenario, mode), []).append((doc, process_s, load))
             multi = rows.get((scenario, "multi"), [])
             same = "—"
             if mode == "inproc" and multi:
                 diff = differences(multi[-1][0], doc)
-                same = "yes" if not diff else "NO: " + "; ".join(diff[:3])
+                same = "yes" if not diff else f"NO ({len(diff)}): " + "; ".join(diff[:3])
             elif mode == "multi" and rows.get((scenario, "inproc")):
                 diff = differences(doc, rows[(scenario, "inproc")][-1][0])
-                same = "yes" if not diff else "NO: " + "; ".join(diff[:3])
+                same = "yes" if not diff else f"NO ({len(diff)}): " + "; ".join(diff[:3])
             timing = doc.get("timing") or {}
             line = (f"| {scenario} | {mode} | {doc.get('completed')} | {doc.get('sim_time_s')} | "
                     f"{doc.get('wall_time_s')} | {process_s:.2f} | **{doc.get('real_time_factor')}×** | "
