@@ -16,13 +16,16 @@ from __future__ import annotations
 import asyncio
 import contextlib
 import dataclasses
+import io
 import json
 import threading
 import time
+from collections.abc import Callable
 from pathlib import Path
-from typing import IO, TYPE_CHECKING, Any
+from typing import IO, TYPE_CHECKING, Any, cast
 
 from bridge.launcher import LOCKSTEP_FLEET_TIMEOUT_S, RunRequest, default_out_dir
+from bridge.progress import Progress
 from bridge.results import collect
 from onboard.vehicle.transports import LinkEnd, MemoryTransport, Transport
 from skybid.scenario import MissionKind, ScenarioError
@@ -120,6 +123,8 @@ async def run_in_process(req: RunRequest) -> dict[str, Any]:
     stopped = False
     streams: list[IO[str]] = []
 
+    echo = None if req.quiet else Progress(scenario)
+
     def wiring_for(drone_id: int, stream: IO[str]) -> Wiring:
         endpoint = runner.endpoint(drone_id)
 
@@ -133,7 +138,8 @@ async def run_in_process(req: RunRequest) -> dict[str, Any]:
     async def drone(drone_id: int) -> None:
         ddir = out / f"drone{drone_id}"
         ddir.mkdir(exist_ok=True)
-        stream = open(ddir / "onboard.log", "w")  # noqa: SIM115 - closed after the run
+        log_file = open(ddir / "onboard.log", "w")  # noqa: SIM115 - closed after the run
+        stream = cast(IO[str], _Lines(log_file, echo))  # a text stream EventLog prints to
         streams.append(stream)
         argv = _onboard_argv(req, ref, drone_id, ddir, controller.value, mission_id, keys.get(drone_id))
         try:
@@ -207,3 +213,30 @@ class _Closing(Transport):
     def close(self) -> None:
         self.inner.close()
         self.endpoint.detach()
+
+
+class _Lines(io.TextIOBase):
+    """A drone's event lines: into its onboard.log, and each whole line to the progress display (as the
+    launcher's pump does with an onboard process's stdout)."""
+
+    def __init__(self, sink: IO[str], echo: Callable[[str], None] | None) -> None:
+        self.sink = sink
+        self.echo = echo
+        self.partial = ""
+
+    def write(self, text: str) -> int:
+        self.sink.write(text)
+        if self.echo is not None:
+            self.partial += text
+            *lines, self.partial = self.partial.split("\n")
+            for line in lines:
+                self.echo(line)
+        return len(text)
+
+    def flush(self) -> None:
+        if not self.sink.closed:
+            self.sink.flush()
+
+    def close(self) -> None:
+        super().close()
+        self.sink.close()
