@@ -36,6 +36,9 @@ if TYPE_CHECKING:  # the world and the onboard stack are imported inside the run
     from simvehicle.memory import MemoryEndpoint
 
 STALL_S = 60.0  # wall seconds without the answer of a partner that can answer: a bug, logged and released
+# A drone holds its tick's answer while the fleet agrees an epoch: with no grace to stay under (the
+# multi-process world's is 3 s), an epoch's allocation never lets vehicle time pass, however slow the machine.
+AGREE_HOLD_S = STALL_S / 2
 
 
 def check_request(req: RunRequest) -> None:
@@ -52,7 +55,8 @@ def _onboard_argv(req: RunRequest, ref: str, drone_id: int, ddir: Path, controll
                   key: Path | None) -> list[str]:
     """The arguments `bridge.launcher.run` gives ``python -m onboard`` (minus the sockets)."""
     args = ["--scenario", ref, "--id", str(drone_id), "--vehicle", f"memory:vehicle{drone_id}", "--out", str(ddir),
-            "--controller", controller, "--mission", mission_id, "--fleet-timeout-s", str(LOCKSTEP_FLEET_TIMEOUT_S)]
+            "--controller", controller, "--mission", mission_id, "--fleet-timeout-s", str(LOCKSTEP_FLEET_TIMEOUT_S),
+            "--agree-hold-s", str(AGREE_HOLD_S)]
     if not req.bypass:
         args.append("--no-bypass")
     if not req.rebid:
@@ -133,7 +137,7 @@ async def run_in_process(req: RunRequest) -> dict[str, Any]:
             endpoint.attach(transport.deliver)
             return _Closing(transport, endpoint)
 
-        return Wiring(make, mesh.open if mesh is not None else None, stream)
+        return Wiring(make, mesh.open if mesh is not None else None, stream, lambda: world.t_s)
 
     async def drone(drone_id: int) -> None:
         ddir = out / f"drone{drone_id}"

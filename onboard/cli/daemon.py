@@ -84,6 +84,9 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
                         "(default: every other drone of the mission)")
     p.add_argument("--fleet-timeout-s", type=_positive, default=60.0, metavar="S",
                    help="wall seconds to wait for those peers; then exit 1 without arming (default 60)")
+    p.add_argument("--agree-hold-s", type=_positive, default=None, metavar="S",
+                   help="lockstep: wall seconds a tick's answer may be held while the fleet agrees an epoch (default "
+                        "2, below the world's grace; skybid run --in-process, which has no grace, passes more)")
     p.add_argument("--idle-timeout-s", type=_idle, default=None, metavar="S|inf",
                    help="when every waypoint is visited, stay landed and take new tasks (a mission uploaded "
                         "through skybid bridge) until S wall seconds pass without any (inf: until stopped); "
@@ -234,7 +237,7 @@ def fleet_options(args: argparse.Namespace) -> FleetOptions:
     no_fleet = bool(getattr(args, "no_fleet", False))
     return FleetOptions(require_peers=0 if no_fleet else args.require_peers, fleet_timeout_s=args.fleet_timeout_s,
                         max_alt_m=args.max_alt_m, fence_radius_m=args.fence_radius_m, on_exit=ExitAction(args.on_exit),
-                        idle_timeout_s=args.idle_timeout_s)
+                        idle_timeout_s=args.idle_timeout_s, agree_hold_s=getattr(args, "agree_hold_s", None))
 
 
 def zenoh_config(args: argparse.Namespace) -> Any:
@@ -345,6 +348,7 @@ class Wiring:
     transport: Callable[[LinkEnd], Transport]
     session: Callable[[], Any] | None = None
     stream: IO[str] | None = None
+    pose_clock: Callable[[], float] | None = None  # the world's clock: neighbours' poses age in vehicle time
 
 
 async def _main(args: argparse.Namespace, shutdown: Shutdown, wiring: Wiring | None = None) -> int:
@@ -388,6 +392,8 @@ async def _main(args: argparse.Namespace, shutdown: Shutdown, wiring: Wiring | N
                 bus_options |= link_guard_options(args)
                 if wiring is not None and wiring.session is not None:
                     bus_options["session_factory"] = wiring.session
+                if wiring is not None and wiring.pose_clock is not None:
+                    bus_options["pose_clock"] = wiring.pose_clock
                 summary, done = await run_mission(link, scenario, drone, options, log, zcfg,
                                                         args.mission or scenario.name, fleet, shutdown.stop,
                                                         bus_options=bus_options)

@@ -130,10 +130,14 @@ class ZenohBus:
         clock: Callable[[], float] = time.monotonic,
         link_guard: LinkGuard | None = None,
         session_factory: Callable[[], Any] | None = None,
+        pose_clock: Callable[[], float] | None = None,
     ) -> None:
         self.mission = mission
         # An in-process session (`onboard.gossip.memory_session`) instead of opening zenoh with the config.
         self._session_factory = session_factory
+        # What the arrival of a pose is stamped with, and its age judged by (`PoseSeen.wall_s`): the wall clock,
+        # or an in-process run's world clock, so that a pose's staleness never depends on how fast the run is.
+        self.pose_clock: Callable[[], float] = pose_clock or clock
         self._link_guard = link_guard
         self.drone_id = drone_id
         self.core = GossipNode(
@@ -470,7 +474,7 @@ class ZenohBus:
             self._worker.push((_Item.SAMPLE, key_expr, payload))
             return
         self.stats.poses += 1
-        self.poses[msg.drone_id] = PoseSeen(msg.pos_enu_m, msg.vel_enu_m_s, msg.time_boot_ms, self._clock(),
+        self.poses[msg.drone_id] = PoseSeen(msg.pos_enu_m, msg.vel_enu_m_s, msg.time_boot_ms, self.pose_clock(),
                                              msg.avoiding)
 
     def _to_worker(self, item: _InboxItem) -> None:  # loop thread
@@ -495,7 +499,7 @@ async def open_bus(
     """Open a drone's bus; close it (token first, then the session, bounded) on exit.
 
     ``options`` are the keyword arguments of :class:`ZenohBus` (``gossip``, ``faults``, timeouts,
-    ``queue_size``, ``incarnation``, ``clock``, ``session_factory``).
+    ``queue_size``, ``incarnation``, ``clock``, ``session_factory``, ``pose_clock``).
 
     Raises
     ------

@@ -47,6 +47,8 @@ class FleetOptions:
     once every waypoint the fleet knows is visited, stay landed at the base and take new tasks (a mission
     uploaded through the ground bridge) for up to this many wall seconds of idleness (an operator's time, not
     the simulation's; ``inf``: until stopped); None ends the mission then, as without a bridge.
+    ``agree_hold_s``: wall seconds a lockstep tick's answer may be held while the fleet agrees an epoch (None:
+    the runner's default, below a multi-process world's grace; an in-process run has no grace and waits longer).
     """
 
     require_peers: int | None = None
@@ -56,6 +58,7 @@ class FleetOptions:
     on_exit: ExitAction = ExitAction.HOLD
     frame_offset_m: Vec3 = (0.0, 0.0, 0.0)  # fleet frame = vehicle frame + this (`frame_offset`)
     idle_timeout_s: float | None = None
+    agree_hold_s: float | None = None
 
 
 class FleetUnreachableError(RuntimeError):

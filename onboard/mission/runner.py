@@ -142,13 +142,14 @@ class MissionRunner:
         return set(self.bus.core.visited) | set(self.logic.visited)
 
     def neighbours(self) -> list[Neighbour]:
-        return neighbours_from_poses(self.bus.poses, self.drone.drone_id, time.monotonic())
+        return neighbours_from_poses(self.bus.poses, self.drone.drone_id, self.bus.pose_clock())
 
     async def hold_for_decisions(self) -> None:
         """Lockstep hook: hold this tick's answer while the fleet decides an epoch that concerns us (bounded),
         so that allocation takes no vehicle time."""
         bus = self.bus
-        deadline = time.monotonic() + AGREE_HOLD_S
+        hold_s = self.fleet.agree_hold_s if self.fleet.agree_hold_s is not None else AGREE_HOLD_S
+        deadline = time.monotonic() + hold_s
         held_at_s = self.link.state.vehicle_time_s
         while time.monotonic() < deadline:
             now_s = self.link.state.vehicle_time_s
