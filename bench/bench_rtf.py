@@ -62,6 +62,15 @@ def run_once(scenario: str, mode: str, out: Path, speedup: float | None = None) 
     return doc, process_s
 
 
+def lockstep_timeouts(out: Path) -> int:
+    """The world's lockstep grace expiries (multi-process runs): each let vehicle time pass without an answer,
+    which makes a run's timings depend on the machine's load."""
+    events = out / "sim_events.jsonl"
+    if not events.exists():
+        return 0
+    return sum('"lockstep_timeout"' in line for line in events.read_text().splitlines())
+
+
 def _load() -> str:
     return " ".join(f"{x:.1f}" for x in os.getloadavg())
 
@@ -84,8 +93,8 @@ def main() -> None:
               f"Python {platform.python_version()}; load average at the start {_load()}")
     lines = [header, "",
              "| scenario | mode | completed | sim s | wall s | process s | real-time factor | set-up s | loop µs/tick "
-             "| load | same result as multi-process | target |",
-             "|---|---|---|---|---|---|---|---|---|---|---|---|"]
+             "| lockstep timeouts | load | same result as multi-process | target |",
+             "|---|---|---|---|---|---|---|---|---|---|---|---|---|"]
     print(header, flush=True)
     print("\n".join(lines[2:]), flush=True)
     ardu = not args.no_arducopter and arducopter_binary() is not None
@@ -100,8 +109,9 @@ def main() -> None:
         tmp = str(args.keep) if args.keep is not None else scratch
         for k, (scenario, mode) in enumerate(jobs):
             load = _load().split()[0]
-            doc, process_s = run_once(scenario, mode, Path(tmp) / f"{k}-{scenario}-{mode}",
-                                      args.arducopter_speedup or None)
+            out = Path(tmp) / f"{k}-{scenario}-{mode}"
+            doc, process_s = run_once(scenario, mode, out, args.arducopter_speedup or None)
+            timeouts = lockstep_timeouts(out)
             rows.setdefault((scenario, mode), []).append((doc, process_s, load))
             multi = rows.get((scenario, "multi"), [])
             same = "—"
@@ -114,7 +124,8 @@ def main() -> None:
             timing = doc.get("timing") or {}
             line = (f"| {scenario} | {mode} | {doc.get('completed')} | {doc.get('sim_time_s')} | "
                     f"{doc.get('wall_time_s')} | {process_s:.2f} | **{doc.get('real_time_factor')}×** | "
-                    f"{timing.get('setup_s', '—')} | {timing.get('loop_us_per_tick', '—')} | {load} | {same} | "
+                    f"{timing.get('setup_s', '—')} | {timing.get('loop_us_per_tick', '—')} | {timeouts} | {load} | "
+                    f"{same} | "
                     f"{TARGETS.get(scenario, '') if mode != 'arducopter' else 'reference'} |")
             lines.append(line)
             print(line, flush=True)
