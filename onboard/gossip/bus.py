@@ -221,7 +221,9 @@ def _sender_of(message: BusMessage) -> NodeId | None:
 # the drones of one process (``skybid run --in-process``, where every subscriber receives the same payload)
 # decode each sample once instead of once per receiver. Across processes every payload is new: one miss each.
 _DECODED: dict[tuple[str, str, bytes], tuple[NodeId, BusMessage]] = {}
-_DECODED_MAX = 4096
+_DECODED_MAX = 1024  # entries; and at most _DECODED_MAX_BYTES of payloads (epoch states of 20 drones are large)
+_DECODED_MAX_BYTES = 16 * 1024 * 1024
+_decoded_bytes = 0
 
 
 def decode_sample(mission: str, key_expr: str, payload: bytes) -> tuple[NodeId, BusMessage]:
@@ -233,14 +235,17 @@ def decode_sample(mission: str, key_expr: str, payload: bytes) -> tuple[NodeId, 
     BusProtocolError
         Foreign or malformed key, invalid payload, or key and payload disagreeing.
     """
+    global _decoded_bytes
     memo_key = (mission, key_expr, bytes(payload))
     hit = _DECODED.get(memo_key)
     if hit is not None:
         return hit
     decoded = _decode_sample(mission, key_expr, payload)
-    if len(_DECODED) >= _DECODED_MAX:
+    if len(_DECODED) >= _DECODED_MAX or _decoded_bytes + len(payload) > _DECODED_MAX_BYTES:
         _DECODED.clear()
+        _decoded_bytes = 0
     _DECODED[memo_key] = decoded
+    _decoded_bytes += len(payload)
     return decoded
 
 

@@ -90,3 +90,19 @@ def test_results_compare_decisions_exactly_and_times_to_a_few_ticks() -> None:
     late = {**base, "drones": [{**base["drones"][0], "returns": [{"at_s": 27.0, "reason": "battery"}]}]}  # type: ignore[dict-item]
     assert len(differences(base, late)) == 1
     assert differences(base, {**base, "completed": False}) == [".completed: True vs False"]
+
+
+def test_decoded_samples_are_shared_and_bad_ones_are_never_cached() -> None:
+    import pytest
+
+    from onboard.gossip import bus
+
+    pose = bus.Pose(3, 1200, (1.0, 2.0, 3.0), (0.0, 0.5, 0.0), True)
+    key = bus.key("m", 3, bus.Topic.POSE)
+    payload = bus.encode(pose)
+    first = bus.decode_sample("m", key, payload)
+    assert first == (3, pose)
+    assert bus.decode_sample("m", key, bytes(payload)) is first  # another receiver: the same decoded message
+    for _ in range(2):  # a bad sample fails every time, for every receiver
+        with pytest.raises(bus.BusProtocolError):
+            bus.decode_sample("m", bus.key("m", 4, bus.Topic.POSE), payload)  # key and sender disagree
