@@ -24,7 +24,7 @@ from collections.abc import Callable
 from pathlib import Path
 from typing import IO, TYPE_CHECKING, Any, cast
 
-from bridge.launcher import LOCKSTEP_FLEET_TIMEOUT_S, RunRequest, default_out_dir
+from bridge.launcher import LOCKSTEP_FLEET_TIMEOUT_S, SIM_RESPONSE_LAG_S, RunRequest, default_out_dir
 from bridge.progress import Progress
 from bridge.results import collect
 from onboard.vehicle.transports import LinkEnd, MemoryTransport, Transport
@@ -56,7 +56,9 @@ def _onboard_argv(req: RunRequest, ref: str, drone_id: int, ddir: Path, controll
     """The arguments `bridge.launcher.run` gives ``python -m onboard`` (minus the sockets)."""
     args = ["--scenario", ref, "--id", str(drone_id), "--vehicle", f"memory:vehicle{drone_id}", "--out", str(ddir),
             "--controller", controller, "--mission", mission_id, "--fleet-timeout-s", str(LOCKSTEP_FLEET_TIMEOUT_S),
-            "--agree-hold-s", str(AGREE_HOLD_S)]
+            "--agree-hold-s", str(AGREE_HOLD_S), "--response-lag-s", str(SIM_RESPONSE_LAG_S)]
+    if req.own_control is not None:
+        args += ["--own-control", req.own_control]
     if not req.bypass:
         args.append("--no-bypass")
     if not req.rebid:

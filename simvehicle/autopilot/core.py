@@ -33,7 +33,7 @@ from collections import deque
 from dataclasses import dataclass
 
 from simvehicle.autopilot.flavor import FlavorRules
-from simvehicle.autopilot.guidance import SpeedLimits, Target, horizontal_distance, track
+from simvehicle.autopilot.guidance import SpeedLimits, Target, TrackerState, horizontal_distance, track
 from simvehicle.autopilot.interface import (
     AttitudeTarget,
     CurrentItemChanged,
@@ -123,6 +123,9 @@ class Autopilot(FlavorRules):
         self._prearm_reported = False
         self._ap_brake_stopped = False
         self._yaw_rate_at_s: float | None = None  # when the yaw-rate setpoint was last integrated
+        self._tracker = TrackerState()  # the velocity loop's integral and filtered derivative
+        self._guided_at_s: float | None = None  # the last tick the position controller ran
+        self._tilt_acc: tuple[float, float] | None = None  # the lagged horizontal acceleration (real dynamics)
 
     # -- status -------------------------------------------------------------------------------------
     def prearm_ok(self, now: float) -> bool:
@@ -323,10 +326,29 @@ class Autopilot(FlavorRules):
         self._update_landed(now, s)
         self._failsafes(now, s)
         if not self.armed:
+            self._reset_tracker()
             return InnerCommand(motors_on=False, yaw_rad=s.yaw_rad)
         if self.landed_state is LandedState.ON_GROUND and not self._wants_climb(now, s):
+            self._reset_tracker()  # no integral wind-up on the ground (both autopilots reset it there)
             return InnerCommand(motors_on=True, idle=True, yaw_rad=s.yaw_rad)
         return self._guide(now, s)
+
+    def _reset_tracker(self) -> None:
+        self._tracker.reset()
+        self._guided_at_s = None
+        self._tilt_acc = None
+
+    def _tilt_response(self, acc: Vec3, dt_s: float) -> Vec3:
+        """Real dynamics: the horizontal acceleration follows the demand with the attitude loop's time constant
+        (skybid's own attitude loop, in the physics, is much faster than the real autopilots')."""
+        tau = self._tilt_time_constant_s() if self.options.real_dynamics else 0.0
+        if tau <= 0.0:
+            return acc
+        prev = self._tilt_acc if self._tilt_acc is not None else (0.0, 0.0)
+        k = min(1.0, dt_s / tau) if dt_s > 0 else 0.0
+        ax, ay = prev[0] + k * (acc[0] - prev[0]), prev[1] + k * (acc[1] - prev[1])
+        self._tilt_acc = (ax, ay)
+        return (ax, ay, acc[2])
 
     def _update_landed(self, now: float, s: SensedState) -> None:
         if s.on_ground:
@@ -390,8 +412,7 @@ class Autopilot(FlavorRules):
                 limits = self._offboard_limits()
             yaw = self.target_yaw_rad
         elif mode is FlightMode.TAKEOFF:  # only PX4 has a TAKEOFF mode (ArduPilot takes off in GUIDED)
-            up = self.params.get("MPC_TKO_SPEED")
-            limits = SpeedLimits(limits.xy_m_s, up, limits.down_m_s)
+            limits = SpeedLimits(limits.xy_m_s, self._takeoff_climb_limit(now), limits.down_m_s)
             target = Target(pos_enu_m=self._hold_point)
             if s.pos_enu_m[2] >= self._takeoff_alt_m - 0.2:
                 self._say(Severity.INFO, "Takeoff detected")
@@ -407,7 +428,11 @@ class Autopilot(FlavorRules):
             manual = mode in (FlightMode.ALTCTL, FlightMode.STABILIZED, FlightMode.MANUAL)
             target = self._manual_target() if manual else Target(pos_enu_m=self._hold_point)
         self.target = target
-        acc = track(s.pos_enu_m, s.vel_enu_m_s, target, limits)
+        dt_s = 0.0 if self._guided_at_s is None else min(max(now - self._guided_at_s, 0.0), 0.1)
+        self._guided_at_s = now
+        acc = track(s.pos_enu_m, s.vel_enu_m_s, self._shape(target, s, dt_s), limits, self._gains(), self._tracker,
+                    dt_s)
+        acc = self._tilt_response(acc, dt_s)
         return InnerCommand(acc_enu_m_s2=acc, yaw_rad=yaw, motors_on=True)
 
     def _attitude_fresh(self, now: float) -> bool:
@@ -440,7 +465,8 @@ class Autopilot(FlavorRules):
 
     def _land_target(self, s: SensedState) -> Target:
         p = self._hold_point
-        return Target(pos_enu_m=(p[0], p[1], s.pos_enu_m[2]), vel_enu_m_s=(0.0, 0.0, -self._land_speed()))
+        speed = self._land_speed(s.pos_enu_m[2] - self.home_enu_m[2])  # the ground is at home's height
+        return Target(pos_enu_m=(p[0], p[1], s.pos_enu_m[2]), vel_enu_m_s=(0.0, 0.0, -speed))
 
     def _rtl_target(self, now: float, s: SensedState) -> Target:
         home = self.home_enu_m
@@ -520,7 +546,7 @@ class Autopilot(FlavorRules):
                 return Target(pos_enu_m=self._hold_point)
             if not self.in_air:
                 self._reach(m.current, now)
-                return Target(vel_enu_m_s=(0.0, 0.0, -self._land_speed()))
+                return Target(vel_enu_m_s=(0.0, 0.0, -self._land_speed(0.0)))
             return self._land_target(s)
         # NAV_WAYPOINT: fly to it, wait param1 seconds inside the acceptance radius.
         dest = self._item_position(item, s)

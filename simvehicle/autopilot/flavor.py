@@ -14,7 +14,7 @@ from __future__ import annotations
 from abc import ABC, abstractmethod
 from typing import ClassVar
 
-from simvehicle.autopilot.guidance import SpeedLimits, Target
+from simvehicle.autopilot.guidance import GuidanceGains, SpeedLimits, Target
 from simvehicle.autopilot.interface import MavResult, SensedState, Setpoint, Vec3
 from skybid.flavors import Flavor, FlightMode
 
@@ -123,9 +123,25 @@ class FlavorRules(ABC):
     def _offboard_limits(self) -> SpeedLimits:
         """Speed limits while following external setpoints."""
 
+    def _tilt_time_constant_s(self) -> float:
+        """Real dynamics: the attitude loop's time constant for the tilt (0: immediate)."""
+        return 0.0
+
+    def _takeoff_climb_limit(self, now: float) -> float:
+        """PX4's AUTO.TAKEOFF: the climb-speed limit at ``now`` [m/s] (only PX4 has a TAKEOFF mode)."""
+        return 0.0
+
     @abstractmethod
-    def _land_speed(self) -> float:
-        """Descent speed of LAND [m/s]."""
+    def _shape(self, target: Target, s: SensedState, dt_s: float) -> Target:
+        """What the position controller flies for ``target`` this tick (ArduPilot shapes it, PX4 does not)."""
+
+    @abstractmethod
+    def _gains(self) -> GuidanceGains:
+        """The position controller's gains and acceleration limits, from the served parameters (MPC_* / PSC_*)."""
+
+    @abstractmethod
+    def _land_speed(self, height_m: float) -> float:
+        """Descent speed of LAND at ``height_m`` above the ground [m/s]."""
 
     @abstractmethod
     def _manual_target(self) -> Target:
