@@ -17,9 +17,10 @@ import os
 import signal
 import sys
 import time
+from collections.abc import Callable
 from dataclasses import dataclass, field
 from pathlib import Path
-from typing import Any
+from typing import IO, Any
 
 from onboard.mission.circle import OwnControl, RunOptions, run_circle, write_json
 from onboard.mission.events import EventLog
@@ -31,6 +32,7 @@ from onboard.vehicle.link_config import LinkConfig
 from onboard.vehicle.link_errors import ActionError, ConnectError, LinkError
 from onboard.vehicle.link_events import LinkStats
 from onboard.vehicle.spinloop import spin_loop
+from onboard.vehicle.transports import LinkEnd, Transport
 from skybid.endpoints import EndpointError
 from skybid.flavors import Flavor
 from skybid.frames import GeoOrigin
@@ -88,6 +90,9 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
                         "(default: every other drone of the mission)")
     p.add_argument("--fleet-timeout-s", type=_positive, default=60.0, metavar="S",
                    help="wall seconds to wait for those peers; then exit 1 without arming (default 60)")
+    p.add_argument("--agree-hold-s", type=_positive, default=None, metavar="S",
+                   help="lockstep: wall seconds a tick's answer may be held while the fleet agrees an epoch (default "
+                        "2, below the world's grace; skybid run --in-process, which has no grace, passes more)")
     p.add_argument("--idle-timeout-s", type=_idle, default=None, metavar="S|inf",
                    help="when every waypoint is visited, stay landed and take new tasks (a mission uploaded "
                         "through skybid bridge) until S wall seconds pass without any (inf: until stopped); "
@@ -238,7 +243,7 @@ def fleet_options(args: argparse.Namespace) -> FleetOptions:
     no_fleet = bool(getattr(args, "no_fleet", False))
     return FleetOptions(require_peers=0 if no_fleet else args.require_peers, fleet_timeout_s=args.fleet_timeout_s,
                         max_alt_m=args.max_alt_m, fence_radius_m=args.fence_radius_m, on_exit=ExitAction(args.on_exit),
-                        idle_timeout_s=args.idle_timeout_s)
+                        idle_timeout_s=args.idle_timeout_s, agree_hold_s=getattr(args, "agree_hold_s", None))
 
 
 def zenoh_config(args: argparse.Namespace) -> Any:
@@ -341,7 +346,18 @@ async def _main_roster(args: argparse.Namespace, shutdown: Shutdown) -> int:
     return 0
 
 
-async def _main(args: argparse.Namespace, shutdown: Shutdown) -> int:
+@dataclass(frozen=True, slots=True)
+class Wiring:
+    """A drone that shares its process with the world and the fleet (``skybid run --in-process``): its vehicle
+    link's transport, its gossip session and where its event lines go, instead of sockets, zenoh and stdout."""
+
+    transport: Callable[[LinkEnd], Transport]
+    session: Callable[[], Any] | None = None
+    stream: IO[str] | None = None
+    pose_clock: Callable[[], float] | None = None  # the world's clock: neighbours' poses age in vehicle time
+
+
+async def _main(args: argparse.Namespace, shutdown: Shutdown, wiring: Wiring | None = None) -> int:
     apply_fleet(args)
     if args.scenario is None:
         return await _main_roster(args, shutdown)
@@ -351,7 +367,8 @@ async def _main(args: argparse.Namespace, shutdown: Shutdown) -> int:
     drone = scenario.drone(args.drone_id)
     if args.out is not None:
         args.out.mkdir(parents=True, exist_ok=True)
-    log = EventLog(args.drone_id, args.out / "events.jsonl" if args.out else None)
+    log = EventLog(args.drone_id, args.out / "events.jsonl" if args.out else None,
+                   wiring.stream if wiring is not None else None)
     controller = ControllerKind(args.controller) if args.controller else scenario.mission.controller
     options = RunOptions(controller, args.out, bypass=not args.no_bypass,
                          own_control=OwnControl(args.own_control) if args.own_control else None,
@@ -362,8 +379,9 @@ async def _main(args: argparse.Namespace, shutdown: Shutdown) -> int:
     fleet = fleet_options(args)
     route_fence(drone.base_enu_m, scenario.mission.takeoff_alt_m, fleet.max_alt_m, fleet.fence_radius_m)  # check
     wall0 = time.monotonic()
+    url = args.vehicle if wiring is not None else await resolve_ports_url(args.vehicle, args.drone_id)
     try:
-        async with open_link(await resolve_ports_url(args.vehicle, args.drone_id), config) as link:
+        async with open_link(url, config, transport=wiring.transport if wiring is not None else None) as link:
             log("connected", link.state.vehicle_time_s, flavor=link.flavor.value if link.flavor else "?")
             kill_task = start_kill(scenario, args, link, log) if args.inject_faults else None  # noqa: F841
             link_log = asyncio.get_running_loop().create_task(log_link_events(link, log))  # noqa: F841
@@ -380,6 +398,10 @@ async def _main(args: argparse.Namespace, shutdown: Shutdown) -> int:
                 zcfg = zenoh_config(args)
                 bus_options = fault_bus_options(scenario, args, link) if args.inject_faults else {}
                 bus_options |= link_guard_options(args)
+                if wiring is not None and wiring.session is not None:
+                    bus_options["session_factory"] = wiring.session
+                if wiring is not None and wiring.pose_clock is not None:
+                    bus_options["pose_clock"] = wiring.pose_clock
                 summary, done = await run_mission(link, scenario, drone, options, log, zcfg,
                                                         args.mission or scenario.name, fleet, shutdown.stop,
                                                         bus_options=bus_options)
@@ -440,3 +462,25 @@ def run_from_args(args: argparse.Namespace) -> int:
         return 1
     finally:
         loop.close()
+
+
+async def run_wired(argv: list[str], wiring: Wiring, shutdown: Shutdown | None = None) -> int:
+    """One drone of an in-process fleet: ``python -m onboard ARGV``'s mission and exit code, in the caller's
+    event loop, over ``wiring`` (no signal handlers, no loop of its own; event lines go to ``wiring.stream``)."""
+    parser = argparse.ArgumentParser(prog="python -m onboard", description=__doc__)
+    add_arguments(parser)
+    args = parser.parse_args(argv)
+    shutdown = shutdown or Shutdown()
+    out = wiring.stream or sys.stdout
+    try:
+        return await _main(args, shutdown, wiring)
+    except (ScenarioError, EndpointError, SigningKeyError, KeyError, ValueError) as err:
+        print(f"python -m onboard: error: {err}", file=out, flush=True)
+        return 2
+    except (ConnectError, ActionError, LinkError, FleetUnreachableError) as err:
+        print(f"drone={args.drone_id} event=failed reason=\"{err}\"", file=out, flush=True)
+        return 1
+    except Exception as err:  # a crash of the mission logic: the vehicle was handed back first (daemon)
+        logging.getLogger("onboard").exception("mission crashed")
+        print(f"drone={args.drone_id} event=failed reason=\"{type(err).__name__}: {err}\"", file=out, flush=True)
+        return 1

@@ -129,8 +129,15 @@ class ZenohBus:
         incarnation: int | None = None,
         clock: Callable[[], float] = time.monotonic,
         link_guard: LinkGuard | None = None,
+        session_factory: Callable[[], Any] | None = None,
+        pose_clock: Callable[[], float] | None = None,
     ) -> None:
         self.mission = mission
+        # An in-process session (`onboard.gossip.memory_session`) instead of opening zenoh with the config.
+        self._session_factory = session_factory
+        # What the arrival of a pose is stamped with, and its age judged by (`PoseSeen.wall_s`): the wall clock,
+        # or an in-process run's world clock, so that a pose's staleness never depends on how fast the run is.
+        self.pose_clock: Callable[[], float] = pose_clock or clock
         self._link_guard = link_guard
         self.drone_id = drone_id
         self.core = GossipNode(
@@ -280,7 +287,10 @@ class ZenohBus:
         """Open the session and declare subscribers, queryable and publishers (no token yet)."""
         loop = asyncio.get_running_loop()
         self._loop = loop
-        self._session = await open_session(to_zenoh(self._zconfig), self._open_timeout_s)
+        if self._session_factory is not None:
+            self._session = self._session_factory()
+        else:
+            self._session = await open_session(to_zenoh(self._zconfig), self._open_timeout_s)
         if self._link_guard is not None:  # a fleet keystore's node: count links from non-members
             self._link_guard.attach(self._session, self._refused_link)
         try:
@@ -374,7 +384,10 @@ class ZenohBus:
                 entity.undeclare()
         self._entities.clear()
         self._publishers.clear()
-        await close_session(session, self._close_timeout_s, self.drone_id)
+        if self._session_factory is not None:
+            session.close()  # type: ignore[no-untyped-call]
+        else:
+            await close_session(session, self._close_timeout_s, self.drone_id)
 
     # -- zenoh threads → loop ------------------------------------------------------------------------
 
@@ -461,7 +474,7 @@ class ZenohBus:
             self._worker.push((_Item.SAMPLE, key_expr, payload))
             return
         self.stats.poses += 1
-        self.poses[msg.drone_id] = PoseSeen(msg.pos_enu_m, msg.vel_enu_m_s, msg.time_boot_ms, self._clock(),
+        self.poses[msg.drone_id] = PoseSeen(msg.pos_enu_m, msg.vel_enu_m_s, msg.time_boot_ms, self.pose_clock(),
                                              msg.avoiding)
 
     def _to_worker(self, item: _InboxItem) -> None:  # loop thread
@@ -486,7 +499,7 @@ async def open_bus(
     """Open a drone's bus; close it (token first, then the session, bounded) on exit.
 
     ``options`` are the keyword arguments of :class:`ZenohBus` (``gossip``, ``faults``, timeouts,
-    ``queue_size``, ``incarnation``, ``clock``).
+    ``queue_size``, ``incarnation``, ``clock``, ``session_factory``, ``pose_clock``).
 
     Raises
     ------
