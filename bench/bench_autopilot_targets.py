@@ -20,9 +20,9 @@ from pathlib import Path
 from typing import Any
 
 from bridge.circle_variants import S1_CONVERGE_S
-from bridge.control_targets import noise_floor, read_certificates, targets_for, window_figures
+from bridge.control_targets import back_on_track_s, noise_floor, read_certificates, targets_for, window_figures
 from bridge.launcher import RunRequest, run
-from bridge.metrics import avoidance, first_time_below
+from bridge.metrics import first_time_below
 from skybid.scenario import ControllerKind
 from skybid.scenario_files import load_scenario
 
@@ -64,8 +64,7 @@ async def bench(kind: str, parts: set[str], out: Path) -> dict[str, Any]:
         c = read_certificates(out / "s2" / "drone1" / "certificates.csv")
         sc = load_scenario("circle-obstacle")
         obstacles = [(o.center_enu_m, o.radius_m) for o in sc.obstacles]
-        back = avoidance(c.times_s, c.errors_m, c.refs_enu_m, obstacles, targets.s2_deviation_m,
-                         targets.s2_recovered_m)[1]
+        back = back_on_track_s(c.times_s, c.errors_m, c.refs_enu_m, obstacles, targets)
         doc["s2"] = {"clearance_m": r.get("min_obstacle_clearance_m"), "back_on_track_s": back,
                      "collisions": r["collisions"], "completed": r["completed"],
                      "first_below_s": first_time_below(c.times_s, c.errors_m, targets.s1_below_m)}

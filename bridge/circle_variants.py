@@ -17,8 +17,7 @@ import random
 from collections.abc import Mapping, Sequence
 from dataclasses import dataclass
 
-from bridge.control_targets import Targets, window_figures
-from bridge.metrics import avoidance
+from bridge.control_targets import Targets, back_on_track_s, window_figures
 
 __all__ = ["S1_CONVERGE_S", "CircleVariant", "misses", "s1_figures", "scenario_toml", "variant"]
 
@@ -152,9 +151,7 @@ def misses(v: CircleVariant, result: Mapping[str, object], times: Sequence[float
             if refs is None:
                 raise ValueError("targets other than the issue's need the reference series")
             obstacles = [(v.obstacle_center_enu_m, v.obstacle_radius_m)]
-            start, back = avoidance(times, errors, refs, obstacles, t.s2_deviation_m, t.s2_recovered_m)
-            if start is None and any(e < t.s2_recovered_m for e in errors):
-                back = 0.0  # tracking held within the autopilot's own noise band past the obstacle
+            back = back_on_track_s(times, errors, refs, obstacles, t)
         if not isinstance(back, float | int) or back > t.s2_back_s:
             out.append(f"S2 back below {t.s2_recovered_m:.3f} m after {back} s > {t.s2_back_s} s")
         if result.get("collisions"):

@@ -19,8 +19,19 @@ from collections.abc import Sequence
 from dataclasses import dataclass
 from pathlib import Path
 
-__all__ = ["FLOOR_FACTOR", "CertSeries", "NoiseFloor", "Targets", "noise_floor", "read_certificates",
-           "targets_for", "window_figures"]
+from bridge.metrics import avoidance
+
+__all__ = [
+    "FLOOR_FACTOR",
+    "CertSeries",
+    "NoiseFloor",
+    "Targets",
+    "back_on_track_s",
+    "noise_floor",
+    "read_certificates",
+    "targets_for",
+    "window_figures",
+]
 
 Vec3 = tuple[float, float, float]
 
@@ -85,6 +96,17 @@ def noise_floor(hold: CertSeries, until_s: float | None = None) -> NoiseFloor:
     """The floor from an ``--own-control hold`` run's certificate log (errors against the hold point)."""
     rms, peak = window_figures(hold.times_s, hold.errors_m, CONVERGE_S, until_s)
     return NoiseFloor(rms, peak)
+
+
+def back_on_track_s(times: Sequence[float], errors: Sequence[float], refs: Sequence[Vec3],
+                    obstacles: Sequence[tuple[Vec3, float]], targets: Targets) -> float | None:
+    """S2's time from deviating near the obstacle until back on track, with ``targets``' thresholds; 0 when
+    tracking was established and never left the recovered band past the obstacle (an autopilot whose noise
+    band is wider than the deviation); None when it never got back."""
+    start, back = avoidance(times, errors, refs, obstacles, targets.s2_deviation_m, targets.s2_recovered_m)
+    if start is None and any(e < targets.s2_recovered_m for e in errors):
+        return 0.0
+    return back
 
 
 def targets_for(floor: NoiseFloor | None) -> Targets:
