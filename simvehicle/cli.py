@@ -112,6 +112,14 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
     p.add_argument("--spacing", type=float, default=3.0, metavar="M", help="vehicle spacing along x (default 3 m)")
     p.add_argument("--param", type=_param, action="append", default=[], metavar="NAME=VALUE",
                    help="set an autopilot parameter on every vehicle (repeatable)")
+    p.add_argument("--airframe", choices=sorted(AIRFRAMES), default=None,
+                   help="the vehicles' airframe: paper (default, or the scenario's), px4-sih (PX4 SIH's quadx: 1 kg, "
+                        "4 x 5 N, linear drag 1 N/(m/s)) or arducopter-sitl (ArduPilot SITL's built-in frame: 3 kg, "
+                        "its drag); see docs/fidelity.md")
+    p.add_argument("--dynamics", choices=("fast", "real"), default="fast",
+                   help="fast (default): take-off, landing and setpoints act at once; real: the autopilot's own "
+                        "response as the real one's (take-off ramp, land detector, ArduPilot's input shaping, "
+                        "PID velocity loop); see docs/fidelity.md")
     p.add_argument("--battery-ah", type=float, default=2.0, metavar="AH", help="battery capacity (default 2.0)")
     p.add_argument("--prearm-delay", type=float, default=None, metavar="S",
                    help="seconds after boot before the vehicle is armable (default: px4 2, ardupilot 8)")
@@ -141,14 +149,25 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
     p.add_argument("--log-level", default="INFO", choices=["DEBUG", "INFO", "WARNING", "ERROR"])
 
 
+#: ``--airframe``: the quadrotor model a run's vehicles fly (the calibration runs compare like with like).
+AIRFRAMES = {"paper": QuadParams.paper, "px4-sih": QuadParams.px4_sih, "arducopter-sitl": QuadParams.arducopter_sitl}
+
+
 def build_world(args: argparse.Namespace) -> WorldConfig:
     real_boot = getattr(args, "boot_timeline", "fast") == "real"
     if real_boot and args.prearm_delay is not None:
         raise ConfigError("--prearm-delay and --boot-timeline real both set the boot delays; give one")
     world = _build_world(args)
-    if not real_boot:
+    airframe = getattr(args, "airframe", None)
+    real = getattr(args, "dynamics", "fast") == "real"
+    if airframe is None and not real and not real_boot:
         return world
-    return dataclasses.replace(world, vehicles=tuple(dataclasses.replace(v, real_boot=True) for v in world.vehicles))
+    specs = []
+    for v in world.vehicles:
+        if airframe is not None:
+            v = dataclasses.replace(v, quad=AIRFRAMES[airframe]())
+        specs.append(dataclasses.replace(v, real_dynamics=real or v.real_dynamics, real_boot=real_boot or v.real_boot))
+    return dataclasses.replace(world, vehicles=tuple(specs))
 
 
 def _build_world(args: argparse.Namespace) -> WorldConfig:

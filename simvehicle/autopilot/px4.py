@@ -16,7 +16,7 @@ import math
 from typing import ClassVar
 
 from simvehicle.autopilot.core import Autopilot
-from simvehicle.autopilot.guidance import SpeedLimits, Target
+from simvehicle.autopilot.guidance import GuidanceGains, SpeedLimits, Target
 from simvehicle.autopilot.interface import BootTimeline, MavResult, SensedState, Setpoint, Severity, Vec3
 from skybid import flavors
 from skybid.flavors import Flavor, FlightMode
@@ -31,6 +31,9 @@ from skybid.mavcodec import (
     STANDARD_MODE_TAKEOFF,
 )
 from skybid.missionproto import MissionItem
+
+_G = 9.81
+LAND_DETECTOR_S = 1.0  # MulticopterLandDetector: three hysteresis stages of land_detection_time / 3
 
 
 class Px4Autopilot(Autopilot):
@@ -118,7 +121,9 @@ class Px4Autopilot(Autopilot):
             self._hold_point = self._sensed.pos_enu_m if self._sensed else self.home_enu_m
 
     def _disarm_delay_s(self) -> float:
-        return self.params.get("COM_DISARM_LAND" if self._has_flown else "COM_DISARM_PRFLT")
+        if self._has_flown:  # real dynamics: the land detector's ground contact, maybe landed, landed (1/3 s each)
+            return self.params.get("COM_DISARM_LAND") + (LAND_DETECTOR_S if self.options.real_dynamics else 0.0)
+        return self.params.get("COM_DISARM_PRFLT")
 
     # -- modes and take-off --------------------------------------------------------------------------
     def _refuse_mode(self, now: float, mode: FlightMode) -> MavResult | None:
@@ -139,6 +144,7 @@ class Px4Autopilot(Autopilot):
         else:
             alt_rel = self.params.get("MIS_TAKEOFF_ALT")
         self._takeoff_alt_m = self.home_enu_m[2] + max(1.0, alt_rel)
+        self._takeoff_cmd_s = now
         self._hold_point = (here[0], here[1], self._takeoff_alt_m)
         self._set_mode(FlightMode.TAKEOFF, now)
         self.mode = FlightMode.TAKEOFF
@@ -147,6 +153,27 @@ class Px4Autopilot(Autopilot):
     @property
     def flying_own_takeoff(self) -> bool:
         return False
+
+    def _tilt_time_constant_s(self) -> float:
+        # mc_att_control: a P loop on the attitude error (MC_ROLL_P / MC_PITCH_P, 1/s) over a fast rate loop.
+        p = min(self.params.get("MC_ROLL_P"), self.params.get("MC_PITCH_P"))
+        return 1.0 / p if p > 0 else 0.0
+
+    def _takeoff_climb_limit(self, now: float) -> float:
+        if not self.options.real_dynamics:
+            return self.params.get("MPC_TKO_SPEED")
+        # mc_pos_control's TakeoffHandling: no climb until COM_SPOOLUP_TIME after arming, then the upward
+        # speed limit ramps from -g / MPC_Z_VEL_P_ACC to MPC_TKO_SPEED over MPC_TKO_RAMP_T.
+        p = self.params
+        speed = p.get("MPC_TKO_SPEED")
+        start = max(self._armed_at_s + p.get("COM_SPOOLUP_TIME"), getattr(self, "_takeoff_cmd_s", now))
+        if now < start:
+            return 0.0
+        ramp_s = p.get("MPC_TKO_RAMP_T")
+        if ramp_s <= 0.0 or now - start >= ramp_s:
+            return speed
+        v0 = -_G / max(p.get("MPC_Z_VEL_P_ACC"), 0.01)
+        return v0 + (now - start) / ramp_s * (speed - v0)
 
     # -- external setpoints (OFFBOARD) ---------------------------------------------------------------
     def _after_setpoint(self) -> None:
@@ -178,8 +205,37 @@ class Px4Autopilot(Autopilot):
         p = self.params
         return SpeedLimits(p.get("MPC_XY_VEL_MAX"), p.get("MPC_Z_VEL_MAX_UP"), p.get("MPC_Z_VEL_MAX_DN"))
 
-    def _land_speed(self) -> float:
-        return self.params.get("MPC_LAND_SPEED")
+    def _shape(self, target: Target, s: SensedState, dt_s: float) -> Target:
+        return target  # OFFBOARD setpoints go straight to PositionControl; Hold's own targets are points
+
+    def _gains(self) -> GuidanceGains:
+        # mc_pos_control's PositionControl: P position, PID velocity (D on the MPC_VELD_LP-filtered velocity
+        # derivative); the horizontal acceleration is bounded by the tilt limit MPC_TILTMAX_AIR only.
+        p = self.params
+        tilt = math.radians(min(max(p.get("MPC_TILTMAX_AIR"), 1.0), 89.0))
+        real = self.options.real_dynamics  # the I and D terms only with real dynamics
+        return GuidanceGains(
+            kp_pos_xy_1_s=p.get("MPC_XY_P"), kp_pos_z_1_s=p.get("MPC_Z_P"),
+            kp_vel_xy_1_s=p.get("MPC_XY_VEL_P_ACC"), kp_vel_z_1_s=p.get("MPC_Z_VEL_P_ACC"),
+            ki_vel_xy_1_s2=p.get("MPC_XY_VEL_I_ACC") if real else 0.0,
+            ki_vel_z_1_s2=p.get("MPC_Z_VEL_I_ACC") if real else 0.0,
+            kd_vel_xy=p.get("MPC_XY_VEL_D_ACC") if real else 0.0, kd_vel_z=p.get("MPC_Z_VEL_D_ACC") if real else 0.0,
+            vel_deriv_lp_hz=p.get("MPC_VELD_LP"), acc_max_xy_m_s2=_G * math.tan(tilt), acc_max_z_m_s2=4.0,
+            int_max_xy_m_s2=_G * math.tan(tilt), int_max_z_m_s2=_G)
+
+    def _land_speed(self, height_m: float) -> float:
+        # FlightTaskAuto: MPC_Z_VEL_MAX_DN above MPC_LAND_ALT1, MPC_LAND_SPEED below MPC_LAND_ALT2, linear in
+        # between. (MPC_LAND_CRWL below MPC_LAND_ALT3 needs a distance sensor, which SIH's quadx lacks.)
+        p = self.params
+        if not self.options.real_dynamics:
+            return p.get("MPC_LAND_SPEED")
+        alt1, alt2 = p.get("MPC_LAND_ALT1"), p.get("MPC_LAND_ALT2")
+        slow, fast = p.get("MPC_LAND_SPEED"), p.get("MPC_Z_VEL_MAX_DN")
+        if height_m <= alt2 or alt1 <= alt2:
+            return slow if height_m <= alt2 else fast
+        if height_m >= alt1:
+            return fast
+        return slow + (fast - slow) * (height_m - alt2) / (alt1 - alt2)
 
     def _manual_target(self) -> Target:
         return Target(pos_enu_m=self._hold_point)

@@ -63,6 +63,7 @@ class VehicleSpec:
     collision_radius_m: float | None = None
     charge_time_s: float = 0.0
     param_overrides: tuple[tuple[str, float], ...] = ()
+    real_dynamics: bool = False  # see VehicleOptions.real_dynamics
 
     def __post_init__(self) -> None:
         if not 1 <= self.sysid <= 250:
@@ -158,7 +159,8 @@ class SimVehicle:
             prearm = flavor.DEFAULT_PREARM_S
         boot = flavor.REAL_BOOT if spec.real_boot else None
         self.autopilot = flavor(self.params, spec.home_enu_m, spec.yaw_rad,
-                                VehicleOptions(prearm, spec.quad.max_thrust_n, spec.quad.mass_kg, boot), origin)
+                                VehicleOptions(prearm, spec.quad.max_thrust_n, spec.quad.mass_kg, spec.real_dynamics,
+                                               boot), origin)
         self.charge_used_ah = (1.0 - spec.initial_soc_frac) * spec.battery_capacity_ah
         self.depleted = False
         self.telemetry: Telemetry | None = None
