@@ -1,7 +1,9 @@
 """Issue 17 on the real autopilots: generated S1/S2 variants (bridge/circle_variants.py) flown by the same
-onboard code, each checked against the issue's targets, or, where the autopilot's own estimate is noisier
-than them, against 1.5x its own position hold measured the same way (bridge/control_targets.py), and the
-CLBF compared with the autopilot's own feed-forward tracking of the same circle."""
+onboard code, each checked against the issue's targets, and the CLBF compared with the autopilot's own
+feed-forward tracking of the same circle. ArduCopter's estimate is quiet (its own hold is off by a steady
+2.5 cm, an offset of its controller, not noise): the issue's targets as they are. PX4 SIH's is not (EKF2
+fusing a GPS with 0.5 m noise; its own hold 30-40 cm RMS): 1.5x its own position hold at the same point,
+measured the same way (bridge/control_targets.py)."""
 
 from __future__ import annotations
 
@@ -13,7 +15,15 @@ import pytest
 
 from bridge.autopilots.sitl import AutopilotKind
 from bridge.circle_variants import CircleVariant, misses, scenario_toml, variant
-from bridge.control_targets import CertSeries, NoiseFloor, noise_floor, read_certificates, targets_for, window_figures
+from bridge.control_targets import (
+    CertSeries,
+    NoiseFloor,
+    Targets,
+    noise_floor,
+    read_certificates,
+    targets_for,
+    window_figures,
+)
 from bridge.launcher import RunRequest, run
 from skybid.scenario import ControllerKind
 
@@ -38,23 +48,24 @@ def _fly(tmp: Path, kind: AutopilotKind, v: CircleVariant, own: str | None = Non
     return result, read_certificates(out / "drone1" / "certificates.csv")
 
 
-def _floor(tmp: Path, kind: AutopilotKind) -> NoiseFloor:
-    """The autopilot's own hold at the S1 variant's start (cached per autopilot for the module)."""
+def _targets(tmp: Path, kind: AutopilotKind) -> Targets:
+    """The issue's targets, or for PX4 1.5x its own hold at the S1 variant's start (cached for the module)."""
+    if kind is AutopilotKind.ARDUCOPTER:
+        return Targets()
     if kind not in _floors:
         result, hold = _fly(tmp, kind, variant(S1_SEED, False), own="hold")
         assert result["completed"], result
         _floors[kind] = noise_floor(hold)
-    return _floors[kind]
+    return targets_for(_floors[kind])
 
 
 def test_s1_variant_meets_its_targets_and_beats_the_autopilots_own_tracking(
         tmp_path: Path, autopilot: tuple[AutopilotKind, Path]) -> None:
     kind, _ = autopilot
     v = variant(S1_SEED, False)
-    floor = _floor(tmp_path, kind)
+    targets = _targets(tmp_path, kind)
     result, clbf = _fly(tmp_path, kind, v)
-    targets = targets_for(floor)
-    assert misses(v, result, clbf.times_s, clbf.errors_m, targets, clbf.refs_enu_m) == [], (floor, targets)
+    assert misses(v, result, clbf.times_s, clbf.errors_m, targets, clbf.refs_enu_m) == [], targets
     _, own = _fly(tmp_path, kind, v, own="track")
     clbf_rms, _ = window_figures(clbf.times_s, clbf.errors_m)
     own_rms, _ = window_figures(own.times_s, own.errors_m)
@@ -65,7 +76,7 @@ def test_s2_variant_clears_the_obstacle_and_gets_back_on_track(
         tmp_path: Path, autopilot: tuple[AutopilotKind, Path]) -> None:
     kind, _ = autopilot
     v = variant(S2_SEED, True)
-    targets = targets_for(_floor(tmp_path, kind))
+    targets = _targets(tmp_path, kind)
     result, clbf = _fly(tmp_path, kind, v)
     assert result["collisions"] == 0
     assert misses(v, result, clbf.times_s, clbf.errors_m, targets, clbf.refs_enu_m) == [], targets
