@@ -52,6 +52,10 @@ def _cases() -> Iterator[Any]:
             sid = s["step"]["id"]
             reason = KNOWN_DIFFERENCES.get((flavor, sid))
             marks = [pytest.mark.xfail(reason=reason, strict=True)] if reason else []
+            if flavor == "px4":
+                # PX4's session is flown at 1x as recorded (at 5x its wall-time floors break 7 steps): about
+                # 4 min of a 2-core machine, beyond the default suite's budget. `-m slow` runs it.
+                marks.append(pytest.mark.slow)
             yield pytest.param(flavor, sid, marks=marks, id=f"{flavor}-{sid}")
 
 
