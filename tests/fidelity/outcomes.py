@@ -1,4 +1,4 @@
-"""What both differential suites keep of a scenario run against skybid: each step's outcome, by step id, run
+"""What the differential suites keep of a scenario run against skybid: each step's outcome, by step id, run
 once per flavour and reused by every step's test."""
 
 from __future__ import annotations
@@ -20,3 +20,15 @@ def outcomes_by_flavour(run: Callable[[str], Coroutine[Any, Any, list[dict[str, 
         return cache[flavor]
 
     return get
+
+
+def live_recording_or_skip(flavor: str, env: str) -> None:
+    """Skip a live re-recording unless ``env`` names the real autopilot's binary and we may give it namespaces."""
+    import os
+
+    import pytest
+
+    if not os.environ.get(env):
+        pytest.skip(f"{env} is not set (path of the real {flavor} SITL binary)")
+    if os.geteuid() != 0:
+        pytest.skip("the recorder needs root (private namespaces for the autopilot's fixed ports)")

@@ -15,7 +15,6 @@ from __future__ import annotations
 
 import asyncio
 import json
-import os
 from collections.abc import Callable, Iterator
 from pathlib import Path
 from typing import Any
@@ -33,7 +32,7 @@ from tests.fidelity.dynamics import (
 )
 from tests.fidelity.dynamics_flight import fly
 from tests.fidelity.mav import MavClient
-from tests.fidelity.outcomes import Outcomes, outcomes_by_flavour
+from tests.fidelity.outcomes import Outcomes, live_recording_or_skip, outcomes_by_flavour
 from tests.fidelity.record_dynamics import FIXTURE_FILES, TRACE_FILES, recorded_metrics
 
 pytestmark = [pytest.mark.integration, pytest.mark.timeout(300)]
@@ -166,14 +165,13 @@ def test_metric_within_tolerance(flavor: str, metric: str, skybid_metrics: Calla
 @pytest.mark.slow
 @pytest.mark.parametrize(("flavor", "env"), [("ardupilot", "SKYBID_ARDUCOPTER"), ("px4", "SKYBID_PX4")])
 def test_real_autopilot_still_matches_fixture(flavor: str, env: str, var_tmp: Path) -> None:
-    if not os.environ.get(env):
-        pytest.skip(f"{env} is not set (path of the real {flavor} SITL binary)")
-    if os.geteuid() != 0:
-        pytest.skip("the recorder needs root (private namespaces for the autopilot's fixed ports)")
+    live_recording_or_skip(flavor, env)
     from tests.fidelity import record_dynamics
 
     which = "arducopter" if flavor == "ardupilot" else "px4"
-    assert record_dynamics.main(["--autopilot", which, "--workdir", str(var_tmp), "--out", str(var_tmp)]) == 0
+    # One flight (the fixture holds three): the tier checks the real autopilot still flies like its fixture.
+    assert record_dynamics.main(["--autopilot", which, "--workdir", str(var_tmp), "--out", str(var_tmp),
+                                 "--runs", "1"]) == 0
     live = recorded_metrics(var_tmp / TRACE_FILES[flavor])
     recorded = _real_metrics(flavor)
     runs = _fixture(flavor)["runs"]

@@ -10,7 +10,6 @@ autopilot tier re-records and checks the fixture still describes the real autopi
 from __future__ import annotations
 
 import json
-import os
 from collections.abc import Callable, Iterator
 from pathlib import Path
 from typing import Any
@@ -19,7 +18,7 @@ import pytest
 
 from skybid.testing import launch_world
 from tests.fidelity.mavsdk_scenario import STEPS, connect, run_scenario
-from tests.fidelity.outcomes import Outcomes, outcomes_by_flavour
+from tests.fidelity.outcomes import Outcomes, live_recording_or_skip, outcomes_by_flavour
 
 pytestmark = [pytest.mark.integration, pytest.mark.timeout(300)]
 
@@ -78,10 +77,7 @@ def test_step_alike(flavor: str, step_id: str, skybid_outcomes: Callable[[str], 
 @pytest.mark.slow
 @pytest.mark.parametrize(("flavor", "env"), [("ardupilot", "SKYBID_ARDUCOPTER"), ("px4", "SKYBID_PX4")])
 def test_real_autopilot_still_matches_fixture(flavor: str, env: str, var_tmp: Path) -> None:
-    if not os.environ.get(env):
-        pytest.skip(f"{env} is not set (path of the real {flavor} SITL binary)")
-    if os.geteuid() != 0:
-        pytest.skip("the recorder needs root (private namespaces for the autopilot's fixed ports)")
+    live_recording_or_skip(flavor, env)
     from tests.fidelity import record_mavsdk
 
     which = "arducopter" if flavor == "ardupilot" else "px4"

@@ -12,7 +12,6 @@ import asyncio
 import gzip
 import json
 import math
-import os
 from pathlib import Path
 from typing import Any
 
@@ -21,6 +20,7 @@ import pytest
 from simvehicle.autopilot.paramdata import WireType, load_table
 from skybid.testing import launch_world
 from tests.fidelity.mav import MavClient
+from tests.fidelity.outcomes import live_recording_or_skip
 from tests.fidelity.record_params import _decode, fetch_param_list
 
 pytestmark = [pytest.mark.integration, pytest.mark.timeout(120)]
@@ -81,10 +81,7 @@ def test_served_parameters_against_the_real_table(flavor: str) -> None:
                           ("px4", "SKYBID_PX4", "px4", "px4_params.json.gz")])
 def test_packaged_table_is_what_the_real_autopilot_serves(flavor: str, env: str, which: str, filename: str,
                                                           var_tmp: Path) -> None:
-    if not os.environ.get(env):
-        pytest.skip(f"{env} is not set (path of the real {flavor} SITL binary)")
-    if os.geteuid() != 0:
-        pytest.skip("the recorder needs root (private namespaces for the autopilot's fixed ports)")
+    live_recording_or_skip(flavor, env)
     from tests.fidelity import record_params
 
     assert record_params.main(["--autopilot", which, "--workdir", str(var_tmp), "--out", str(var_tmp)]) == 0

@@ -13,7 +13,6 @@ from __future__ import annotations
 
 import asyncio
 import json
-import os
 from collections.abc import Callable, Iterator
 from pathlib import Path
 from typing import Any
@@ -22,7 +21,7 @@ import pytest
 
 from skybid.testing import launch_world
 from tests.fidelity.mav import MavClient
-from tests.fidelity.outcomes import Outcomes, outcomes_by_flavour
+from tests.fidelity.outcomes import Outcomes, live_recording_or_skip, outcomes_by_flavour
 from tests.fidelity.protocol_scenario import run_scenario, scenario
 
 pytestmark = [pytest.mark.integration, pytest.mark.timeout(300)]
@@ -135,10 +134,7 @@ def test_kept_count_is_the_modes_skybid_flies(flavor: str,
 @pytest.mark.slow
 @pytest.mark.parametrize(("flavor", "env"), [("ardupilot", "SKYBID_ARDUCOPTER"), ("px4", "SKYBID_PX4")])
 def test_real_autopilot_still_matches_fixture(flavor: str, env: str, var_tmp: Path) -> None:
-    if not os.environ.get(env):
-        pytest.skip(f"{env} is not set (path of the real {flavor} SITL binary)")
-    if os.geteuid() != 0:
-        pytest.skip("the recorder needs root (private namespaces for the autopilot's fixed ports)")
+    live_recording_or_skip(flavor, env)
     from tests.fidelity import record_protocol
 
     which = "arducopter" if flavor == "ardupilot" else "px4"
