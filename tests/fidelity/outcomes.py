@@ -5,6 +5,7 @@ from __future__ import annotations
 
 import asyncio
 from collections.abc import Callable, Coroutine
+from pathlib import Path
 from typing import Any
 
 Outcomes = dict[str, dict[str, Any]]
@@ -32,3 +33,16 @@ def live_recording_or_skip(flavor: str, env: str) -> None:
         pytest.skip(f"{env} is not set (path of the real {flavor} SITL binary)")
     if os.geteuid() != 0:
         pytest.skip("the recorder needs root (private namespaces for the autopilot's fixed ports)")
+
+
+def rerecorded_differences(recorder: Any, flavor: str, workdir: Path, fixture_file: str,
+                           recorded: list[dict[str, Any]]) -> list[tuple[str, Any, Any]]:
+    """Re-record a step suite on the real autopilot (``recorder.main``, into ``workdir``) and return the steps
+    whose outcome differs from ``recorded`` (the fixture's): (step id, recorded, live)."""
+    import json
+
+    which = "arducopter" if flavor == "ardupilot" else "px4"
+    assert recorder.main(["--autopilot", which, "--workdir", str(workdir), "--out", str(workdir)]) == 0
+    live = json.loads((workdir / fixture_file).read_text())["steps"]
+    return [(a["step"]["id"], a["observed"], b["observed"]) for a, b in zip(recorded, live, strict=True)
+            if a["observed"] != b["observed"]]

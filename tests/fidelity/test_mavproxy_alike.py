@@ -22,7 +22,7 @@ import pytest
 
 from skybid.testing import launch_world
 from tests.fidelity.mavproxy_scenario import run_scenario, scenario
-from tests.fidelity.outcomes import Outcomes, live_recording_or_skip, outcomes_by_flavour
+from tests.fidelity.outcomes import Outcomes, live_recording_or_skip, outcomes_by_flavour, rerecorded_differences
 
 pytestmark = [pytest.mark.integration, pytest.mark.timeout(400)]
 
@@ -96,10 +96,6 @@ def test_real_autopilot_still_matches_fixture(flavor: str, env: str, var_tmp: Pa
     live_recording_or_skip(flavor, env)
     from tests.fidelity import record_mavproxy
 
-    which = "arducopter" if flavor == "ardupilot" else "px4"
-    assert record_mavproxy.main(["--autopilot", which, "--workdir", str(var_tmp), "--out", str(var_tmp)]) == 0
-    live = json.loads((var_tmp / FIXTURE_FILES[flavor]).read_text())["steps"]
     recorded = _fixture(flavor)["steps"]
-    differ = [(a["step"]["id"], a["observed"], b["observed"]) for a, b in zip(recorded, live, strict=True)
-              if a["observed"] != b["observed"]]
+    differ = rerecorded_differences(record_mavproxy, flavor, var_tmp, FIXTURE_FILES[flavor], recorded)
     assert not differ, f"the real {flavor} now prints differently: {differ}"

@@ -18,7 +18,7 @@ import pytest
 
 from skybid.testing import launch_world
 from tests.fidelity.mavsdk_scenario import STEPS, connect, run_scenario
-from tests.fidelity.outcomes import Outcomes, live_recording_or_skip, outcomes_by_flavour
+from tests.fidelity.outcomes import Outcomes, live_recording_or_skip, outcomes_by_flavour, rerecorded_differences
 
 pytestmark = [pytest.mark.integration, pytest.mark.timeout(300)]
 
@@ -80,9 +80,5 @@ def test_real_autopilot_still_matches_fixture(flavor: str, env: str, var_tmp: Pa
     live_recording_or_skip(flavor, env)
     from tests.fidelity import record_mavsdk
 
-    which = "arducopter" if flavor == "ardupilot" else "px4"
-    assert record_mavsdk.main(["--autopilot", which, "--workdir", str(var_tmp), "--out", str(var_tmp)]) == 0
-    live = json.loads((var_tmp / FIXTURE_FILES[flavor]).read_text())["steps"]
-    differ = [(a["step"]["id"], a["observed"], b["observed"])
-              for a, b in zip(_fixture(flavor)["steps"], live, strict=True) if a["observed"] != b["observed"]]
+    differ = rerecorded_differences(record_mavsdk, flavor, var_tmp, FIXTURE_FILES[flavor], _fixture(flavor)["steps"])
     assert not differ, f"the real {flavor} now answers differently: {differ}"

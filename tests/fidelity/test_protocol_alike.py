@@ -21,7 +21,7 @@ import pytest
 
 from skybid.testing import launch_world
 from tests.fidelity.mav import MavClient
-from tests.fidelity.outcomes import Outcomes, live_recording_or_skip, outcomes_by_flavour
+from tests.fidelity.outcomes import Outcomes, live_recording_or_skip, outcomes_by_flavour, rerecorded_differences
 from tests.fidelity.protocol_scenario import run_scenario, scenario
 
 pytestmark = [pytest.mark.integration, pytest.mark.timeout(300)]
@@ -137,10 +137,6 @@ def test_real_autopilot_still_matches_fixture(flavor: str, env: str, var_tmp: Pa
     live_recording_or_skip(flavor, env)
     from tests.fidelity import record_protocol
 
-    which = "arducopter" if flavor == "ardupilot" else "px4"
-    assert record_protocol.main(["--autopilot", which, "--workdir", str(var_tmp), "--out", str(var_tmp)]) == 0
-    live = json.loads((var_tmp / FIXTURE_FILES[flavor]).read_text())["steps"]
     recorded = _fixture(flavor)["steps"]
-    differ = [(a["step"]["id"], a["observed"], b["observed"]) for a, b in zip(recorded, live, strict=True)
-              if a["observed"] != b["observed"]]
+    differ = rerecorded_differences(record_protocol, flavor, var_tmp, FIXTURE_FILES[flavor], recorded)
     assert not differ, f"the real {flavor} now answers differently: {differ}"
