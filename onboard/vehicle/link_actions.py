@@ -14,6 +14,7 @@ holds or this deadline" steps; one runs at a time (a new one cancels the old) an
 
 from __future__ import annotations
 
+import functools
 import math
 from collections.abc import Callable, Generator
 from dataclasses import dataclass
@@ -229,11 +230,17 @@ class LinkActions(LinkSetpoints):
                 continue
             if c.outcome is not CommandOutcome.ACCEPTED:
                 return f"mode {mode.value}: {c.outcome.name}"
-            w = self._wait(lambda: self._mode is mode, self.config.mode_timeout_s)
+            refusals = self._late_refusals.get(CMD_DO_SET_MODE, 0)
+            w = self._wait(functools.partial(self._mode_or_refused, mode, refusals), self.config.mode_timeout_s)
             yield w
-            if not w.timed_out:
+            if self._mode is mode:
                 return None
+            if not w.timed_out:  # accepted on receipt, then refused (PX4: "currently not available"): retry soon
+                yield self._sleep(0.5)
         return f"mode {mode.value}: not confirmed by the HEARTBEAT"
+
+    def _mode_or_refused(self, mode: FlightMode, refusals_before: int) -> bool:
+        return self._mode is mode or self._late_refusals.get(CMD_DO_SET_MODE, 0) > refusals_before
 
     def _proc_mode_action(self, mode: FlightMode) -> _Proc:
         if self._sysid is None:

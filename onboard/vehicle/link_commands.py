@@ -74,6 +74,9 @@ class LinkCommands(LinkState):
         # commands
         self._next_ticket = 1
         self._inflight: dict[int, PendingCommand] = {}
+        # Refusals that arrive after a command's final ACK, per command id. PX4 ACKs DO_SET_MODE on receipt
+        # (ACCEPTED) and then again with its commander's result, which may refuse the mode.
+        self._late_refusals: dict[int, int] = {}
         self._queued: dict[int, deque[PendingCommand]] = {}
         # streams
         self._streams: dict[int, _Stream] = {}

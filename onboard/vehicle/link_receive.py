@@ -16,6 +16,7 @@ from collections.abc import Callable
 from onboard.vehicle.link_config import (
     MAV_AUTOPILOT_INVALID,
     MAV_COMP_ID_AUTOPILOT1,
+    MAV_RESULT_ACCEPTED,
     MAV_RESULT_IN_PROGRESS,
     MAV_TYPE_GCS,
     MAV_TYPE_ONBOARD_CONTROLLER,
@@ -238,8 +239,10 @@ class LinkReceiver(LinkSupervision):
         if ts not in (0, self._own_sysid()) or tc not in (0, self.config.own_compid):
             self.stats.acks_not_for_us += 1  # e.g. the answer to a GCS on the same link
             return
-        if cmd is None:
-            return  # a late duplicate
+        if cmd is None:  # a late duplicate, or a second answer (PX4's DO_SET_MODE: receipt, then the result)
+            if int(m.result) not in (MAV_RESULT_ACCEPTED, MAV_RESULT_IN_PROGRESS):
+                self._late_refusals[int(m.command)] = self._late_refusals.get(int(m.command), 0) + 1
+            return
         if int(m.result) == MAV_RESULT_IN_PROGRESS:
             cmd.deadline = self._deadline(self.config.in_progress_timeout_s)
             return
