@@ -27,7 +27,7 @@ from collections import deque
 from collections.abc import Callable
 
 from simvehicle.mavlink.server import VehicleServer
-from simvehicle.run import RunStats
+from simvehicle.run import RunStats, advance
 from simvehicle.world.world import Collision, World
 
 log = logging.getLogger(__name__)
@@ -241,14 +241,7 @@ class MemoryRunner:
             if duration_s is not None and world.t_s - sim0 >= duration_s - 1e-9:
                 break
             self._drain()
-            new = world.step()
-            self.stats.collisions.extend(new)
-            self.stats.ticks += 1
-            if self.on_tick is not None:
-                self.on_tick(new)
-            now = world.t_s
-            for s in self.servers:
-                s.tick(now)
+            advance(world, self.servers, self.stats, self.on_tick)
             self._flush_all()
             await self._await_answers()
         self.stats.wall_s = time.monotonic() - wall0

@@ -127,6 +127,21 @@ class _TcpLink:
             self.writer.write(out)
 
 
+def advance(world: World, servers: list[VehicleServer], stats: RunStats,
+            on_tick: Callable[[list[Collision]], None] | None) -> list[Collision]:
+    """One world tick and what every runner does with it: count it and its collisions, tell ``on_tick``,
+    and let every vehicle server see the new time (its telemetry goes out when the runner flushes)."""
+    new = world.step()
+    stats.collisions.extend(new)
+    stats.ticks += 1
+    if on_tick is not None:
+        on_tick(new)
+    now = world.t_s
+    for s in servers:
+        s.tick(now)
+    return new
+
+
 class SimRunner:
     """Runs a `World` with one `VehicleServer` per vehicle on loopback sockets."""
 
@@ -398,17 +413,11 @@ class SimRunner:
         while not self._stop.is_set():
             if duration_s is not None and world.t_s - sim0 >= duration_s - 1e-9:
                 break
-            new = world.step()
+            new = advance(world, self.servers, self.stats, self.on_tick)
             for c in new:
                 log.warning("collision at t=%.2f s: vehicle %d with %s %d (%.3f)", c.t_s, c.sysid, c.kind.value,
                             c.other, c.value)
-            self.stats.collisions.extend(new)
-            self.stats.ticks += 1
-            if self.on_tick is not None:
-                self.on_tick(new)
             now = world.t_s
-            for s in self.servers:
-                s.tick(now)
             self._flush_all()
             if self.speed is None:
                 await self._await_answers()
