@@ -1,5 +1,6 @@
-"""What the differential suites keep of a scenario run against skybid: each step's outcome, by step id, run
-once per flavour and reused by every step's test."""
+"""What the differential suites share: their fixtures and one test case per recorded step; what they keep
+of a scenario run against skybid (each step's outcome, by step id, run once per flavour and reused by every
+step's test); the live re-recording checks of the autopilot tier."""
 
 from __future__ import annotations
 
@@ -46,3 +47,32 @@ def rerecorded_differences(recorder: Any, flavor: str, workdir: Path, fixture_fi
     live = json.loads((workdir / fixture_file).read_text())["steps"]
     return [(a["step"]["id"], a["observed"], b["observed"]) for a, b in zip(recorded, live, strict=True)
             if a["observed"] != b["observed"]]
+
+
+FIXTURES = Path(__file__).resolve().parent / "fixtures"
+
+
+def read_fixture(file_name: str) -> dict[str, Any]:
+    """A recorded fixture of tests/fidelity/fixtures/."""
+    import json
+
+    doc: dict[str, Any] = json.loads((FIXTURES / file_name).read_text())
+    return doc
+
+
+def step_cases(fixture_files: dict[str, str], known: dict[tuple[str, str], str],
+               slow: frozenset[str] = frozenset()) -> list[Any]:
+    """One ``(flavor, step_id)`` case per recorded step, a known difference as ``xfail(strict=True)`` with its
+    reason, the flavours in ``slow`` marked slow."""
+    import pytest
+
+    cases = []
+    for flavor, file_name in fixture_files.items():
+        for s in read_fixture(file_name)["steps"]:
+            sid = s["step"]["id"]
+            reason = known.get((flavor, sid))
+            marks = [pytest.mark.xfail(reason=reason, strict=True)] if reason else []
+            if flavor in slow:
+                marks.append(pytest.mark.slow)
+            cases.append(pytest.param(flavor, sid, marks=marks, id=f"{flavor}-{sid}"))
+    return cases

@@ -12,9 +12,8 @@ autopilot.
 from __future__ import annotations
 
 import asyncio
-import json
 import tempfile
-from collections.abc import Callable, Iterator
+from collections.abc import Callable
 from pathlib import Path
 from typing import Any
 
@@ -22,11 +21,17 @@ import pytest
 
 from skybid.testing import launch_world
 from tests.fidelity.mavproxy_scenario import run_scenario, scenario
-from tests.fidelity.outcomes import Outcomes, live_recording_or_skip, outcomes_by_flavour, rerecorded_differences
+from tests.fidelity.outcomes import (
+    Outcomes,
+    live_recording_or_skip,
+    outcomes_by_flavour,
+    read_fixture,
+    rerecorded_differences,
+    step_cases,
+)
 
 pytestmark = [pytest.mark.integration, pytest.mark.timeout(400)]
 
-FIXTURES = Path(__file__).resolve().parent / "fixtures"
 FIXTURE_FILES = {"px4": "px4_mavproxy.json", "ardupilot": "arducopter_mavproxy.json"}
 SPEED = {"px4": 1.0, "ardupilot": 5.0}  # as recorded
 
@@ -41,21 +46,7 @@ KNOWN_DIFFERENCES: dict[tuple[str, str], str] = {
 
 
 def _fixture(flavor: str) -> dict[str, Any]:
-    doc: dict[str, Any] = json.loads((FIXTURES / FIXTURE_FILES[flavor]).read_text())
-    return doc
-
-
-def _cases() -> Iterator[Any]:
-    for flavor in FIXTURE_FILES:
-        for s in _fixture(flavor)["steps"]:
-            sid = s["step"]["id"]
-            reason = KNOWN_DIFFERENCES.get((flavor, sid))
-            marks = [pytest.mark.xfail(reason=reason, strict=True)] if reason else []
-            if flavor == "px4":
-                # PX4's session is flown at 1x as recorded (at 5x its wall-time floors break 7 steps): about
-                # 4 min of a 2-core machine, beyond the default suite's budget. `-m slow` runs it.
-                marks.append(pytest.mark.slow)
-            yield pytest.param(flavor, sid, marks=marks, id=f"{flavor}-{sid}")
+    return read_fixture(FIXTURE_FILES[flavor])
 
 
 async def _run_on_skybid(flavor: str) -> list[dict[str, Any]]:
@@ -78,7 +69,9 @@ def test_fixture_is_of_this_scenario(flavor: str) -> None:
     assert [s["step"] for s in _fixture(flavor)["steps"]] == [s.as_json() for s in scenario(flavor)]
 
 
-@pytest.mark.parametrize(("flavor", "step_id"), list(_cases()))
+# PX4's session is flown at 1x as recorded (at 5x its wall-time floors break 7 steps): about 4 min of a 2-core
+# machine, beyond the default suite's budget. `-m slow` runs it.
+@pytest.mark.parametrize(("flavor", "step_id"), step_cases(FIXTURE_FILES, KNOWN_DIFFERENCES, slow=frozenset({"px4"})))
 def test_step_alike(flavor: str, step_id: str, skybid_outcomes: Callable[[str], Outcomes]) -> None:
     real = next(s for s in _fixture(flavor)["steps"] if s["step"]["id"] == step_id)
     sim = skybid_outcomes(flavor).get(step_id)

@@ -9,8 +9,7 @@ autopilot tier re-records and checks the fixture still describes the real autopi
 
 from __future__ import annotations
 
-import json
-from collections.abc import Callable, Iterator
+from collections.abc import Callable
 from pathlib import Path
 from typing import Any
 
@@ -18,11 +17,17 @@ import pytest
 
 from skybid.testing import launch_world
 from tests.fidelity.mavsdk_scenario import STEPS, connect, run_scenario
-from tests.fidelity.outcomes import Outcomes, live_recording_or_skip, outcomes_by_flavour, rerecorded_differences
+from tests.fidelity.outcomes import (
+    Outcomes,
+    live_recording_or_skip,
+    outcomes_by_flavour,
+    read_fixture,
+    rerecorded_differences,
+    step_cases,
+)
 
 pytestmark = [pytest.mark.integration, pytest.mark.timeout(300)]
 
-FIXTURES = Path(__file__).resolve().parent / "fixtures"
 FIXTURE_FILES = {"px4": "px4_mavsdk.json", "ardupilot": "arducopter_mavsdk.json"}
 SPEED = "4"  # skybid's speed-up (MAVSDK's timers run on the wall clock; the answers do not depend on it)
 
@@ -31,17 +36,7 @@ KNOWN_DIFFERENCES: dict[tuple[str, str], str] = {}
 
 
 def _fixture(flavor: str) -> dict[str, Any]:
-    doc: dict[str, Any] = json.loads((FIXTURES / FIXTURE_FILES[flavor]).read_text())
-    return doc
-
-
-def _cases() -> Iterator[Any]:
-    for flavor in FIXTURE_FILES:
-        for s in _fixture(flavor)["steps"]:
-            sid = s["step"]["id"]
-            reason = KNOWN_DIFFERENCES.get((flavor, sid))
-            marks = [pytest.mark.xfail(reason=reason, strict=True)] if reason else []
-            yield pytest.param(flavor, sid, marks=marks, id=f"{flavor}-{sid}")
+    return read_fixture(FIXTURE_FILES[flavor])
 
 
 async def _run_on_skybid(flavor: str) -> list[dict[str, Any]]:
@@ -65,7 +60,7 @@ def test_fixture_is_of_this_scenario(flavor: str) -> None:
     assert [s["step"]["id"] for s in _fixture(flavor)["steps"]] == [s.id for s in STEPS]
 
 
-@pytest.mark.parametrize(("flavor", "step_id"), list(_cases()))
+@pytest.mark.parametrize(("flavor", "step_id"), step_cases(FIXTURE_FILES, KNOWN_DIFFERENCES))
 def test_step_alike(flavor: str, step_id: str, skybid_outcomes: Callable[[str], dict[str, dict[str, Any]]]) -> None:
     real = next(s for s in _fixture(flavor)["steps"] if s["step"]["id"] == step_id)
     sim = skybid_outcomes(flavor).get(step_id)

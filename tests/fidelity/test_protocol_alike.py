@@ -13,7 +13,7 @@ from __future__ import annotations
 
 import asyncio
 import json
-from collections.abc import Callable, Iterator
+from collections.abc import Callable
 from pathlib import Path
 from typing import Any
 
@@ -21,12 +21,18 @@ import pytest
 
 from skybid.testing import launch_world
 from tests.fidelity.mav import MavClient
-from tests.fidelity.outcomes import Outcomes, live_recording_or_skip, outcomes_by_flavour, rerecorded_differences
+from tests.fidelity.outcomes import (
+    Outcomes,
+    live_recording_or_skip,
+    outcomes_by_flavour,
+    read_fixture,
+    rerecorded_differences,
+    step_cases,
+)
 from tests.fidelity.protocol_scenario import run_scenario, scenario
 
 pytestmark = [pytest.mark.integration, pytest.mark.timeout(300)]
 
-FIXTURES = Path(__file__).resolve().parent / "fixtures"
 FIXTURE_FILES = {"px4": "px4_protocol.json", "ardupilot": "arducopter_protocol.json"}
 
 _PX4_CAPS = ("kept on purpose: real PX4 1.17 claims MAVLink FTP (0xe8ff), which skybid does not serve, so it claims "
@@ -56,17 +62,7 @@ KNOWN_DIFFERENCES: dict[tuple[str, str], str] = {
 
 
 def _fixture(flavor: str) -> dict[str, Any]:
-    doc: dict[str, Any] = json.loads((FIXTURES / FIXTURE_FILES[flavor]).read_text())
-    return doc
-
-
-def _cases() -> Iterator[Any]:
-    for flavor in FIXTURE_FILES:
-        for s in _fixture(flavor)["steps"]:
-            sid = s["step"]["id"]
-            reason = KNOWN_DIFFERENCES.get((flavor, sid))
-            marks = [pytest.mark.xfail(reason=reason, strict=True)] if reason else []
-            yield pytest.param(flavor, sid, marks=marks, id=f"{flavor}-{sid}")
+    return read_fixture(FIXTURE_FILES[flavor])
 
 
 def _canonical(steps: list[Any]) -> str:
@@ -104,7 +100,7 @@ def test_fixture_is_of_this_scenario(flavor: str) -> None:
     assert _canonical(recorded) == _canonical([s.as_json() for s in scenario(flavor)])
 
 
-@pytest.mark.parametrize(("flavor", "step_id"), list(_cases()))
+@pytest.mark.parametrize(("flavor", "step_id"), step_cases(FIXTURE_FILES, KNOWN_DIFFERENCES))
 def test_step_alike(flavor: str, step_id: str, skybid_outcomes: Callable[[str], dict[str, dict[str, Any]]]) -> None:
     real = next(s for s in _fixture(flavor)["steps"] if s["step"]["id"] == step_id)
     sim = skybid_outcomes(flavor)[step_id]
