@@ -8,13 +8,13 @@ from __future__ import annotations
 
 import argparse
 import asyncio
-import csv
 import json
 import sys
 import tempfile
 from pathlib import Path
 
 from bridge.circle_variants import CircleVariant, misses, s1_figures, scenario_toml, variant
+from bridge.control_targets import read_certificates
 from bridge.launcher import RunRequest, run
 from skybid.scenario import ControllerKind
 
@@ -27,15 +27,8 @@ async def run_variant(v: CircleVariant, out_dir: Path, flavor: str | None = None
     path.write_text(scenario_toml(v))
     result = await run(RunRequest(str(path), ControllerKind.CLBF, out_dir=out_dir / "run", quiet=True,
                                   flavor=flavor))
-    times: list[float] = []
-    errors: list[float] = []
-    cert = out_dir / "run" / "drone1" / "certificates.csv"
-    if cert.exists():
-        with cert.open() as f:
-            for row in csv.DictReader(f):
-                times.append(float(row["t_s"]))
-                errors.append(float(row["err_m"]))
-    return result, times, errors
+    cert = read_certificates(out_dir / "run" / "drone1" / "certificates.csv")
+    return result, list(cert.times_s), list(cert.errors_m)
 
 
 async def sweep(seeds: range, kinds: list[bool], flavor: str | None, out: Path) -> int:

@@ -24,7 +24,7 @@ horizontal plane only: the autopilots keep their own vertical loops. It must not
 autopilot closes its own horizontal loop around the setpoint (ArduCopter's acceleration-only GUIDED
 integrates it into position and velocity targets and stabilises on them): cancelling what that loop does
 makes its targets drift and the two loops fight (measured: diverged). The mission runner chooses per
-autopilot (``onboard.mission.circle.execution_observer``). On skybid's own vehicles d ≈ 0 and it changes
+autopilot (``onboard.mission.circle.execution_params``). On skybid's own vehicles d ≈ 0 and it changes
 little (S1 RMS 1.7 → 4.5 mm).
 """
 
@@ -166,10 +166,6 @@ class Execution:
         self._velocity = ConsistentVelocity(self.params.velocity)
         self._observer = ExecutionObserver(self.params.observer)
         self._acc: Vec3 | None = None  # the last certified acceleration (what the vehicle is executing)
-
-    @property
-    def observer(self) -> ExecutionObserver:
-        return self._observer
 
     def state(self, t_s: float, pos_enu_m: Vec3, vel_enu_m_s: Vec3) -> tuple[Vec3, Vec3, Vec3, Vec3, float]:
         """(measured position, velocity; control position, velocity; control time) for one sample."""

@@ -4,12 +4,12 @@ is bench/bench_circle_variants.py)."""
 
 from __future__ import annotations
 
-import csv
 from pathlib import Path
 
 import pytest
 
 from bridge.circle_variants import misses, scenario_toml, variant
+from bridge.control_targets import read_certificates
 from bridge.launcher import RunRequest, run
 from bridge.resultcheck import inconsistencies
 from skybid.scenario import ControllerKind
@@ -24,8 +24,5 @@ async def test_circle_variant_meets_targets(tmp_path: Path, seed: int, with_obst
     path.write_text(scenario_toml(v))
     result = await run(RunRequest(str(path), ControllerKind.CLBF, out_dir=tmp_path / "run", quiet=True))
     assert inconsistencies(result) == []
-    with (tmp_path / "run" / "drone1" / "certificates.csv").open() as f:
-        rows = list(csv.DictReader(f))
-    times = [float(r["t_s"]) for r in rows]
-    errors = [float(r["err_m"]) for r in rows]
-    assert misses(v, result, times, errors) == [], (v, result)
+    cert = read_certificates(tmp_path / "run" / "drone1" / "certificates.csv")
+    assert misses(v, result, cert.times_s, cert.errors_m) == [], (v, result)
